@@ -1,0 +1,45 @@
+# Every target works from a fresh clone: the ones that run Python depend on the virtual environment.
+PYTHON_BOOT ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: help install sample preprocess train evaluate demo test bench lint clean
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON_BOOT) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade "pip>=24,<27"
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP) ## create .venv and install the project with dev extras (pinned by constraints.txt)
+
+sample: $(STAMP) ## write the Lyft and nuPlan sample datasets to data/sample/
+	$(PY) -m pipelines.sample
+
+preprocess: $(STAMP) ## convert the datasets to Parquet shards (not implemented yet: issue 3)
+	@echo "preprocess: not implemented yet (issue 3)"; exit 2
+
+train: $(STAMP) ## train PhysVarMix (not implemented yet: issue 5)
+	@echo "train: not implemented yet (issue 5)"; exit 2
+
+evaluate: $(STAMP) ## closed-loop evaluation (not implemented yet: issue 6)
+	@echo "evaluate: not implemented yet (issue 6)"; exit 2
+
+demo: sample ## the whole main job on the sample (grows as preprocess, train, evaluate land)
+
+test: $(STAMP) ## run the test suite
+	$(PY) -m pytest
+
+bench: $(STAMP) ## run the benchmarks and write JSON to outputs/bench/
+	$(PY) -m pipelines.bench
+
+lint: $(STAMP) ## ruff
+	$(VENV)/bin/ruff check .
+
+clean: ## remove generated data, outputs and the virtual environment
+	rm -rf $(VENV) data/sample data/shards outputs .pytest_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
