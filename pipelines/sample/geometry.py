@@ -32,8 +32,9 @@ def arc_length(points: np.ndarray) -> np.ndarray:
 
 
 def tangents(points: np.ndarray) -> np.ndarray:
-    """Unit tangent at every vertex (central differences, one-sided at the ends)."""
-    d = np.gradient(points, axis=0)
+    """Unit tangent at every vertex (central differences; second-order one-sided at the ends, so that
+    offset curves of consecutive pieces of an arc meet without a kink)."""
+    d = np.gradient(points, axis=0, edge_order=2 if len(points) > 2 else 1)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 

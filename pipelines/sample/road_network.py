@@ -212,7 +212,7 @@ def _rotation(side: str) -> np.ndarray:
 
 def _crosswalks() -> dict[str, Crosswalk]:
     near, far = CROSSWALK_BAND
-    half = SIDEWALK[0] - 1.5  # reaches onto the kerb corners
+    half = SIDEWALK[0] - 1.0  # reaches past the kerb arcs onto the corners
     base = np.array([[near, -half], [far, -half], [far, half], [near, half]])
     return {f"CW_{side}": Crosswalk(f"CW_{side}", base @ _rotation(side).T, f"TL_{side}") for side in SIDES}
 
