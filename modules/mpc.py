@@ -46,7 +46,7 @@ class MPCConfig:
     jerk_w: float = 0.01
     u_min: tuple[float, float, float] = (-6.0, -4.0, -1.0)
     u_max: tuple[float, float, float] = (4.0, 4.0, 1.0)
-    iterations: int = 8
+    iterations: int = 5
     damping: float = 1e-6
     slsqp_maxiter: int = 200
     slsqp_ftol: float = 1e-10
