@@ -1,0 +1,8 @@
+# Lyft Level 5 in its release layout: <root>/scenes/<split>.zarr, semantic_map/semantic_map.pb, meta.json.
+name: lyft
+root: data/sample/lyft
+splits: [train, validate]
+label_threshold: 0.5      # l5kit's agent filter: keep agents whose real-class probability mass exceeds this
+map_path: ${.root}/semantic_map/semantic_map.pb
+meta_path: ${.root}/meta.json
+allow_missing_map: false  # true: convert with empty map polylines (and a warning) when the map is absent

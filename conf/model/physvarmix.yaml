@@ -1,0 +1,87 @@
+# PhysVarMix (issue 4). Each section is the constructor of the part of the same name in modules/; values are
+# the paper's hyper-parameter table unless a comment says otherwise (the reasons are in docs/paper-notes.md).
+# Table 2 (ablations) as overrides: docs/paper-notes.md, "Table 2 switches".
+_target_: modules.lightning_module.PhysVarMixModule
+
+inputs:  # modules.batch.InputSpec: what the datamodule feeds (shared with it)
+  causal_len: 15  # causal network history length H
+  causal_interval: 2  # causal network interval I (dataset frames between window frames)
+  future_steps: 15  # prediction horizon T (3 s at 5 Hz)
+  ego_features: goal  # goal | coordinate_only | explicit (Table 2 ego rows)
+  perturb_std: 2.0  # Table 2 "Data.Std" (m): applied by the datamodule, unused by the model
+  num_agents: 30
+  agent_history: 12  # history frames for agents
+  agent_feat_dim: 7
+  num_lanes: 30
+  lane_points: 20
+  lane_feat_dim: 10
+  num_crosswalks: 12
+  crosswalk_points: 13
+  cross_feat_dim: 5
+
+transformer:  # modules.scene_encoder.TransformerSpec: "General Transformer Parameters", all transformers
+  d_model: 128
+  num_heads: 8
+  dim_feedforward: 128  # not in the paper: the reading that gives Table 1's 2.5M parameters
+  dropout: 0.1
+
+encoder:  # modules.scene_encoder.SceneEncoder
+  local_layers: 6
+  global_layers: 6
+  ego_dropout: 0.0  # Table 2 "Ego dropout": probability of zeroing the ego's own features (training)
+
+causal:  # modules.causal_network.CausalNetwork
+  enabled: true  # false: Table 2 "w/o Causal" (the newest frame only)
+  num_layers: 6
+  train_aggregation: mean  # mean (the paper) | per_position (CCIL; needs the batch's frame_* keys)
+
+head:  # modules.mixture_head.VariationalMixtureHead
+  num_modes: 6  # K
+  act_dim: 3  # (x, y, yaw); the MPC needs 3
+  latent_dim: 16
+  latent: true  # false: no latent v (mode means from h only)
+  log_var_max: 10.0
+
+nms:  # modules.physics.TrajectorySampler
+  enabled: true  # false: Table 2 "w/o NMS Sampling" (the K mode means)
+  num_samples: 6
+  threshold: 1.4  # d_NMS (m)
+  samples_per_mode: 4  # M_sub: not in the paper
+
+sector:  # modules.physics.SectorConstraint
+  enabled: true  # false: Table 2 "w/o Sector Constraints"
+  mode: origin  # origin (the appendix) | per_step (each point vs the previous one)
+  r_max: 50.0  # m; the paper's 10 m cannot hold 3 s at urban speed; re-check on the data
+  r_max_per_step: 4.0  # m per 0.2 s step (per_step mode)
+  theta_max: 0.7853981633974483  # pi / 4
+
+mpc:  # modules.mpc.MPCSmoother keywords, plus enabled and solver
+  enabled: true  # false: Table 2 "w/o MPC Smoothing"
+  solver: batched  # batched (differentiable, training) | slsqp (the paper's, CPU, no gradient)
+  dt: 0.2  # the trajectory step; the table's 0.1 s conflicts with 15 steps at 5 Hz
+  pos_w: 1.0  # not in the table (position tracking is the reference weight)
+  yaw_w: 1.0
+  acc_w: 0.1
+  yaw_vel_w: 0.1
+  yaw_acc_w: 0.1
+  control_w: 0.01
+  yaw_control_w: 0.001
+  jerk_w: 0.01
+  u_min: [-6.0, -4.0, -1.0]  # a_x, a_y (m/s^2), psi_dot (rad/s): not in the paper
+  u_max: [4.0, 4.0, 1.0]
+  iterations: 5  # batched solver's Gauss-Newton iterations
+  damping: 1.0e-6
+  slsqp_maxiter: 200
+  slsqp_ftol: 1.0e-10
+  # The table's wheelbase (3.089 m) belongs to the appendix's bicycle model; the Methods' dynamics used here
+  # have none, so it is not a setting.
+
+loss:  # modules.losses.PhysVarMixLoss
+  yaw_weight: 1.0  # not in the paper: the MPC's yaw_w
+  unc_weight: 0.1
+  kl_weight: 0.01
+  aux_weight: 0.3  # mu: mixture NLL of the ground truth; 0 = Table 2 "w/o Auxiliary Losses"
+
+optim:  # torch.optim.AdamW
+  lr: 1.0e-4  # not in the paper
+  weight_decay: 0.001  # regularisation weight lambda; 0 = Table 2 "w/o Regularization"

@@ -1,0 +1,24 @@
+# python -m pipelines.preprocess [dataset=lyft|nuplan] [dataset.root=DIR] [num_workers=N] ...
+# With no dataset given it converts both sample datasets (a two-job Hydra multirun).
+defaults:
+  - dataset: lyft
+  - features: default
+  - _self_
+
+out_dir: data/shards
+num_workers: 1
+shard_index: 0            # this process converts the inputs i with i % num_shards == shard_index
+num_shards: 1
+on_error: skip            # skip: convert everything else and report; raise: stop at the first problem
+progress: true
+
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    params:
+      dataset: lyft,nuplan
+  sweep:
+    dir: outputs/preprocess/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${dataset.name}_${shard_index}
+  job:
+    chdir: false

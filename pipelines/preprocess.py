@@ -1,0 +1,233 @@
+"""``python -m pipelines.preprocess``: convert a release into Parquet shards, resumably, on 1..N workers/machines.
+
+The driver is dataset-agnostic: a dataset adapter plans *units* (pipelines/units.py) and reads them into
+scene records; this module partitions units over shards and workers, writes every unit's part files
+atomically with a completion record, skips units already recorded (resume), and rebuilds each split's
+``manifest.json`` from the records, so the output is the same whatever the number of workers or shards.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from functools import lru_cache
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from pipelines.shards import MAP_TABLES, SCENE_TABLES, SCHEMA_VERSION, map_tables, scene_tables, write_parquet
+from pipelines.units import MAP_SPLIT, Unit, UnitResult, content_hash, quick_fingerprint
+
+log = logging.getLogger("preprocess")
+
+
+class ConversionError(RuntimeError):
+    """An expected bad-input problem under ``on_error=raise``: reported as one line, no traceback."""
+
+
+def make_dataset(cfg: dict, features: dict):
+    name = cfg["name"]
+    if name == "lyft":
+        from pipelines.lyft.dataset import LyftDataset
+        return LyftDataset(cfg, features)
+    if name == "nuplan":
+        from pipelines.nuplan.dataset import NuplanDataset
+        return NuplanDataset(cfg, features)
+    raise ValueError(f"unknown dataset '{name}' (expected lyft or nuplan)")
+
+
+def config_hash(dataset_cfg: dict, features: dict) -> str:
+    """What the shard contents depend on (not workers, shards or paths of the output)."""
+    text = json.dumps({"dataset": dataset_cfg, "features": features, "schema": SCHEMA_VERSION}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def part_path(out: Path, unit: Unit, table: str) -> Path:
+    return out / unit.split / table / f"part-{unit.key}.parquet"
+
+
+def record_path(out: Path, key: str) -> Path:
+    return out / "_units" / f"{key}.json"
+
+
+@lru_cache(maxsize=1)
+def _dataset_in_worker(cfg_json: str, features_json: str):
+    return make_dataset(json.loads(cfg_json), json.loads(features_json))
+
+
+def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, fingerprint: str) -> UnitResult:
+    """Convert one unit and write its parts and its completion record (runs in a worker process)."""
+    dataset = _dataset_in_worker(cfg_json, features_json)
+    out_dir = Path(out)
+    result = UnitResult(unit.key, unit.split, fingerprint=fingerprint)
+    try:
+        if unit.split == MAP_SPLIT:
+            tables = map_tables(dataset.load_map())
+        else:
+            records, result.skipped = dataset.read_unit(unit)
+            tables = scene_tables(records, dataset.load_map()) if records else {}
+            result.frames = sum(r.num_frames for r in records)
+    except ValueError as err:  # a source-level problem: the whole unit is skipped with its reason
+        result.skipped = [(unit.source, str(err))]
+        tables = {}
+    for name, table in tables.items():
+        write_parquet(table, part_path(out_dir, unit, name))
+        result.rows[name] = table.num_rows
+    path = record_path(out_dir, unit.key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(result.to_json())
+    os.replace(tmp, path)
+    return result
+
+
+def _done(out: Path, unit: Unit, fingerprint: str) -> UnitResult | None:
+    path = record_path(out, unit.key)
+    if not path.is_file():
+        return None
+    result = UnitResult.from_json(path.read_text())
+    return result if result.fingerprint == fingerprint else None
+
+
+def run(cfg: DictConfig) -> int:
+    """Convert this shard's units; returns the process exit status."""
+    dataset_cfg = OmegaConf.to_container(cfg.dataset, resolve=True)
+    features = OmegaConf.to_container(cfg.features, resolve=True)
+    raise_on_error = cfg.on_error == "raise"
+    if cfg.on_error not in ("skip", "raise"):
+        raise ValueError(f"on_error must be skip or raise, got {cfg.on_error}")
+    if not (0 <= cfg.shard_index < cfg.num_shards):
+        raise ValueError(f"shard_index {cfg.shard_index} outside [0, num_shards={cfg.num_shards})")
+    dataset = make_dataset(dataset_cfg, features)
+    out = Path(cfg.out_dir) / dataset.name
+    units, problems = dataset.plan()
+    if problems and raise_on_error:
+        raise ConversionError(problems[0][2])
+    chash = config_hash(dataset_cfg, features)
+    mine = [u for i, u in enumerate(units) if i % cfg.num_shards == cfg.shard_index]
+    results = {}
+    pending = []
+    for unit in mine:
+        fingerprint = f"{unit.fingerprint}:{chash}"
+        done = _done(out, unit, fingerprint)
+        if done is None:
+            pending.append((unit, fingerprint))
+        else:
+            results[unit.key] = done
+    log.info("%s: %d units in this shard, %d already converted, %d to do", dataset.name, len(mine),
+             len(results), len(pending))
+    _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_error)
+    write_manifests(out, dataset, units, problems, dataset_cfg, features)
+    return _summarise(dataset.name, results, problems, out)
+
+
+def _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_error) -> None:
+    args = (json.dumps(dataset_cfg, sort_keys=True), json.dumps(features, sort_keys=True), str(out))
+    start, frames = time.perf_counter(), 0
+    bar = tqdm(total=len(pending), desc=f"{dataset_cfg['name']} units", unit="unit", disable=not cfg.progress)
+
+    def collect(result: UnitResult) -> None:
+        nonlocal frames
+        results[result.key] = result
+        frames += result.frames
+        bar.set_postfix(frames=frames, frames_per_s=f"{frames / max(time.perf_counter() - start, 1e-9):.0f}")
+        bar.update()
+        if result.skipped and raise_on_error:
+            raise ConversionError(result.skipped[0][1])
+
+    try:
+        if cfg.num_workers <= 1:
+            for unit, fingerprint in pending:
+                collect(convert_unit(unit, *args, fingerprint))
+        else:
+            with ProcessPoolExecutor(max_workers=cfg.num_workers) as pool:
+                futures = [pool.submit(convert_unit, unit, *args, fp) for unit, fp in pending]
+                try:
+                    for future in as_completed(futures):
+                        collect(future.result())
+                except ConversionError:
+                    for f in futures:
+                        f.cancel()
+                    raise
+    finally:
+        bar.close()
+
+
+def _source_hashes(out: Path, paths: list[Path]) -> list[dict]:
+    """Content hashes of the sources, cached by quick fingerprint so reruns do not re-read terabytes."""
+    cache_path = out / "_sources.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    entries = []
+    for p in paths:
+        fp = quick_fingerprint(p)
+        hit = cache.get(str(p))
+        if hit is None or hit.get("fingerprint") != fp:
+            hit = {**content_hash(p), "fingerprint": fp}
+            cache[str(p)] = hit
+        entries.append({k: hit[k] for k in ("path", "size", "sha256")})
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_text(cache_path, json.dumps(cache, sort_keys=True, indent=1))
+    return entries
+
+
+def write_manifests(out: Path, dataset, units: list[Unit], problems, dataset_cfg: dict, features: dict) -> None:
+    """One manifest per split (and one for the maps), from every completion record present."""
+    for split in sorted({u.split for u in units} | set(dataset_cfg.get("splits", []))):
+        planned = [u for u in units if u.split == split]
+        records = [UnitResult.from_json(record_path(out, u.key).read_text())
+                   for u in planned if record_path(out, u.key).is_file()]
+        tables = MAP_TABLES if split == MAP_SPLIT else SCENE_TABLES
+        manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "dataset": dataset.name,
+            "split": split,
+            "config": {"dataset": dataset_cfg, "features": features},
+            "sources": _source_hashes(out, dataset.sources(split)),
+            "units": {"planned": len(planned), "converted": len(records)},
+            "complete": len(records) == len(planned),
+            "frames": sum(r.frames for r in records),
+            "rows": {t: sum(r.rows.get(t, 0) for r in records) for t in tables},
+            "skipped": sorted([list(s) for r in records for s in r.skipped]
+                              + [[source, reason] for where, source, reason in problems if where == split]),
+        }
+        (out / split).mkdir(parents=True, exist_ok=True)
+        _atomic_text(out / split / "manifest.json", json.dumps(manifest, sort_keys=True, indent=1))
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _summarise(name: str, results: dict[str, UnitResult], problems, out: Path) -> int:
+    frames = sum(r.frames for r in results.values())
+    skipped = [s for r in results.values() for s in r.skipped] + [(src, why) for _, src, why in problems]
+    print(f"{name}: {frames} frames in {out}; {len(skipped)} inputs skipped")
+    for what, reason in skipped[:20]:
+        print(f"  skipped {what}: {reason}")
+    if len(skipped) > 20:
+        print(f"  ... and {len(skipped) - 20} more (see the manifests)")
+    return 0 if frames > 0 else 1
+
+
+@hydra.main(config_path="../conf", config_name="preprocess", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        status = run(cfg)
+    except (ValueError, ConversionError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        status = 1
+    if status:
+        sys.exit(status)
+
+
+if __name__ == "__main__":
+    main()

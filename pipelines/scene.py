@@ -1,0 +1,118 @@
+"""The dataset-agnostic scene representation every reader produces and everything downstream consumes.
+
+A reader turns one scene of a release (a Lyft zarr scene, a nuPlan log resampled to the configured rate)
+into a ``SceneRecord``: columnar numpy arrays in the dataset's own world frame (Lyft world, nuPlan UTM),
+one row per frame / per agent observation / per lane traffic-light observation. Maps become ``MapRecord``s,
+once per map. Nothing here depends on a dataset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+
+class Category(IntEnum):
+    """Agent classes shared by both datasets (feature value = the integer)."""
+
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    CYCLIST = 2
+
+
+class LightState(IntEnum):
+    """Traffic-light state of a lane in a frame (l5kit's priority order; NONE = no light controls it)."""
+
+    UNKNOWN = 0
+    GREEN = 1
+    YELLOW = 2
+    RED = 3
+    NONE = 4
+
+
+@dataclass
+class SceneRecord:
+    """One scene: ego poses per frame, agent observations, per-lane light states. Frame-indexed rows."""
+
+    scene_id: str  # unique within the dataset split, stable across runs
+    map_id: str
+    source: str  # the release file it came from
+    timestamp_ns: np.ndarray  # (F,) int64
+    ego_xy: np.ndarray  # (F, 2) float64
+    ego_yaw: np.ndarray  # (F,) float64
+    agent_frame: np.ndarray  # (A,) int32: frame index of each observation, sorted
+    agent_track: np.ndarray  # (A,) int64: track id, unique within the scene
+    agent_xy: np.ndarray  # (A, 2) float64
+    agent_yaw: np.ndarray  # (A,) float32
+    agent_velocity: np.ndarray  # (A, 2) float32, world frame, from finite differences of positions
+    agent_extent: np.ndarray  # (A, 2) float32 length, width
+    agent_category: np.ndarray  # (A,) int8 Category
+    light_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (L,)
+    light_lane: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (L,) lane id str
+    light_state: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))  # (L,) LightState
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.timestamp_ns)
+
+
+@dataclass
+class MapRecord:
+    """A map's lanes (centre line + boundaries, resampled) and crosswalks, in the world frame."""
+
+    map_id: str
+    lane_id: np.ndarray  # (N,) str
+    lane_center: np.ndarray  # (N, P, 2) float64, P points evenly spaced along the lane
+    lane_left: np.ndarray  # (N, P, 2)
+    lane_right: np.ndarray  # (N, P, 2)
+    lane_has_light: np.ndarray  # (N,) bool: some traffic light controls this lane
+    crosswalk_id: np.ndarray  # (M,) str
+    crosswalk_points: np.ndarray  # (M, Q, 2) float64, the polygon ring resampled to Q points
+    meta: dict = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, map_id: str, points: int, crosswalk_points: int) -> MapRecord:
+        """What a missing map converts to under ``allow_missing_map``: no polylines at all."""
+        return cls(map_id, np.zeros(0, object), np.zeros((0, points, 2)), np.zeros((0, points, 2)),
+                   np.zeros((0, points, 2)), np.zeros(0, bool), np.zeros(0, object),
+                   np.zeros((0, crosswalk_points, 2)))
+
+
+def finite_difference_velocity(frame: np.ndarray, track: np.ndarray, xy: np.ndarray,
+                               timestamp_ns: np.ndarray) -> np.ndarray:
+    """World-frame velocity of each observation from its track's neighbouring observations.
+
+    Central differences where a track is seen on both sides, one-sided at its ends, zero for a single
+    sighting; robust to gaps because it divides by the actual time between the observations used.
+    """
+    n = len(frame)
+    vel = np.zeros((n, 2), np.float64)
+    if n == 0:
+        return vel.astype(np.float32)
+    order = np.lexsort((frame, track))
+    t = timestamp_ns[frame[order]].astype(np.float64) * 1e-9
+    p = xy[order]
+    same_prev = np.concatenate([[False], track[order][1:] == track[order][:-1]])
+    same_next = np.concatenate([track[order][:-1] == track[order][1:], [False]])
+    prev = np.where(same_prev, np.arange(n) - 1, np.arange(n))
+    nxt = np.where(same_next, np.arange(n) + 1, np.arange(n))
+    dt = t[nxt] - t[prev]
+    ok = dt > 0
+    v = np.zeros((n, 2))
+    v[ok] = (p[nxt[ok]] - p[prev[ok]]) / dt[ok, None]
+    vel[order] = v
+    return vel.astype(np.float32)
+
+
+def resample_polyline(points: np.ndarray, count: int) -> np.ndarray:
+    """``count`` points evenly spaced by arc length along a polyline (a single point is repeated)."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 1:
+        return np.repeat(points, count, axis=0)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    if s[-1] == 0:
+        return np.repeat(points[:1], count, axis=0)
+    t = np.linspace(0.0, s[-1], count)
+    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)

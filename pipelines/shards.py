@@ -1,0 +1,124 @@
+"""The Parquet shard tables: their schemas, how scene and map records become them, and atomic writes.
+
+Layout under ``<out_dir>/<dataset>/``: ``<split>/{scenes,frames,agents,traffic_lights}/part-<unit>.parquet``
+and ``maps/{lanes,crosswalks}/part-<map_id>.parquet``. A frame's content is stored once (no causal-window
+copies), map geometry once per map; features are built when a sample is loaded. See docs/shards.md.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipelines.scene import MapRecord, SceneRecord
+
+SCHEMA_VERSION = 1
+ROW_GROUP_ROWS = 64_000  # ~1-3 MB groups: big enough for zstd, small enough to stream
+SCENE_TABLES = ("scenes", "frames", "agents", "traffic_lights")
+MAP_TABLES = ("lanes", "crosswalks")
+
+SCHEMAS = {
+    "scenes": pa.schema([
+        ("scene_id", pa.string()), ("map_id", pa.string()), ("source", pa.string()),
+        ("num_frames", pa.int32()), ("goal_x", pa.float64()), ("goal_y", pa.float64()),
+    ]),
+    "frames": pa.schema([
+        ("scene_id", pa.string()), ("frame_index", pa.int32()), ("timestamp_ns", pa.int64()),
+        ("ego_x", pa.float64()), ("ego_y", pa.float64()), ("ego_yaw", pa.float64()),
+    ]),
+    "agents": pa.schema([
+        ("scene_id", pa.string()), ("frame_index", pa.int32()), ("track_id", pa.int64()),
+        ("x", pa.float64()), ("y", pa.float64()), ("yaw", pa.float32()),
+        ("vx", pa.float32()), ("vy", pa.float32()), ("length", pa.float32()), ("width", pa.float32()),
+        ("category", pa.int8()),
+    ]),
+    "traffic_lights": pa.schema([
+        ("scene_id", pa.string()), ("frame_index", pa.int32()), ("lane_id", pa.string()),
+        ("state", pa.int8()),
+    ]),
+    "lanes": pa.schema([
+        ("map_id", pa.string()), ("lane_id", pa.string()), ("has_light", pa.bool_()),
+        ("center_xy", pa.list_(pa.float64())), ("left_xy", pa.list_(pa.float64())),
+        ("right_xy", pa.list_(pa.float64())),
+    ]),
+    "crosswalks": pa.schema([
+        ("map_id", pa.string()), ("crosswalk_id", pa.string()), ("points_xy", pa.list_(pa.float64())),
+    ]),
+}
+
+
+def _flat_lists(points: np.ndarray) -> pa.Array:
+    """(N, P, 2) -> list<double> of x0, y0, x1, y1, ... per row (readable by any Parquet tool)."""
+    n, width = len(points), int(np.prod(points.shape[1:]))
+    offsets = np.arange(n + 1, dtype=np.int32) * width
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(np.asarray(points, np.float64).reshape(-1)))
+
+
+def goal_point(record: SceneRecord, map_record: MapRecord) -> np.ndarray:
+    """The scene's goal: its last ego position snapped to the nearest lane centre-line point."""
+    last = record.ego_xy[-1]
+    if len(map_record.lane_center) == 0:
+        return last
+    pts = map_record.lane_center.reshape(-1, 2)
+    return pts[np.argmin(np.sum((pts - last) ** 2, axis=1))]
+
+
+def scene_tables(records: list[SceneRecord], map_record: MapRecord) -> dict[str, pa.Table]:
+    """The four per-split tables for a list of scenes (rows in scene, then frame order)."""
+    cols: dict[str, dict[str, list[np.ndarray]]] = {t: {f.name: [] for f in SCHEMAS[t]} for t in SCENE_TABLES}
+    for r in records:
+        goal = goal_point(r, map_record)
+        _extend(cols["scenes"], scene_id=[r.scene_id], map_id=[r.map_id], source=[r.source],
+                num_frames=[r.num_frames], goal_x=[goal[0]], goal_y=[goal[1]])
+        _extend(cols["frames"], scene_id=np.full(r.num_frames, r.scene_id, object),
+                frame_index=np.arange(r.num_frames), timestamp_ns=r.timestamp_ns,
+                ego_x=r.ego_xy[:, 0], ego_y=r.ego_xy[:, 1], ego_yaw=r.ego_yaw)
+        _extend(cols["agents"], scene_id=np.full(len(r.agent_frame), r.scene_id, object),
+                frame_index=r.agent_frame, track_id=r.agent_track, x=r.agent_xy[:, 0], y=r.agent_xy[:, 1],
+                yaw=r.agent_yaw, vx=r.agent_velocity[:, 0], vy=r.agent_velocity[:, 1],
+                length=r.agent_extent[:, 0], width=r.agent_extent[:, 1], category=r.agent_category)
+        _extend(cols["traffic_lights"], scene_id=np.full(len(r.light_frame), r.scene_id, object),
+                frame_index=r.light_frame, lane_id=r.light_lane, state=r.light_state)
+    return {t: _table(t, c) for t, c in cols.items()}
+
+
+def map_tables(record: MapRecord) -> dict[str, pa.Table]:
+    n, m = len(record.lane_id), len(record.crosswalk_id)
+    lanes = pa.Table.from_arrays([
+        pa.array([record.map_id] * n, pa.string()), pa.array(record.lane_id, pa.string()),
+        pa.array(record.lane_has_light.tolist(), pa.bool_()), _flat_lists(record.lane_center),
+        _flat_lists(record.lane_left), _flat_lists(record.lane_right),
+    ], schema=SCHEMAS["lanes"])
+    crosswalks = pa.Table.from_arrays([
+        pa.array([record.map_id] * m, pa.string()), pa.array(record.crosswalk_id, pa.string()),
+        _flat_lists(record.crosswalk_points),
+    ], schema=SCHEMAS["crosswalks"])
+    return {"lanes": lanes, "crosswalks": crosswalks}
+
+
+def _extend(columns: dict[str, list], **values) -> None:
+    for name, value in values.items():
+        columns[name].append(np.asarray(value))
+
+
+def _table(name: str, columns: dict[str, list[np.ndarray]]) -> pa.Table:
+    schema = SCHEMAS[name]
+    arrays = []
+    for f in schema:
+        parts = columns[f.name]
+        data = np.concatenate(parts) if parts else np.zeros(0)
+        arrays.append(pa.array(data, type=f.type))
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def write_parquet(table: pa.Table, path: Path) -> None:
+    """Write under a temporary name in the same folder, then rename: no partial file ever looks finished."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    pq.write_table(table, tmp, compression="zstd", compression_level=9, row_group_size=ROW_GROUP_ROWS,
+                   use_dictionary=["scene_id", "map_id", "source", "lane_id"], write_statistics=True)
+    os.replace(tmp, path)
