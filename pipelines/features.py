@@ -1,0 +1,251 @@
+"""The feature builder: one causal-window sample from a scene's stored frames, in the ego-perturbed goal frame.
+
+Shared by training (the datamodules build samples from shards) and closed-loop simulation (the simulator
+builds the same arrays from its simulated state), so both see exactly the same input representation.
+Every window frame gets its own frame: origin = ego position + N(0, std^2) noise, x-axis towards the scene
+goal (CCIL). Features (documented in docs/shards.md):
+
+- ego (7): x, y, cos yaw, sin yaw, vx, vy, 1 - or, with ``ego_mode=coordinate``, goal x, goal y, 1 (the rest 0)
+- agents (max_agents x history_frames x 7): x, y, cos yaw, sin yaw, vx, vy, category + 1 (0 = padding)
+- lanes (max_lanes x lane_points x 10): centre x, y, left x, y, right x, y, light green, yellow, red, unknown
+- crosswalks (max_crosswalks x crosswalk_points x 5): x, y, dx, dy to the next point, 1
+- target (future_steps x 3): future ego x, y, yaw in the newest frame's frame; ego_state0 (9) at that frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipelines.scene import LightState
+
+
+@dataclass
+class SceneArrays:
+    """One scene's stored content, indexed for fast window building."""
+
+    ego_xy: np.ndarray  # (F, 2) float64
+    ego_yaw: np.ndarray  # (F,)
+    timestamp_s: np.ndarray  # (F,)
+    goal: np.ndarray  # (2,)
+    slot: np.ndarray  # (F, K) int32: row of track k at frame f in the agent arrays, -1 if absent
+    agent_xy: np.ndarray  # (A, 2)
+    agent_yaw: np.ndarray  # (A,)
+    agent_velocity: np.ndarray  # (A, 2)
+    agent_category: np.ndarray  # (A,)
+    light_onehot: np.ndarray  # (F, N_lanes_near, 4) float32: green, yellow, red, unknown per map lane
+    lanes: np.ndarray  # (N, P, 6) float64 centre, left, right of the lanes near this scene
+    crosswalks: np.ndarray  # (M, Q, 2) float64
+    ego_kinematics: np.ndarray  # (F, 7) world-frame vx, vy, ax, ay, unwrapped yaw, yaw rate, yaw acceleration
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.ego_xy)
+
+
+def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, agent_xy, agent_yaw,
+                agent_velocity, agent_category, light_frame, light_lane_index, light_state,
+                lane_geometry, lane_has_light, crosswalks, margin_m: float) -> SceneArrays:
+    """Index a scene: a dense (frame, track) table, and only the map elements within reach of its ego path."""
+    tracks, track_index = np.unique(agent_track, return_inverse=True)
+    slot = np.full((len(ego_xy), len(tracks)), -1, np.int32)
+    slot[agent_frame, track_index] = np.arange(len(agent_frame), dtype=np.int32)
+    lo, hi = ego_xy.min(axis=0) - margin_m, ego_xy.max(axis=0) + margin_m
+    near = _boxes_overlap(lane_geometry[..., 0:2], lo, hi)
+    lane_ids = np.flatnonzero(near)
+    light = np.zeros((len(ego_xy), len(lane_ids), 4), np.float32)
+    light[:, lane_has_light[lane_ids], 3] = 1.0  # controlled lanes are UNKNOWN unless a state is stored
+    position = np.full(len(lane_has_light), -1)
+    position[lane_ids] = np.arange(len(lane_ids))
+    rows = position[light_lane_index] >= 0
+    f, n, s = light_frame[rows], position[light_lane_index[rows]], light_state[rows]
+    light[f, n, :] = 0.0
+    for state, column in ((LightState.GREEN, 0), (LightState.YELLOW, 1), (LightState.RED, 2),
+                          (LightState.UNKNOWN, 3)):
+        light[f[s == state], n[s == state], column] = 1.0
+    cw_near = _boxes_overlap(crosswalks, lo, hi)
+    ts = timestamp_ns * 1e-9
+    return SceneArrays(ego_xy, ego_yaw, ts, np.asarray(goal, np.float64), slot, agent_xy, agent_yaw,
+                       agent_velocity, agent_category, light, lane_geometry[lane_ids], crosswalks[cw_near],
+                       _ego_kinematics(ego_xy, ego_yaw, ts))
+
+
+def _ego_kinematics(ego_xy: np.ndarray, ego_yaw: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """Ego derivatives by central differences of the stored poses, once per scene."""
+    if len(ts) < 2:
+        return np.zeros((len(ts), 7))
+    vel = np.gradient(ego_xy, ts, axis=0)
+    acc = np.gradient(vel, ts, axis=0)
+    yaw = np.unwrap(ego_yaw)
+    rate = np.gradient(yaw, ts)
+    return np.column_stack([vel, acc, yaw, rate, np.gradient(rate, ts)])
+
+
+def _boxes_overlap(polylines: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    if len(polylines) == 0:
+        return np.zeros(0, bool)
+    pmin, pmax = polylines.min(axis=1), polylines.max(axis=1)
+    return (pmax >= lo).all(axis=1) & (pmin <= hi).all(axis=1)
+
+
+def _to_frame(points: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """World points (n, ..., 2) into the n frames (origin (n, 2), heading (n,))."""
+    c, s = np.cos(heading), np.sin(heading)
+    shape = (len(origin),) + (1,) * (points.ndim - 2)
+    d = points - origin.reshape(shape + (2,))
+    c, s = c.reshape(shape), s.reshape(shape)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+def _wrap(angle):
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def _rotate(vectors: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    return _to_frame(vectors, np.zeros((len(heading), 2)), heading)
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    history_frames: int = 12
+    max_agents: int = 30
+    agent_radius_m: float = 50.0
+    max_lanes: int = 30
+    lane_radius_m: float = 35.0
+    max_crosswalks: int = 12
+    crosswalk_radius_m: float = 35.0
+    future_steps: int = 15
+    future_stride: int = 2  # stored frames per future step (10 Hz -> 5 Hz)
+    causal_len: int = 15
+    causal_interval: int = 2
+    ego_mode: str = "full"  # full | coordinate (goal only, Table 2 "ego coordinate only")
+
+
+def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: float,
+                 rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """All arrays of the causal window ending at frame ``t`` (frames before the scene start are masked)."""
+    window = t - cfg.causal_interval * np.arange(cfg.causal_len - 1, -1, -1)
+    valid = window >= 0
+    frames = np.maximum(window, 0)
+    origin = scene.ego_xy[frames] + rng.normal(0.0, perturb_std, (len(frames), 2)) * (perturb_std > 0)
+    to_goal = scene.goal - origin
+    heading = np.arctan2(to_goal[:, 1], to_goal[:, 0])
+    out = {"frame_mask": valid}
+    out["ego"] = _ego_features(scene, frames, origin, heading, cfg)
+    out.update(_agent_features(scene, frames, origin, heading, cfg))
+    out.update(_lane_features(scene, frames, origin, heading, cfg))
+    out.update(_crosswalk_features(scene, origin, heading, cfg))
+    out.update(_targets(scene, t, origin[-1], heading[-1], cfg))
+    for key in ("agents_mask", "lanes_mask", "crosswalks_mask"):
+        out[key] &= valid[:, None]
+    return out
+
+
+def _ego_features(scene, frames, origin, heading, cfg) -> np.ndarray:
+    ego = np.zeros((len(frames), 7), np.float32)
+    if cfg.ego_mode == "coordinate":
+        ego[:, 0:2] = _to_frame(scene.goal[None, None], origin, heading)[:, 0]
+        ego[:, 2] = 1.0
+        return ego
+    xy = _to_frame(scene.ego_xy[frames][:, None], origin, heading)[:, 0]
+    yaw = scene.ego_yaw[frames] - heading
+    vel = _rotate(scene.ego_kinematics[frames, None, 0:2], heading)[:, 0]
+    ego[:] = np.column_stack([xy, np.cos(yaw), np.sin(yaw), vel, np.ones(len(frames))])
+    return ego
+
+
+def _agent_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]:
+    n, h, a = len(frames), cfg.history_frames, cfg.max_agents
+    feats = np.zeros((n, a, h, 7), np.float32)
+    mask = np.zeros((n, a), bool)
+    if scene.slot.shape[1] == 0:
+        return {"agents": feats, "agents_mask": mask}
+    present = scene.slot[frames] >= 0  # (n, K)
+    rows_now = np.where(present, scene.slot[frames], 0)
+    dist = np.linalg.norm(scene.agent_xy[rows_now] - scene.ego_xy[frames][:, None], axis=-1)
+    dist = np.where(present & (dist <= cfg.agent_radius_m), dist, np.inf)
+    order = np.argsort(dist, axis=1, kind="stable")[:, :a]
+    chosen_ok = np.isfinite(np.take_along_axis(dist, order, axis=1))
+    k = order.shape[1]
+    hist_frames = frames[:, None] - np.arange(h - 1, -1, -1)[None, :]  # (n, h), oldest first
+    rows = scene.slot[np.maximum(hist_frames, 0)[:, :, None], order[:, None, :]]  # (n, h, k)
+    seen = (rows >= 0) & (hist_frames >= 0)[:, :, None] & chosen_ok[:, None, :]
+    rows = np.where(seen, rows, 0)
+    xy = _to_frame(scene.agent_xy[rows], origin, heading)
+    yaw = scene.agent_yaw[rows] - heading[:, None, None]
+    vel = _rotate(scene.agent_velocity[rows].astype(np.float64), heading)
+    cat = scene.agent_category[rows].astype(np.float64) + 1.0
+    f = np.stack([xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw), vel[..., 0], vel[..., 1], cat], -1)
+    f = np.where(seen[..., None], f, 0.0)
+    feats[:, :k] = f.transpose(0, 2, 1, 3)
+    mask[:, :k] = chosen_ok
+    return {"agents": feats, "agents_mask": mask}
+
+
+def _nearest(polylines_in_frame: np.ndarray, radius: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (n, count) of the polylines nearest the frame origins within ``radius``, and their validity."""
+    n = polylines_in_frame.shape[0]
+    if polylines_in_frame.shape[1] == 0:
+        return np.zeros((n, 0), int), np.zeros((n, 0), bool)
+    dist = np.linalg.norm(polylines_in_frame, axis=-1).min(axis=-1)  # (n, N)
+    dist = np.where(dist <= radius, dist, np.inf)
+    order = np.argsort(dist, axis=1, kind="stable")[:, :count]
+    return order, np.isfinite(np.take_along_axis(dist, order, axis=1))
+
+
+def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]:
+    n, p = len(frames), scene.lanes.shape[1] if scene.lanes.ndim == 3 else 0
+    feats = np.zeros((n, cfg.max_lanes, max(p, 1), 10), np.float32)
+    mask = np.zeros((n, cfg.max_lanes), bool)
+    if len(scene.lanes) == 0:
+        return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.zeros(feats.shape[:3], bool)}
+    centre = scene.lanes[:, :, 0:2]
+    order, ok = _nearest(_to_frame(centre[None], origin, heading), cfg.lane_radius_m, cfg.max_lanes)
+    k = order.shape[1]
+    chosen = scene.lanes[order].reshape(n, k, p, 3, 2)  # only the selected lanes are transformed
+    picked = _to_frame(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
+    lights = np.take_along_axis(scene.light_onehot[frames], order[:, :, None], axis=1)  # (n, k, 4)
+    f = np.concatenate([picked, np.broadcast_to(lights[:, :, None], (n, k, p, 4))], axis=-1)
+    feats[:, :k] = np.where(ok[:, :, None, None], f, 0.0)
+    mask[:, :k] = ok
+    return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.repeat(mask[:, :, None], p, axis=2)}
+
+
+def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:
+    n = len(origin)
+    q = scene.crosswalks.shape[1] if scene.crosswalks.ndim == 3 and len(scene.crosswalks) else 1
+    feats = np.zeros((n, cfg.max_crosswalks, q, 5), np.float32)
+    mask = np.zeros((n, cfg.max_crosswalks), bool)
+    if len(scene.crosswalks):
+        pts = _to_frame(scene.crosswalks[None], origin, heading)  # (n, M, Q, 2)
+        order, ok = _nearest(pts, cfg.crosswalk_radius_m, cfg.max_crosswalks)
+        k = order.shape[1]
+        picked = np.take_along_axis(pts, order[:, :, None, None], axis=1)
+        step = np.diff(picked, axis=2, append=picked[:, :, :1])
+        f = np.concatenate([picked, step, np.ones(picked.shape[:3] + (1,))], axis=-1)
+        feats[:, :k] = np.where(ok[:, :, None, None], f, 0.0)
+        mask[:, :k] = ok
+    return {"crosswalks": feats, "crosswalks_mask": mask,
+            "crosswalks_point_mask": np.repeat(mask[:, :, None], q, axis=2)}
+
+
+def _targets(scene, t, origin, heading, cfg) -> dict[str, np.ndarray]:
+    future = t + cfg.future_stride * np.arange(1, cfg.future_steps + 1)
+    ok = future < scene.num_frames
+    idx = np.minimum(future, scene.num_frames - 1)
+    xy = _to_frame(scene.ego_xy[idx][None], origin[None], np.array([heading]))[0]
+    yaw = np.unwrap(_wrap(scene.ego_kinematics[idx, 4] - heading))
+    target = np.column_stack([xy, yaw]).astype(np.float32)
+    target[~ok] = 0.0
+    return {"target": target, "target_mask": ok, "ego_state0": ego_state(scene, t, origin, heading)}
+
+
+def ego_state(scene: SceneArrays, t: int, origin: np.ndarray, heading: float) -> np.ndarray:
+    """MPC initial state [x, y, psi, vx, vy, psi_dot, ax, ay, psi_ddot] at frame t, in the sample frame."""
+    k = scene.ego_kinematics[t]
+    h = np.array([heading])
+    xy = _to_frame(scene.ego_xy[t][None, None], origin[None], h)[0, 0]
+    v = _rotate(k[None, None, 0:2], h)[0, 0]
+    a = _rotate(k[None, None, 2:4], h)[0, 0]
+    return np.array([xy[0], xy[1], _wrap(k[4] - heading), v[0], v[1], k[5], a[0], a[1], k[6]], np.float32)
