@@ -53,6 +53,7 @@ KIND_LABEL = {AgentKind.CAR: 3, AgentKind.VAN: 4, AgentKind.TRUCK: 7, AgentKind.
 REAL_WORLD_TO_ECEF_T = np.array([-2698767.44, -4293151.58, 3855164.76])
 ACTIVE, INACTIVE = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]
 FACE_FIELDS = {11: 2, 12: 1, 13: 0}  # signal_red/yellow/green_face field number -> Signal value
+TURN_TYPES = {"none": 0, "straight": 1, "left": 2, "right": 4}  # Lane.TurnType: UNKNOWN, THROUGH, LEFT, RIGHT
 
 
 # ------------------------------------------------------------------------------------- independent readers
@@ -146,6 +147,7 @@ def decode_map(path: Path) -> tuple[dict, dict]:
                 "left": deltas(fields(lane[3][0]), 1), "right": deltas(fields(lane[4][0]), 1),
                 "ahead": ids(lane[5]), "left_lane": ids(lane[6]), "right_lane": ids(lane[7]),
                 "controls": ids(lane[8]), "parked": bool(lane[10] and lane[10][-1]),
+                "turn": lane[13][-1] if lane[13] else 0,
             }
         else:
             tce = fields(body[4][0])
@@ -344,19 +346,24 @@ def test_agents_are_the_others_in_sensor_range(tables, scene_spans, sample_city:
         host = scene_spans[split][k].agent_index
         position, yaw, velocity, present = tracks.sample(times)
         distance = np.linalg.norm(position - position[:, host:host + 1], axis=-1)
-        for f, (start, end) in enumerate(frames["agent_index_interval"]):
-            rows = table["agents"][start:end]
-            index = rows["track_id"].astype(np.int64) - 1
-            assert host not in index and len(set(index)) == len(index)
-            assert np.all(present[f, index]) and np.all(distance[f, index] <= SENSOR_RADIUS_M + 1e-6)
-            clearly_seen = set(np.flatnonzero(present[f] & (distance[f] < SENSOR_RADIUS_M - 1e-6))) - {host}
-            assert clearly_seen <= set(index)
-            np.testing.assert_allclose(rows["centroid"], position[f, index] + CITY_OFFSET_M, atol=1e-6)
-            np.testing.assert_allclose(rows["velocity"], velocity[f, index], rtol=1e-6, atol=1e-5)
-            np.testing.assert_array_equal(rows["extent"], tracks.extent[index])
-            yaw_error = rows["yaw"].astype(np.float64) - yaw[f, index]
-            np.testing.assert_allclose(np.angle(np.exp(1j * yaw_error)), 0.0, atol=1e-6)
-            assert np.all(np.abs(rows["yaw"]) <= np.pi + 1e-6)
+        (start, _), (_, end) = frames["agent_index_interval"][[0, -1]]
+        rows = table["agents"][start:end]
+        frame = np.repeat(np.arange(len(frames)), np.diff(frames["agent_index_interval"], axis=1)[:, 0])
+        index = rows["track_id"].astype(np.int64) - 1
+        reported = np.zeros_like(present)
+        reported[frame, index] = True
+        assert reported.sum() == len(rows)  # no agent twice in a frame
+        assert not reported[:, host].any()
+        assert np.all(present[frame, index]) and np.all(distance[frame, index] <= SENSOR_RADIUS_M + 1e-6)
+        clearly_seen = present & (distance < SENSOR_RADIUS_M - 1e-6)
+        clearly_seen[:, host] = False
+        assert not (clearly_seen & ~reported).any()
+        np.testing.assert_allclose(rows["centroid"], position[frame, index] + CITY_OFFSET_M, atol=1e-6)
+        np.testing.assert_allclose(rows["velocity"], velocity[frame, index], rtol=1e-6, atol=1e-5)
+        np.testing.assert_array_equal(rows["extent"], tracks.extent[index])
+        yaw_error = rows["yaw"].astype(np.float64) - yaw[frame, index]
+        np.testing.assert_allclose(np.angle(np.exp(1j * yaw_error)), 0.0, atol=1e-6)
+        assert np.all(np.abs(rows["yaw"]) <= np.pi + 1e-6)
 
 
 @pytest.mark.parametrize("split", SPLITS)
@@ -369,8 +376,9 @@ def test_label_filter_keeps_real_agents_and_drops_unknowns(tables, sample_city: 
     assert np.all(probabilities >= 0)
     kept = probabilities[:, 3:16].sum(axis=1) > 0.5
     np.testing.assert_array_equal(kept, kind != AgentKind.UNKNOWN)
-    expected = np.array([KIND_LABEL[AgentKind(k)] for k in kind])
-    np.testing.assert_array_equal(probabilities.argmax(axis=1), expected)
+    label_of_kind = np.zeros(len(AgentKind), dtype=np.int64)
+    label_of_kind[list(KIND_LABEL)] = list(KIND_LABEL.values())
+    np.testing.assert_array_equal(probabilities.argmax(axis=1), label_of_kind[kind])
     assert np.all(probabilities[kind != AgentKind.UNKNOWN].max(axis=1) >= 0.8)
     assert kept.any() and (~kept).any()  # the sample exercises both sides of the filter
 
@@ -437,6 +445,7 @@ def test_lanes_round_trip_within_1_cm(decoded_map, world_to_ecef, sample_city: S
         assert lane["right_lane"] == ([truth.right_neighbour] if truth.right_neighbour else [])
         assert lane["controls"] == ([truth.signal_id] if truth.signal_id else [])
         assert lane["parked"] == truth.can_have_parked_cars
+        assert lane["turn"] == TURN_TYPES[truth.turn]
 
 
 def test_crosswalks_and_lights_in_the_map(decoded_map, world_to_ecef, sample_city: SimulatedCity) -> None:
@@ -499,11 +508,20 @@ def test_same_city_gives_identical_bytes(tmp_path: Path, lyft: Path, sample_city
 
 
 def test_bad_requests_fail_clearly(tmp_path: Path, sample_city: SimulatedCity) -> None:
-    with pytest.raises(ValueError, match="at least one"):
+    with pytest.raises(ValueError, match="at least one train scene"):
         write_lyft(sample_city, tmp_path, 0, 1)
+    with pytest.raises(ValueError, match="negative"):
+        write_lyft(sample_city, tmp_path, 1, -1)
     with pytest.raises(ValueError, match="too short"):
         write_lyft(sample_city, tmp_path, 10_000, 1)
     assert not list(tmp_path.iterdir())
+
+
+def test_no_validate_scenes_means_no_validate_zarr(tmp_path: Path, sample_city: SimulatedCity) -> None:
+    write_lyft(sample_city, tmp_path, 1, 1)
+    write_lyft(sample_city, tmp_path, 1, 0)
+    assert sorted(p.name for p in (tmp_path / "scenes").iterdir()) == ["train.zarr"]
+    assert len(read_array(tmp_path / "scenes" / "train.zarr" / "scenes")) == 1
 
 
 def test_a_failed_write_leaves_nothing_finished(tmp_path: Path, sample_city: SimulatedCity,

@@ -28,38 +28,122 @@ MAPS = {  # name: (version, EPSG, where the city origin sits in that UTM zone)
     "us-nv-las-vegas-strip": ("9.15.1915", 32611, (664000.0, 3997000.0)),
     "us-pa-pittsburgh-hazelwood": ("9.17.1937", 32617, (586000.0, 4477000.0)),
 }
-F, B, I, V64, V128, T = "FLOAT", "BLOB", "INTEGER", "VARCHAR(64)", "VARCHAR(128)", "TEXT"
+F, B, INT, V64, V128, T = "FLOAT", "BLOB", "INTEGER", "VARCHAR(64)", "VARCHAR(128)", "TEXT"
 COLUMNS = {  # the devkit's tables, columns in order with their declared types
-    "log": [("token", B), ("vehicle_name", V64), ("date", V64), ("timestamp", I), ("logfile", V64),
-            ("location", V64), ("map_version", V64)],
-    "ego_pose": [("token", B), ("timestamp", I), ("x", F), ("y", F), ("z", F), ("qw", F), ("qx", F), ("qy", F),
-                 ("qz", F), ("vx", F), ("vy", F), ("vz", F), ("acceleration_x", F), ("acceleration_y", F),
-                 ("acceleration_z", F), ("angular_rate_x", F), ("angular_rate_y", F), ("angular_rate_z", F),
-                 ("epsg", I), ("log_token", B)],
-    "camera": [("token", B), ("log_token", B), ("channel", V64), ("model", V64), ("translation", B),
-               ("rotation", B), ("intrinsic", B), ("distortion", B), ("width", I), ("height", I)],
-    "image": [("token", B), ("next_token", B), ("prev_token", B), ("ego_pose_token", B), ("camera_token", B),
-              ("filename_jpg", V128), ("timestamp", I)],
-    "lidar": [("token", B), ("log_token", B), ("channel", V64), ("model", V64), ("translation", B),
-              ("rotation", B)],
-    "lidar_pc": [("token", B), ("next_token", B), ("prev_token", B), ("ego_pose_token", B), ("lidar_token", B),
-                 ("scene_token", B), ("filename", V128), ("timestamp", I)],
-    "lidar_box": [("token", B), ("lidar_pc_token", B), ("track_token", B), ("next_token", B), ("prev_token", B),
-                  ("x", F), ("y", F), ("z", F), ("width", F), ("length", F), ("height", F), ("vx", F), ("vy", F),
-                  ("vz", F), ("yaw", F), ("confidence", F)],
+    "log": [
+        ("token", B),
+        ("vehicle_name", V64),
+        ("date", V64),
+        ("timestamp", INT),
+        ("logfile", V64),
+        ("location", V64),
+        ("map_version", V64),
+    ],
+    "ego_pose": [
+        ("token", B),
+        ("timestamp", INT),
+        ("x", F),
+        ("y", F),
+        ("z", F),
+        ("qw", F),
+        ("qx", F),
+        ("qy", F),
+        ("qz", F),
+        ("vx", F),
+        ("vy", F),
+        ("vz", F),
+        ("acceleration_x", F),
+        ("acceleration_y", F),
+        ("acceleration_z", F),
+        ("angular_rate_x", F),
+        ("angular_rate_y", F),
+        ("angular_rate_z", F),
+        ("epsg", INT),
+        ("log_token", B),
+    ],
+    "camera": [
+        ("token", B),
+        ("log_token", B),
+        ("channel", V64),
+        ("model", V64),
+        ("translation", B),
+        ("rotation", B),
+        ("intrinsic", B),
+        ("distortion", B),
+        ("width", INT),
+        ("height", INT),
+    ],
+    "image": [
+        ("token", B),
+        ("next_token", B),
+        ("prev_token", B),
+        ("ego_pose_token", B),
+        ("camera_token", B),
+        ("filename_jpg", V128),
+        ("timestamp", INT),
+    ],
+    "lidar": [
+        ("token", B),
+        ("log_token", B),
+        ("channel", V64),
+        ("model", V64),
+        ("translation", B),
+        ("rotation", B),
+    ],
+    "lidar_pc": [
+        ("token", B),
+        ("next_token", B),
+        ("prev_token", B),
+        ("ego_pose_token", B),
+        ("lidar_token", B),
+        ("scene_token", B),
+        ("filename", V128),
+        ("timestamp", INT),
+    ],
+    "lidar_box": [
+        ("token", B),
+        ("lidar_pc_token", B),
+        ("track_token", B),
+        ("next_token", B),
+        ("prev_token", B),
+        ("x", F),
+        ("y", F),
+        ("z", F),
+        ("width", F),
+        ("length", F),
+        ("height", F),
+        ("vx", F),
+        ("vy", F),
+        ("vz", F),
+        ("yaw", F),
+        ("confidence", F),
+    ],
     "track": [("token", B), ("category_token", B), ("width", F), ("length", F), ("height", F)],
     "category": [("token", B), ("name", V64), ("description", T)],
     "scene": [("token", B), ("log_token", B), ("name", T), ("goal_ego_pose_token", B), ("roadblock_ids", T)],
     "scenario_tag": [("token", B), ("lidar_pc_token", B), ("type", T), ("agent_track_token", B)],
-    "traffic_light_status": [("token", B), ("lidar_pc_token", B), ("lane_connector_id", I), ("status", "VARCHAR(8)")],
+    "traffic_light_status": [
+        ("token", B),
+        ("lidar_pc_token", B),
+        ("lane_connector_id", INT),
+        ("status", "VARCHAR(8)"),
+    ],
 }
 REFERENCES = [  # (table, token column, referenced table); NULL allowed only in the chain columns
-    ("ego_pose", "log_token", "log"), ("camera", "log_token", "log"), ("lidar", "log_token", "log"),
-    ("image", "ego_pose_token", "ego_pose"), ("image", "camera_token", "camera"),
-    ("lidar_pc", "ego_pose_token", "ego_pose"), ("lidar_pc", "lidar_token", "lidar"),
-    ("lidar_pc", "scene_token", "scene"), ("lidar_box", "lidar_pc_token", "lidar_pc"),
-    ("lidar_box", "track_token", "track"), ("track", "category_token", "category"), ("scene", "log_token", "log"),
-    ("scene", "goal_ego_pose_token", "ego_pose"), ("scenario_tag", "lidar_pc_token", "lidar_pc"),
+    ("ego_pose", "log_token", "log"),
+    ("camera", "log_token", "log"),
+    ("lidar", "log_token", "log"),
+    ("image", "ego_pose_token", "ego_pose"),
+    ("image", "camera_token", "camera"),
+    ("lidar_pc", "ego_pose_token", "ego_pose"),
+    ("lidar_pc", "lidar_token", "lidar"),
+    ("lidar_pc", "scene_token", "scene"),
+    ("lidar_box", "lidar_pc_token", "lidar_pc"),
+    ("lidar_box", "track_token", "track"),
+    ("track", "category_token", "category"),
+    ("scene", "log_token", "log"),
+    ("scene", "goal_ego_pose_token", "ego_pose"),
+    ("scenario_tag", "lidar_pc_token", "lidar_pc"),
     ("traffic_light_status", "lidar_pc_token", "lidar_pc"),
 ]
 LAYER_COLUMNS = {
@@ -68,15 +152,30 @@ LAYER_COLUMNS = {
     "carpark_areas": set(),
     "crosswalks": set(),
     "dubins_nodes": set(),
-    "gen_lane_connectors_scaled_width_polygons": {"lane_connector_fid", "left_boundary_fid", "right_boundary_fid"},
+    "gen_lane_connectors_scaled_width_polygons": {
+        "lane_connector_fid",
+        "left_boundary_fid",
+        "right_boundary_fid",
+    },
     "generic_drivable_areas": set(),
     "intersections": set(),
-    "lane_connectors": {"exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps",
-                        "traffic_light_stop_line_fids"},
+    "lane_connectors": {
+        "exit_lane_fid",
+        "entry_lane_fid",
+        "lane_group_connector_fid",
+        "speed_limit_mps",
+        "traffic_light_stop_line_fids",
+    },
     "lane_group_connectors": {"from_lane_group_fid", "to_lane_group_fid", "intersection_fid"},
     "lane_groups_polygons": set(),
-    "lanes_polygons": {"lane_fid", "lane_group_fid", "lane_index", "left_boundary_fid", "right_boundary_fid",
-                       "speed_limit_mps"},
+    "lanes_polygons": {
+        "lane_fid",
+        "lane_group_fid",
+        "lane_index",
+        "left_boundary_fid",
+        "right_boundary_fid",
+        "speed_limit_mps",
+    },
     "meta": {"key", "value"},
     "road_segments": set(),
     "stop_polygons": {"stop_polygon_type_fid"},
@@ -84,8 +183,15 @@ LAYER_COLUMNS = {
     "walkways": set(),
 }
 PACIFICA_REAR_AXLE_TO_CENTER = (4.049 - 1.127) / 2
-CATEGORY = {AgentKind.CAR: "vehicle", AgentKind.VAN: "vehicle", AgentKind.TRUCK: "vehicle", AgentKind.BUS: "vehicle",
-            AgentKind.CYCLIST: "bicycle", AgentKind.PEDESTRIAN: "pedestrian", AgentKind.UNKNOWN: "generic_object"}
+CATEGORY = {
+    AgentKind.CAR: "vehicle",
+    AgentKind.VAN: "vehicle",
+    AgentKind.TRUCK: "vehicle",
+    AgentKind.BUS: "vehicle",
+    AgentKind.CYCLIST: "bicycle",
+    AgentKind.PEDESTRIAN: "pedestrian",
+    AgentKind.UNKNOWN: "generic_object",
+}
 STATUS = {Signal.GREEN: "green", Signal.YELLOW: "yellow", Signal.RED: "red"}
 
 # Devkit SQL (nuplan/database/nuplan_db/nuplan_scenario_queries.py, v1.2.2), verbatim apart from layout.
@@ -98,7 +204,8 @@ DEVKIT_AGENTS = """
     INNER JOIN lidar_pc AS lp ON lp.token = lb.lidar_pc_token
     WHERE lp.token = ?"""
 DEVKIT_EGO = """
-    SELECT ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, lp.timestamp, ep.vx, ep.vy, ep.acceleration_x, ep.acceleration_y
+    SELECT ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz, lp.timestamp, ep.vx, ep.vy,
+           ep.acceleration_x, ep.acceleration_y
     FROM ego_pose AS ep
     INNER JOIN lidar_pc AS lp ON lp.ego_pose_token = ep.token
     WHERE lp.token = ?"""
@@ -110,7 +217,8 @@ DEVKIT_TRAFFIC_LIGHTS = """
     INNER JOIN traffic_light_status AS tl ON lp.token = tl.lidar_pc_token
     WHERE lp.token = ?"""
 DEVKIT_SENSOR_TOKEN = "SELECT token FROM lidar WHERE channel == 'MergedPointCloud';"
-DEVKIT_SCENARIOS = """  -- {joins}: the optional mission-goal and camera joins
+# get_scenarios_from_db; {joins} takes its optional valid-mission-goal or camera joins.
+DEVKIT_SCENARIOS = """
     WITH ordered_scenes AS (SELECT token, ROW_NUMBER() OVER (ORDER BY name ASC) AS row_num FROM scene),
     num_scenes AS (SELECT COUNT(*) AS cnt FROM scene),
     valid_scenes AS (
@@ -128,7 +236,8 @@ DEVKIT_SCENARIOS = """  -- {joins}: the optional mission-goal and camera joins
     ORDER BY lp.timestamp ASC;"""
 DEVKIT_VALID_GOAL_JOINS = """
     INNER JOIN scene AS invalid_goal_scene ON invalid_goal_scene.token = lp.scene_token
-    INNER JOIN ego_pose AS invalid_goal_ego_pose ON invalid_goal_scene.goal_ego_pose_token = invalid_goal_ego_pose.token"""
+    INNER JOIN ego_pose AS invalid_goal_ego_pose
+        ON invalid_goal_scene.goal_ego_pose_token = invalid_goal_ego_pose.token"""
 DEVKIT_CAMERA_JOIN = "INNER JOIN image AS img ON img.ego_pose_token = lp.ego_pose_token"
 
 
@@ -230,12 +339,16 @@ def test_tokens_are_unique_8_byte_blobs_and_references_resolve(logs: list[Log]) 
             total, distinct = log.rows(f"SELECT COUNT(*), COUNT(DISTINCT token) FROM {table}")[0]
             assert total == distinct, (log.path.name, table)
         for table, column, target in REFERENCES:
-            dangling = log.rows(f"SELECT COUNT(*) FROM {table} WHERE {column} IS NULL "
-                                f"OR {column} NOT IN (SELECT token FROM {target})")[0][0]
+            dangling = log.rows(
+                f"SELECT COUNT(*) FROM {table} WHERE {column} IS NULL "
+                f"OR {column} NOT IN (SELECT token FROM {target})"
+            )[0][0]
             assert dangling == 0, (log.path.name, table, column)
         for table in ("lidar_pc", "lidar_box", "image"):
-            bad = log.rows(f"SELECT COUNT(*) FROM {table} WHERE (next_token IS NOT NULL AND length(next_token) != 8)"
-                           f" OR (prev_token IS NOT NULL AND length(prev_token) != 8)")[0][0]
+            bad = log.rows(
+                f"SELECT COUNT(*) FROM {table} WHERE (next_token IS NOT NULL AND length(next_token) != 8)"
+                f" OR (prev_token IS NOT NULL AND length(prev_token) != 8)"
+            )[0][0]
             assert bad == 0
 
 
@@ -251,9 +364,11 @@ def test_timestamps_are_integer_microseconds_of_2021(logs: list[Log]) -> None:
 
 def test_lidar_clock_is_20hz_with_jitter_and_chained(logs: list[Log]) -> None:
     for log in logs:
-        rows = log.rows("SELECT lp.token, lp.next_token, lp.prev_token, lp.timestamp, ep.timestamp AS ego "
-                        "FROM lidar_pc AS lp JOIN ego_pose AS ep ON ep.token = lp.ego_pose_token "
-                        "ORDER BY lp.timestamp")
+        rows = log.rows(
+            "SELECT lp.token, lp.next_token, lp.prev_token, lp.timestamp, ep.timestamp AS ego "
+            "FROM lidar_pc AS lp JOIN ego_pose AS ep ON ep.token = lp.ego_pose_token "
+            "ORDER BY lp.timestamp"
+        )
         stamps = np.array([row["timestamp"] for row in rows])
         steps = np.diff(stamps)
         assert abs(np.median(steps) - 50_000) <= 1_000
@@ -261,16 +376,21 @@ def test_lidar_clock_is_20hz_with_jitter_and_chained(logs: list[Log]) -> None:
         ego_lag = stamps - np.array([row["ego"] for row in rows])
         assert np.all(ego_lag != 0) and np.all(np.abs(ego_lag) < 10_000)
         assert rows[0]["prev_token"] is None and rows[-1]["next_token"] is None
-        assert all(a["next_token"] == b["token"] and b["prev_token"] == a["token"] for a, b in zip(rows, rows[1:]))
+        assert all(
+            a["next_token"] == b["token"] and b["prev_token"] == a["token"]
+            for a, b in zip(rows, rows[1:], strict=False)
+        )
         images = np.array([row[0] for row in log.rows("SELECT timestamp FROM image ORDER BY timestamp")])
         assert abs(np.median(np.diff(images)) - 100_000) <= 5_000
 
 
 def test_scenes_last_20_s_are_ordered_by_name_and_end_at_their_goal(logs: list[Log]) -> None:
     for log in logs:
-        scenes = log.rows("SELECT s.name, s.goal_ego_pose_token AS goal, s.roadblock_ids, MIN(lp.timestamp) AS t0,"
-                          " MAX(lp.timestamp) AS t1 FROM scene AS s "
-                          "JOIN lidar_pc AS lp ON lp.scene_token = s.token GROUP BY s.token ORDER BY t0")
+        scenes = log.rows(
+            "SELECT s.name, s.goal_ego_pose_token AS goal, s.roadblock_ids, MIN(lp.timestamp) AS t0,"
+            " MAX(lp.timestamp) AS t1 FROM scene AS s "
+            "JOIN lidar_pc AS lp ON lp.scene_token = s.token GROUP BY s.token ORDER BY t0"
+        )
         assert len(scenes) >= 5
         assert [s["name"] for s in scenes] == sorted(s["name"] for s in scenes)
         for scene in scenes:
@@ -293,7 +413,9 @@ def test_devkit_queries_answer(logs: list[Log]) -> None:
     for log in logs:
         assert len(log.rows(DEVKIT_SENSOR_TOKEN)) == 1
         names = sorted(row[0] for row in log.rows("SELECT name FROM scene"))
-        sweeps = log.rows("SELECT s.name, lp.ego_pose_token FROM lidar_pc AS lp JOIN scene AS s ON s.token = lp.scene_token")
+        sweeps = log.rows(
+            "SELECT s.name, lp.ego_pose_token FROM lidar_pc AS lp JOIN scene AS s ON s.token = lp.scene_token"
+        )
         imaged = {row[0] for row in log.rows("SELECT ego_pose_token FROM image")}
         valid = [row for row in sweeps if row["name"] in names[2:-2]]
         scenarios = log.rows(DEVKIT_SCENARIOS.format(joins=DEVKIT_VALID_GOAL_JOINS))
@@ -306,8 +428,10 @@ def test_devkit_queries_answer(logs: list[Log]) -> None:
         assert len(ego) == 1 and ego[0]["timestamp"] == scenarios[len(scenarios) // 2]["timestamp"]
         for row in log.rows(DEVKIT_TRAFFIC_LIGHTS, (token,)):
             assert row["status"] in (0, 1, 2, 3)
-        busiest = log.rows("SELECT lidar_pc_token, COUNT(*) FROM lidar_box GROUP BY lidar_pc_token "
-                           "ORDER BY COUNT(*) DESC, lidar_pc_token LIMIT 1")
+        busiest = log.rows(
+            "SELECT lidar_pc_token, COUNT(*) FROM lidar_box GROUP BY lidar_pc_token "
+            "ORDER BY COUNT(*) DESC, lidar_pc_token LIMIT 1"
+        )
         if busiest:
             agents = log.rows(DEVKIT_AGENTS, (busiest[0][0],))
             assert len(agents) == busiest[0][1]
@@ -317,14 +441,20 @@ def test_devkit_queries_answer(logs: list[Log]) -> None:
 
 def test_ego_pose_is_the_hosts_rear_axle(logs: list[Log], sample_city: SimulatedCity) -> None:
     for log in logs:
-        poses = log.column("SELECT timestamp, x, y, qw, qx, qy, qz, vx, epsg FROM ego_pose ORDER BY timestamp")
+        poses = log.column(
+            "SELECT timestamp, x, y, qw, qx, qy, qz, vx, epsg FROM ego_pose ORDER BY timestamp"
+        )
         q = poses[:, 3:7]
         assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9) and np.allclose(q[:, 1:3], 0.0)
         assert set(poses[:, 8]) == {MAPS[log.map_name][1]}
         yaw = 2 * np.arctan2(q[:, 3], q[:, 0])
         pos, sim_yaw, vel, _ = sample_city.tracks.sample(log.sim_s(poses[:, 0]))
         host = log.span.agent_index
-        centre = poses[:, 1:3] - log.origin + PACIFICA_REAR_AXLE_TO_CENTER * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+        centre = (
+            poses[:, 1:3]
+            - log.origin
+            + PACIFICA_REAR_AXLE_TO_CENTER * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+        )
         assert np.abs(centre - pos[:, host]).max() < 0.01
         assert np.abs(wrap(yaw - sim_yaw[:, host])).max() < 1e-6
         longitudinal = vel[:, host, 0] * np.cos(yaw) + vel[:, host, 1] * np.sin(yaw)
@@ -336,14 +466,19 @@ def test_boxes_are_the_agents_near_the_ego(logs: list[Log], sample_city: Simulat
     for log in logs:
         sweeps = log.rows("SELECT token, timestamp FROM lidar_pc ORDER BY timestamp")
         times = log.sim_s([row["timestamp"] for row in sweeps])
-        pos, yaw, _, present = tracks.sample(times)
+        pos, yaw, vel, present = tracks.sample(times)
         host = log.span.agent_index
-        rear = pos[:, host] - PACIFICA_REAR_AXLE_TO_CENTER * np.stack([np.cos(yaw[:, host]), np.sin(yaw[:, host])], -1)
+        rear = pos[:, host] - PACIFICA_REAR_AXLE_TO_CENTER * np.stack(
+            [np.cos(yaw[:, host]), np.sin(yaw[:, host])], -1
+        )
         near = present & (np.linalg.norm(pos - rear[:, None], axis=-1) <= 60.0)
         near[:, host] = False
         sweep_of = {row["token"]: i for i, row in enumerate(sweeps)}
-        boxes = log.rows("SELECT lb.lidar_pc_token, lb.x, lb.y, lb.yaw, lb.length, c.name FROM lidar_box AS lb "
-                         "JOIN track AS t ON t.token = lb.track_token JOIN category AS c ON c.token = t.category_token")
+        boxes = log.rows(
+            "SELECT lb.lidar_pc_token, lb.x, lb.y, lb.yaw, lb.vx, lb.vy, lb.length, c.name "
+            "FROM lidar_box AS lb JOIN track AS t ON t.token = lb.track_token "
+            "JOIN category AS c ON c.token = t.category_token"
+        )
         assert len(boxes) == near.sum()
         for box in boxes[:: max(1, len(boxes) // 500)]:
             i = sweep_of[box["lidar_pc_token"]]
@@ -353,26 +488,32 @@ def test_boxes_are_the_agents_near_the_ego(logs: list[Log], sample_city: Simulat
             assert box["name"] == CATEGORY[AgentKind(tracks.kind[agent])]
             assert abs(box["length"] - tracks.extent[agent, 0]) < 1e-6
             assert abs(wrap(box["yaw"] - yaw[i, agent])) < 1e-6 and -np.pi <= box["yaw"] <= np.pi
+            assert np.allclose([box["vx"], box["vy"]], vel[i, agent], atol=1e-6)
 
 
 def test_boxes_are_chained_along_their_track(logs: list[Log]) -> None:
     for log in logs:
-        rows = log.rows("SELECT lb.token, lb.track_token, lb.next_token, lb.prev_token FROM lidar_box AS lb "
-                        "JOIN lidar_pc AS lp ON lp.token = lb.lidar_pc_token ORDER BY lb.track_token, lp.timestamp")
-        for a, b in zip(rows, rows[1:]):
+        rows = log.rows(
+            "SELECT lb.token, lb.track_token, lb.next_token, lb.prev_token FROM lidar_box AS lb "
+            "JOIN lidar_pc AS lp ON lp.token = lb.lidar_pc_token ORDER BY lb.track_token, lp.timestamp"
+        )
+        for a, b in zip(rows, rows[1:], strict=False):
             same = a["track_token"] == b["track_token"]
             assert (a["next_token"] == b["token"]) == same and (b["prev_token"] == a["token"]) == same
         if rows:
             assert rows[0]["prev_token"] is None and rows[-1]["next_token"] is None
 
 
-def test_traffic_light_status_is_the_simulated_signal(release: Path, logs: list[Log],
-                                                      sample_city: SimulatedCity) -> None:
+def test_traffic_light_status_is_the_simulated_signal(
+    release: Path, logs: list[Log], sample_city: SimulatedCity
+) -> None:
     checked = 0
     for log in logs:
         lane_of = city_lane_of_baseline(release, log.map_name, sample_city)
-        rows = log.rows("SELECT lp.timestamp, tl.lane_connector_id, tl.status FROM traffic_light_status AS tl "
-                        "JOIN lidar_pc AS lp ON lp.token = tl.lidar_pc_token")
+        rows = log.rows(
+            "SELECT lp.timestamp, tl.lane_connector_id, tl.status FROM traffic_light_status AS tl "
+            "JOIN lidar_pc AS lp ON lp.token = tl.lidar_pc_token"
+        )
         if not rows:
             continue
         states = sample_city.signal_state_at(log.sim_s([row["timestamp"] for row in rows]))
@@ -402,6 +543,11 @@ def test_every_map_has_every_layer_in_its_utm_zone(release: Path) -> None:
             info = pyogrio.read_info(path, layer=layer)
             assert info["fid_column"] == "fid" and columns <= set(info["fields"]), (name, layer)
             assert info["crs"] == (None if layer == "meta" else f"EPSG:{epsg}"), (name, layer)
+            shapes = read_layer(path, layer)[1]
+            if shapes is not None:
+                assert shapely.is_valid(shapes).all(), (name, layer)
+                declared = shapely.GeometryType[layers[layer].upper()]
+                assert set(shapely.get_type_id(shapes).tolist()) <= {declared.value}, (name, layer)
         _, _, meta = read_layer(path, "meta")
         values = dict(zip(meta["key"], meta["value"], strict=True))
         assert values["projectedCoordSystem"] == f"EPSG:{epsg}"
@@ -414,8 +560,9 @@ def test_map_lanes_are_the_city_lanes_at_the_map_origin(release: Path, sample_ci
         lane_of = city_lane_of_baseline(release, name, sample_city)
         assert sorted(lane_of.values()) == sorted(lanes)
         fids, polygons, fields = read_layer(path, "lanes_polygons")
-        assert sorted(lane_of[int(f)] for f in fields["lane_fid"]) == sorted(k for k, v in lanes.items()
-                                                                          if not v.is_connector)
+        assert sorted(lane_of[int(f)] for f in fields["lane_fid"]) == sorted(
+            k for k, v in lanes.items() if not v.is_connector
+        )
         origin = np.array(MAPS[name][2])
         for fid, polygon, index in zip(fids, polygons, fields["lane_index"], strict=True):
             lane = lanes[lane_of[int(fid)]]
@@ -423,8 +570,9 @@ def test_map_lanes_are_the_city_lanes_at_the_map_origin(release: Path, sample_ci
             assert polygon.contains(shapely.Point(lane.centerline[len(lane.centerline) // 2] + origin))
         _, _, connectors = read_layer(path, "lane_connectors")
         conn_fids = read_layer(path, "lane_connectors")[0]
-        for fid, exit_fid, entry_fid in zip(conn_fids, connectors["exit_lane_fid"], connectors["entry_lane_fid"],
-                                            strict=True):
+        for fid, exit_fid, entry_fid in zip(
+            conn_fids, connectors["exit_lane_fid"], connectors["entry_lane_fid"], strict=True
+        ):
             lane = lanes[lane_of[int(fid)]]
             assert lane.is_connector
             assert lane_of[int(exit_fid)] in lane.predecessors and lane_of[int(entry_fid)] in lane.successors
@@ -440,6 +588,22 @@ def test_log_poses_lie_on_the_lanes_of_their_map(release: Path, logs: list[Log])
         assert shapely.distance(points, lines[nearest]).max() < 2.0, log.path.name
 
 
+def test_logged_ego_stays_in_the_devkit_drivable_area(release: Path, logs: list[Log]) -> None:
+    """The devkit's drivable_area_compliance: no footprint corner more than 0.3 m off the drivable layers."""
+    for log in logs:
+        path = map_path(release, log.map_name)
+        layers = ("road_segments", "intersections", "generic_drivable_areas", "carpark_areas")
+        drivable = shapely.union_all(np.concatenate([read_layer(path, layer)[1] for layer in layers]))
+        pose = log.column("SELECT x, y, qw, qz FROM ego_pose")
+        yaw = 2 * np.arctan2(pose[:, 3], pose[:, 2])
+        ahead = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+        left = np.stack([-ahead[:, 1], ahead[:, 0]], -1)
+        for along in (4.049, -1.127):  # Pacifica front and rear overhang from the rear axle
+            for side in (2.297 / 2, -2.297 / 2):
+                corners = shapely.points(pose[:, :2] + along * ahead + side * left)
+                assert shapely.distance(corners, drivable).max() <= 0.3, log.path.name
+
+
 def test_logs_span_at_least_two_maps(logs: list[Log]) -> None:
     assert len({log.map_name for log in logs}) >= 2
     for log in logs:
@@ -447,20 +611,24 @@ def test_logs_span_at_least_two_maps(logs: list[Log]) -> None:
         assert location and log.map_name in MAPS
 
 
-def test_writing_twice_gives_identical_bytes(release: Path, logs: list[Log], sample_city: SimulatedCity,
-                                             tmp_path: Path) -> None:
+def test_writing_again_gives_identical_bytes(
+    release: Path, logs: list[Log], sample_city: SimulatedCity, tmp_path: Path
+) -> None:
+    """Rewriting the first two logs (log k depends only on the city and k) gives the same bytes."""
     scenes = len(logs[0].rows("SELECT token FROM scene"))
-    write_nuplan(sample_city, tmp_path, len(logs), scenes)
-    written = sorted(p.relative_to(release) for p in release.rglob("*") if p.is_file())
+    write_nuplan(sample_city, tmp_path, 2, scenes)
     again = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
-    assert written == again
-    for relative in written:
+    expected = sorted(p.relative_to(release) for p in (release / "maps").rglob("*") if p.is_file())
+    expected += [log.path.relative_to(release) for log in logs[:2]]
+    assert again == sorted(expected)
+    for relative in again:
         assert (release / relative).read_bytes() == (tmp_path / relative).read_bytes(), relative
 
 
 @pytest.mark.parametrize(("num_logs", "scenes_per_log"), [(0, 5), (2, 4), (100_000, 5)])
-def test_bad_sizes_raise_value_error(sample_city: SimulatedCity, tmp_path: Path, num_logs: int,
-                                     scenes_per_log: int) -> None:
+def test_bad_sizes_raise_value_error(
+    sample_city: SimulatedCity, tmp_path: Path, num_logs: int, scenes_per_log: int
+) -> None:
     with pytest.raises(ValueError):
         write_nuplan(sample_city, tmp_path, num_logs, scenes_per_log)
     assert not any(tmp_path.iterdir())

@@ -30,8 +30,24 @@ TABLES: dict[str, tuple[Column, ...]] = {
     "ego_pose": (
         ("token", "BLOB", True),
         ("timestamp", "INTEGER", False),
-        *_floats("x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "acceleration_x", "acceleration_y",
-                 "acceleration_z", "angular_rate_x", "angular_rate_y", "angular_rate_z"),
+        *_floats(
+            "x",
+            "y",
+            "z",
+            "qw",
+            "qx",
+            "qy",
+            "qz",
+            "vx",
+            "vy",
+            "vz",
+            "acceleration_x",
+            "acceleration_y",
+            "acceleration_z",
+            "angular_rate_x",
+            "angular_rate_y",
+            "angular_rate_z",
+        ),
         ("epsg", "INTEGER", False),
         ("log_token", "BLOB", True),
     ),
@@ -116,17 +132,21 @@ TABLES: dict[str, tuple[Column, ...]] = {
 
 def create_table_sql(table: str) -> str:
     """The CREATE TABLE statement of one log table, primary key on ``token`` as in the release."""
-    columns = [f"{name} {sql_type}{' NOT NULL' if not_null else ''}" for name, sql_type, not_null in TABLES[table]]
+    columns = [
+        f"{name} {sql_type}{' NOT NULL' if not_null else ''}" for name, sql_type, not_null in TABLES[table]
+    ]
     return f"CREATE TABLE {table} ({', '.join(columns)}, PRIMARY KEY (token))"
-
-
-def column_names(table: str) -> tuple[str, ...]:
-    return tuple(name for name, _, _ in TABLES[table])
 
 
 # Taxonomy of the category table; the first three are agents, the rest static objects.
 CATEGORIES: tuple[str, ...] = (
-    "vehicle", "bicycle", "pedestrian", "traffic_cone", "barrier", "czone_sign", "generic_object",
+    "vehicle",
+    "bicycle",
+    "pedestrian",
+    "traffic_cone",
+    "barrier",
+    "czone_sign",
+    "generic_object",
 )
 TRAFFIC_LIGHT_STATUSES: tuple[str, ...] = ("green", "yellow", "red", "unknown")
 LIDAR_CHANNEL = "MergedPointCloud"  # the devkit's scenario queries look the lidar up by this channel
@@ -179,20 +199,38 @@ MAP_LAYERS: dict[str, tuple[str | None, tuple[str, ...]]] = {
     "dubins_nodes": ("Point", ("fid",)),
     "generic_drivable_areas": ("Polygon", ("fid",)),
     "gen_lane_connectors_scaled_width_polygons": (
-        "Polygon", ("fid", "lane_connector_fid", "left_boundary_fid", "right_boundary_fid"),
+        "Polygon",
+        ("fid", "lane_connector_fid", "left_boundary_fid", "right_boundary_fid"),
     ),
     "intersections": ("Polygon", ("fid",)),
     "lane_connectors": (
         "LineString",
-        ("fid", "exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps",
-         "traffic_light_stop_line_fids", "intersection_fid"),
+        (
+            "fid",
+            "exit_lane_fid",
+            "entry_lane_fid",
+            "lane_group_connector_fid",
+            "speed_limit_mps",
+            "traffic_light_stop_line_fids",
+            "intersection_fid",
+        ),
     ),
-    "lane_group_connectors": ("Polygon", ("fid", "from_lane_group_fid", "to_lane_group_fid", "intersection_fid")),
+    "lane_group_connectors": (
+        "Polygon",
+        ("fid", "from_lane_group_fid", "to_lane_group_fid", "intersection_fid"),
+    ),
     "lane_groups_polygons": ("Polygon", ("fid",)),
     "lanes_polygons": (
         "Polygon",
-        ("fid", "lane_fid", "lane_group_fid", "lane_index", "left_boundary_fid", "right_boundary_fid",
-         "speed_limit_mps"),
+        (
+            "fid",
+            "lane_fid",
+            "lane_group_fid",
+            "lane_index",
+            "left_boundary_fid",
+            "right_boundary_fid",
+            "speed_limit_mps",
+        ),
     ),
     META_LAYER: (None, ("key", "value")),
     "road_segments": ("Polygon", ("fid",)),

@@ -3,7 +3,8 @@
 The files follow l5kit 1.5 byte for byte in layout (see ``pipelines.lyft.schema`` and ``map_pb``), so the
 Lyft reader serves the sample and the real data alike. The city frame (x east, y north) is placed at
 ``CITY_OFFSET_M`` inside Lyft's Palo Alto world frame, on its z = 0 plane. Map element ids are the city's
-own ids, and the zarr's traffic-light ids are the same strings.
+own ids, and the zarr's traffic-light ids are the same strings. meta.json holds ``world_to_ecef`` only:
+there is no aerial image, so no ``ecef_to_aerial`` either.
 """
 
 from __future__ import annotations
@@ -68,10 +69,13 @@ _TURN_TYPES = {"straight": "THROUGH", "left": "LEFT", "right": "RIGHT"}
 
 
 def write_lyft(city: SimulatedCity, out_dir: Path, train_scenes: int, validate_scenes: int) -> None:
-    """Write ``train.zarr`` (the first ``train_scenes`` spans), ``validate.zarr``, the map and meta.json."""
-    if train_scenes < 1 or validate_scenes < 1:
-        raise ValueError(f"need at least one train and one validate scene, got {train_scenes} and "
-                         f"{validate_scenes}")
+    """Write ``train.zarr`` (the first ``train_scenes`` spans), ``validate.zarr``, the map and meta.json.
+
+    With ``validate_scenes == 0`` there is no ``validate.zarr`` (a stale one is removed).
+    """
+    if train_scenes < 1 or validate_scenes < 0:
+        raise ValueError(f"need at least one train scene and no negative count, got "
+                         f"train_scenes={train_scenes} and validate_scenes={validate_scenes}")
     if not city.hosts:
         raise ValueError("the simulated city has no host drives to cut scenes from")
     face_ids = _face_ids(city.road_map)
@@ -82,6 +86,9 @@ def write_lyft(city: SimulatedCity, out_dir: Path, train_scenes: int, validate_s
     with _atomic(out_dir / "semantic_map" / "semantic_map.pb") as tmp:
         tmp.write_bytes(_map_fragment(city.road_map, face_ids).SerializeToString(deterministic=True))
     for name, first, stop in (("train", 0, train_scenes), ("validate", train_scenes, len(spans))):
+        if first == stop:
+            _remove(out_dir / "scenes" / f"{name}.zarr")
+            continue
         tables = _zarr_tables(city, spans[first:stop], first, face_ids)
         with _atomic(out_dir / "scenes" / f"{name}.zarr") as tmp:
             _write_zarr(tmp, tables)

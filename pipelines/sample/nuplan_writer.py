@@ -1,11 +1,11 @@
 """Write a SimulatedCity as a nuPlan release: one SQLite log per host span and the four GPKG maps.
 
-The same city is placed in each map's own UTM zone (``MAP_ORIGINS``); a log's poses and boxes carry the offset
-of the map it is dealt to (round-robin over ``MAP_ORDER``). Singapore is not mirrored to left-hand traffic: its
-map and logs are the right-hand city at a Singapore UTM position. Everything is deterministic from the city:
-tokens are a keyed bijective hash of the row index, jitter comes from seeded generators, GDAL's timestamp is
-pinned, and SQLite files are written by the same statements in the same order. Logs are named by a start time
-that grows with the span index, so sorted log names follow ``cut_spans`` order.
+The same city is placed in each map's own UTM zone (``MAP_ORIGINS``); a log's poses and boxes carry the
+offset of the map it is dealt to (round-robin over ``MAP_ORDER``). Singapore is not mirrored to left-hand
+traffic: its map and logs are the right-hand city at a Singapore UTM position. Everything is deterministic
+from the city: tokens are a keyed bijective hash of the row index, jitter comes from seeded generators, GDAL's
+timestamp is pinned, and SQLite files are written by the same statements in the same order. Logs are named by
+a start time that grows with the span index, so sorted log names follow ``cut_spans`` order.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import os
 import pickle
 import sqlite3
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -75,8 +75,13 @@ GDAL_OPTIONS = {
     "OGR_SQLITE_SYNCHRONOUS": "OFF",  # no fsync per layer (10x faster); files are renamed only when complete
 }
 CATEGORY_OF_KIND = {
-    AgentKind.CAR: "vehicle", AgentKind.VAN: "vehicle", AgentKind.TRUCK: "vehicle", AgentKind.BUS: "vehicle",
-    AgentKind.CYCLIST: "bicycle", AgentKind.PEDESTRIAN: "pedestrian", AgentKind.UNKNOWN: "generic_object",
+    AgentKind.CAR: "vehicle",
+    AgentKind.VAN: "vehicle",
+    AgentKind.TRUCK: "vehicle",
+    AgentKind.BUS: "vehicle",
+    AgentKind.CYCLIST: "bicycle",
+    AgentKind.PEDESTRIAN: "pedestrian",
+    AgentKind.UNKNOWN: "generic_object",
 }
 STATUS_OF_SIGNAL = {Signal.GREEN: "green", Signal.YELLOW: "yellow", Signal.RED: "red"}
 
@@ -93,12 +98,16 @@ def write_nuplan(city: SimulatedCity, out_dir: Path, num_logs: int, scenes_per_l
     if num_logs < 1:
         raise ValueError(f"num_logs must be at least 1, got {num_logs}")
     if scenes_per_log < MIN_SCENES_PER_LOG:
-        raise ValueError(f"scenes_per_log must be at least {MIN_SCENES_PER_LOG} (devkit scenario query), "
-                         f"got {scenes_per_log}")
+        raise ValueError(
+            f"scenes_per_log must be at least {MIN_SCENES_PER_LOG} (devkit scenario query), "
+            f"got {scenes_per_log}"
+        )
     try:
         spans = cut_spans(city.hosts, num_logs, scenes_per_log * SCENE_MAX_S)
     except ValueError as err:
-        raise ValueError(f"not enough simulated time for {num_logs} logs of {scenes_per_log} scenes: {err}") from err
+        raise ValueError(
+            f"not enough simulated time for {num_logs} logs of {scenes_per_log} scenes: {err}"
+        ) from err
     index = MapIndex.build(city.road_map)
     _write_maps(city.road_map, index, Path(out_dir) / "maps")
     split = Path(out_dir) / SPLIT
@@ -160,7 +169,7 @@ def _connector_intersections(road_map: RoadMap, fids: dict[str, dict[str, int]])
 
 @dataclass(frozen=True)
 class Layer:
-    """One GPKG layer in the city frame: geometries (None for attribute tables) and columns of equal length."""
+    """One GPKG layer in the city frame: geometries (None for an attribute table) and equal-length columns."""
 
     name: str
     geometries: list[shapely.Geometry] | None
@@ -188,38 +197,55 @@ def _lane_layers(index: MapIndex) -> list[Layer]:
     boundary = index.fids["boundary"]
     stop = index.fids["stop"]
     return [
-        Layer("lanes_polygons", [_lane_polygon(lane.left_boundary, lane.right_boundary) for lane in lanes], {
-            "fid": [index.lane(lane.lane_id) for lane in lanes],
-            "lane_fid": [index.lane(lane.lane_id) for lane in lanes],
-            "lane_group_fid": [index.group_of(lane) for lane in lanes],
-            "lane_index": [lane.lane_index for lane in lanes],
-            "left_boundary_fid": [boundary[lane.left_boundary_id] for lane in lanes],
-            "right_boundary_fid": [boundary[lane.right_boundary_id] for lane in lanes],
-            "speed_limit_mps": [lane.speed_limit_mps for lane in lanes],
-        }),
-        Layer("lane_connectors", [shapely.LineString(lane.centerline) for lane in connectors], {
-            "fid": [index.lane(lane.lane_id) for lane in connectors],
-            "exit_lane_fid": [index.lane(lane.predecessors[0]) for lane in connectors],
-            "entry_lane_fid": [index.lane(lane.successors[0]) for lane in connectors],
-            "lane_group_connector_fid": [index.group_of(lane) for lane in connectors],
-            "speed_limit_mps": [lane.speed_limit_mps for lane in connectors],
-            "traffic_light_stop_line_fids": [str(stop[lane.signal_id]) if lane.signal_id else ""
-                                             for lane in connectors],
-            "intersection_fid": [index.connector_intersection[lane.lane_id] for lane in connectors],
-        }),
-        Layer("baseline_paths", [shapely.LineString(lane.centerline) for lane in index.lanes], {
-            "fid": [index.lane(lane.lane_id) for lane in index.lanes],
-            "lane_fid": [None if lane.is_connector else index.lane(lane.lane_id) for lane in index.lanes],
-            "lane_connector_fid": [index.lane(lane.lane_id) if lane.is_connector else None
-                                   for lane in index.lanes],
-        }),
-        Layer("gen_lane_connectors_scaled_width_polygons",
-              [_lane_polygon(lane.left_boundary, lane.right_boundary) for lane in connectors], {
-                  "fid": [index.lane(lane.lane_id) for lane in connectors],
-                  "lane_connector_fid": [index.lane(lane.lane_id) for lane in connectors],
-                  "left_boundary_fid": [boundary[lane.left_boundary_id] for lane in connectors],
-                  "right_boundary_fid": [boundary[lane.right_boundary_id] for lane in connectors],
-              }),
+        Layer(
+            "lanes_polygons",
+            [_lane_polygon(lane.left_boundary, lane.right_boundary) for lane in lanes],
+            {
+                "fid": [index.lane(lane.lane_id) for lane in lanes],
+                "lane_fid": [index.lane(lane.lane_id) for lane in lanes],
+                "lane_group_fid": [index.group_of(lane) for lane in lanes],
+                "lane_index": [lane.lane_index for lane in lanes],
+                "left_boundary_fid": [boundary[lane.left_boundary_id] for lane in lanes],
+                "right_boundary_fid": [boundary[lane.right_boundary_id] for lane in lanes],
+                "speed_limit_mps": [lane.speed_limit_mps for lane in lanes],
+            },
+        ),
+        Layer(
+            "lane_connectors",
+            [shapely.LineString(lane.centerline) for lane in connectors],
+            {
+                "fid": [index.lane(lane.lane_id) for lane in connectors],
+                "exit_lane_fid": [index.lane(lane.predecessors[0]) for lane in connectors],
+                "entry_lane_fid": [index.lane(lane.successors[0]) for lane in connectors],
+                "lane_group_connector_fid": [index.group_of(lane) for lane in connectors],
+                "speed_limit_mps": [lane.speed_limit_mps for lane in connectors],
+                "traffic_light_stop_line_fids": [
+                    str(stop[lane.signal_id]) if lane.signal_id else "" for lane in connectors
+                ],
+                "intersection_fid": [index.connector_intersection[lane.lane_id] for lane in connectors],
+            },
+        ),
+        Layer(
+            "baseline_paths",
+            [shapely.LineString(lane.centerline) for lane in index.lanes],
+            {
+                "fid": [index.lane(lane.lane_id) for lane in index.lanes],
+                "lane_fid": [None if lane.is_connector else index.lane(lane.lane_id) for lane in index.lanes],
+                "lane_connector_fid": [
+                    index.lane(lane.lane_id) if lane.is_connector else None for lane in index.lanes
+                ],
+            },
+        ),
+        Layer(
+            "gen_lane_connectors_scaled_width_polygons",
+            [_lane_polygon(lane.left_boundary, lane.right_boundary) for lane in connectors],
+            {
+                "fid": [index.lane(lane.lane_id) for lane in connectors],
+                "lane_connector_fid": [index.lane(lane.lane_id) for lane in connectors],
+                "left_boundary_fid": [boundary[lane.left_boundary_id] for lane in connectors],
+                "right_boundary_fid": [boundary[lane.right_boundary_id] for lane in connectors],
+            },
+        ),
     ]
 
 
@@ -232,14 +258,21 @@ def _group_layers(road_map: RoadMap, index: MapIndex) -> list[Layer]:
     joins = [members for members in groups.values() if members[0].is_connector]
     group = index.fids["group"]
     return [
-        Layer("lane_groups_polygons", [_group_polygon(members) for members in roads],
-              {"fid": [group[members[0].group_id] for members in roads]}),
-        Layer("lane_group_connectors", [_group_polygon(members) for members in joins], {
-            "fid": [group[members[0].group_id] for members in joins],
-            "from_lane_group_fid": [index.group_of(road_map.lanes[m[0].predecessors[0]]) for m in joins],
-            "to_lane_group_fid": [index.group_of(road_map.lanes[m[0].successors[0]]) for m in joins],
-            "intersection_fid": [index.connector_intersection[m[0].lane_id] for m in joins],
-        }),
+        Layer(
+            "lane_groups_polygons",
+            [_group_polygon(members) for members in roads],
+            {"fid": [group[members[0].group_id] for members in roads]},
+        ),
+        Layer(
+            "lane_group_connectors",
+            [_group_polygon(members) for members in joins],
+            {
+                "fid": [group[members[0].group_id] for members in joins],
+                "from_lane_group_fid": [index.group_of(road_map.lanes[m[0].predecessors[0]]) for m in joins],
+                "to_lane_group_fid": [index.group_of(road_map.lanes[m[0].successors[0]]) for m in joins],
+                "intersection_fid": [index.connector_intersection[m[0].lane_id] for m in joins],
+            },
+        ),
     ]
 
 
@@ -248,15 +281,29 @@ def _feature_layers(road_map: RoadMap, index: MapIndex) -> list[Layer]:
     fids = index.fids
     lights = road_map.traffic_lights
     return [
-        Layer("boundaries", [shapely.LineString(line) for line in road_map.boundaries.values()],
-              {"fid": list(fids["boundary"].values())}),
-        Layer("stop_polygons",
-              [shapely.LineString(light.stop_line).buffer(0.5, cap_style="flat") for light in lights.values()],
-              {"fid": [fids["stop"][i] for i in lights], "stop_polygon_type_fid": [STOP_POLYGON_TRAFFIC_LIGHT] * len(lights)}),
-        Layer("traffic_lights", [shapely.Point(light.position) for light in lights.values()],
-              {"fid": [fids["light"][i] for i in lights]}),
-        Layer("crosswalks", [shapely.Polygon(c.polygon) for c in road_map.crosswalks.values()],
-              {"fid": [fids["crosswalk"][i] for i in road_map.crosswalks]}),
+        Layer(
+            "boundaries",
+            [shapely.LineString(line) for line in road_map.boundaries.values()],
+            {"fid": list(fids["boundary"].values())},
+        ),
+        Layer(
+            "stop_polygons",
+            [shapely.LineString(light.stop_line).buffer(0.5, cap_style="flat") for light in lights.values()],
+            {
+                "fid": [fids["stop"][i] for i in lights],
+                "stop_polygon_type_fid": [STOP_POLYGON_TRAFFIC_LIGHT] * len(lights),
+            },
+        ),
+        Layer(
+            "traffic_lights",
+            [shapely.Point(light.position) for light in lights.values()],
+            {"fid": [fids["light"][i] for i in lights]},
+        ),
+        Layer(
+            "crosswalks",
+            [shapely.Polygon(c.polygon) for c in road_map.crosswalks.values()],
+            {"fid": [fids["crosswalk"][i] for i in road_map.crosswalks]},
+        ),
         _area_layer("intersections", road_map.intersections, fids["intersection"]),
         _area_layer("road_segments", road_map.road_segments, fids["road_segment"]),
         _area_layer("carpark_areas", road_map.carpark_areas, fids["carpark"]),
@@ -290,9 +337,16 @@ def _write_layer(path: Path, layer: Layer, spec: MapSpec, origin: np.ndarray, ap
         moved = shapely.transform(np.array(layer.geometries, dtype=object), lambda xy: xy + origin)
         geometry = np.array(shapely.to_wkb(moved), dtype=object)
     pyogrio.raw.write(
-        path, geometry, [data for data, _ in fields], list(layer.columns), field_mask=[m for _, m in fields],
-        layer=layer.name, driver="GPKG", geometry_type=geometry_type,
-        crs=spec.crs if geometry_type else None, append=append,
+        path,
+        geometry,
+        [data for data, _ in fields],
+        list(layer.columns),
+        field_mask=[m for _, m in fields],
+        layer=layer.name,
+        driver="GPKG",
+        geometry_type=geometry_type,
+        crs=spec.crs if geometry_type else None,
+        append=append,
     )
 
 
@@ -389,7 +443,7 @@ def _tokens(key: tuple, count: int) -> list[bytes]:
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
     raw = (z ^ (z >> np.uint64(31))).astype(">u8").tobytes()
-    return [raw[i:i + 8] for i in range(0, len(raw), 8)]
+    return [raw[i : i + 8] for i in range(0, len(raw), 8)]
 
 
 def _chain(tokens: list[bytes]) -> tuple[list[bytes | None], list[bytes | None]]:
@@ -443,27 +497,41 @@ def _to_ego_frame(vectors: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     return np.stack([c * vectors[:, 0] + s * vectors[:, 1], -s * vectors[:, 0] + c * vectors[:, 1]], axis=-1)
 
 
-def _rear_axle(tracks: Tracks, agent: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rear-axle position, yaw, global rear-axle velocity and yaw rate of one agent (rigid-body kinematics)."""
+def _neighbours(tracks: Tracks, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Times a differentiation step before and after, kept inside the simulated span."""
+    return (
+        np.clip(times - DIFF_STEP_S, 0.0, tracks.duration),
+        np.clip(times + DIFF_STEP_S, 0.0, tracks.duration),
+    )
 
-    def sample(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        pos, yaw, vel, _ = tracks.sample(t)
-        return pos[:, agent], yaw[:, agent], vel[:, agent]
 
-    before = np.clip(times - DIFF_STEP_S, 0.0, tracks.duration)
-    after = np.clip(times + DIFF_STEP_S, 0.0, tracks.duration)
-    pos, yaw, vel = sample(times)
-    rate = (sample(after)[1] - sample(before)[1]) / (after - before)
+def _rear_axle(host: Tracks, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rear-axle position, yaw, global velocity and yaw rate of a one-agent track (rigid-body kinematics)."""
+    before, after = _neighbours(host, times)
+    pos, yaw, vel, _ = host.sample(times)
+    pos, yaw, vel = pos[:, 0], yaw[:, 0], vel[:, 0]
+    rate = (host.sample(after)[1][:, 0] - host.sample(before)[1][:, 0]) / (after - before)
     heading = _unit(yaw)
     left = np.stack([-heading[:, 1], heading[:, 0]], axis=-1)
     return pos - REAR_AXLE_TO_CENTER * heading, yaw, vel - REAR_AXLE_TO_CENTER * rate[:, None] * left, rate
 
 
 def _ego_motion(tracks: Tracks, agent: int, times: np.ndarray) -> EgoMotion:
-    xy, yaw, velocity, rate = _rear_axle(tracks, agent, times)
-    before = np.clip(times - DIFF_STEP_S, 0.0, tracks.duration)
-    after = np.clip(times + DIFF_STEP_S, 0.0, tracks.duration)
-    acceleration = (_rear_axle(tracks, agent, after)[2] - _rear_axle(tracks, agent, before)[2]) / (after - before)[:, None]
+    keep = slice(agent, agent + 1)
+    host = replace(
+        tracks,
+        position=tracks.position[:, keep],
+        yaw=tracks.yaw[:, keep],
+        velocity=tracks.velocity[:, keep],
+        present=tracks.present[:, keep],
+        kind=tracks.kind[keep],
+        extent=tracks.extent[keep],
+        parked=tracks.parked[keep],
+        confidence=tracks.confidence[keep],
+    )
+    xy, yaw, velocity, rate = _rear_axle(host, times)
+    before, after = _neighbours(host, times)
+    acceleration = (_rear_axle(host, after)[2] - _rear_axle(host, before)[2]) / (after - before)[:, None]
     return EgoMotion(xy, yaw, _to_ego_frame(velocity, yaw), _to_ego_frame(acceleration, yaw), rate)
 
 
@@ -473,14 +541,16 @@ def _locate_lanes(lanes: tuple[Lane, ...], xy: np.ndarray, yaw: np.ndarray) -> n
     points = shapely.points(xy)
     point_i, lane_i = shapely.STRtree(lines).query(points, predicate="dwithin", distance=LANE_SEARCH_M)
     found = np.full(len(xy), -1)
-    if len(point_i) == 0:
-        return found
     along = shapely.line_locate_point(lines[lane_i], points[point_i])
     length = shapely.length(lines[lane_i])
     a = shapely.get_coordinates(shapely.line_interpolate_point(lines[lane_i], np.maximum(along - 0.5, 0.0)))
-    b = shapely.get_coordinates(shapely.line_interpolate_point(lines[lane_i], np.minimum(along + 0.5, length)))
+    b = shapely.get_coordinates(
+        shapely.line_interpolate_point(lines[lane_i], np.minimum(along + 0.5, length))
+    )
     heading = np.arctan2(b[:, 1] - a[:, 1], b[:, 0] - a[:, 0])
-    cost = shapely.distance(points[point_i], lines[lane_i]) + HEADING_WEIGHT_M * (1 - np.cos(yaw[point_i] - heading))
+    cost = shapely.distance(points[point_i], lines[lane_i]) + HEADING_WEIGHT_M * (
+        1 - np.cos(yaw[point_i] - heading)
+    )
     order = np.lexsort((cost, point_i))
     first = np.ones(len(order), dtype=bool)
     first[1:] = point_i[order][1:] != point_i[order][:-1]
@@ -548,36 +618,80 @@ def _log_tables(city: SimulatedCity, index: MapIndex, plan: LogPlan) -> Tables:
     scene_tokens = _tokens((*key, "scene"), num_sweeps // PCS_PER_SCENE)
     lane_at = _locate_lanes(index.lanes, at_sweep.xy, at_sweep.yaw)
     tables: Tables = {
-        "log": [(log_token, VEHICLES[plan.span.host % len(VEHICLES)], f"{plan.start:%Y-%m-%d}", plan.t0_us,
-                 plan.name, plan.spec.location, plan.spec.name)],
+        "log": [
+            (
+                log_token,
+                VEHICLES[plan.span.host % len(VEHICLES)],
+                f"{plan.start:%Y-%m-%d}",
+                plan.t0_us,
+                plan.name,
+                plan.spec.location,
+                plan.spec.name,
+            )
+        ],
         "ego_pose": _ego_rows(ego, clock.ego_us, ego_tokens, plan, log_token),
         **_sensor_rows(plan, key, log_token, clock, lidar_tokens, ego_tokens, scene_tokens),
         "scene": _scene_rows(index, plan, key, log_token, scene_tokens, ego_tokens, lane_at),
-        "scenario_tag": _tag_rows(key, lidar_tokens, _scenario_types(
-            index, lane_at, np.linalg.norm(at_sweep.velocity, axis=1))),
+        "scenario_tag": _tag_rows(
+            key, lidar_tokens, _scenario_types(index, lane_at, np.linalg.norm(at_sweep.velocity, axis=1))
+        ),
         "traffic_light_status": _traffic_light_rows(city, index, key, clock, lidar_tokens, at_sweep.xy),
     }
     tables.update(_object_rows(city, plan, key, clock, lidar_tokens, at_sweep.xy))
     return {table: tables[table] for table in TABLES}
 
 
-def _ego_rows(ego: EgoMotion, stamps: np.ndarray, tokens: list[bytes], plan: LogPlan, log_token: bytes) -> list[Row]:
-    xy = ego.xy + plan.origin
-    qw, qz = np.cos(ego.yaw / 2), np.sin(ego.yaw / 2)
-    return [
-        (tokens[i], int(stamps[i]), float(xy[i, 0]), float(xy[i, 1]), 0.0, float(qw[i]), 0.0, 0.0, float(qz[i]),
-         float(ego.velocity[i, 0]), float(ego.velocity[i, 1]), 0.0, float(ego.acceleration[i, 0]),
-         float(ego.acceleration[i, 1]), 0.0, 0.0, 0.0, float(ego.yaw_rate[i]), plan.spec.epsg, log_token)
-        for i in range(len(tokens))
+def _rows(*columns: list | np.ndarray) -> list[Row]:
+    """Rows from columns; numpy columns become Python scalars, scalars repeat down the column."""
+    n = max(len(c) for c in columns if isinstance(c, list | np.ndarray))
+    lists = [
+        c.tolist() if isinstance(c, np.ndarray) else c if isinstance(c, list) else [c] * n for c in columns
     ]
+    return list(zip(*lists, strict=True))
+
+
+def _ego_rows(
+    ego: EgoMotion, stamps: np.ndarray, tokens: list[bytes], plan: LogPlan, log_token: bytes
+) -> list[Row]:
+    xy = ego.xy + plan.origin
+    v, a = ego.velocity, ego.acceleration
+    return _rows(
+        tokens,
+        stamps,
+        xy[:, 0],
+        xy[:, 1],
+        0.0,
+        np.cos(ego.yaw / 2),
+        0.0,
+        0.0,
+        np.sin(ego.yaw / 2),
+        v[:, 0],
+        v[:, 1],
+        0.0,
+        a[:, 0],
+        a[:, 1],
+        0.0,
+        0.0,
+        0.0,
+        ego.yaw_rate,
+        plan.spec.epsg,
+        log_token,
+    )
 
 
 def _pickled(value: list) -> bytes:
     return pickle.dumps(value, protocol=4)
 
 
-def _sensor_rows(plan: LogPlan, key: tuple, log_token: bytes, clock: Clock, lidar_tokens: list[bytes],
-                 ego_tokens: list[bytes], scene_tokens: list[bytes]) -> Tables:
+def _sensor_rows(
+    plan: LogPlan,
+    key: tuple,
+    log_token: bytes,
+    clock: Clock,
+    lidar_tokens: list[bytes],
+    ego_tokens: list[bytes],
+    scene_tokens: list[bytes],
+) -> Tables:
     """lidar, lidar_pc, camera and image: a merged point cloud in the ego frame and one front camera."""
     lidar_token = _tokens((*key, "lidar"), 1)[0]
     camera_token = _tokens((*key, "camera"), 1)[0]
@@ -586,33 +700,75 @@ def _sensor_rows(plan: LogPlan, key: tuple, log_token: bytes, clock: Clock, lida
     image_next, image_prev = _chain(image_tokens)
     intrinsic = [[1545.0, 0.0, 960.0], [0.0, 1545.0, 560.0], [0.0, 0.0, 1.0]]
     return {
-        "lidar": [(lidar_token, log_token, LIDAR_CHANNEL, "", _pickled([0.0, 0.0, 0.0]),
-                   _pickled([1.0, 0.0, 0.0, 0.0]))],
-        "lidar_pc": [
-            (t, lidar_next[i], lidar_prev[i], ego_tokens[i], lidar_token, scene_tokens[i // PCS_PER_SCENE],
-             f"{plan.name}/{LIDAR_CHANNEL}/{t.hex()}.pcd", int(clock.lidar_us[i]))
-            for i, t in enumerate(lidar_tokens)
+        "lidar": [
+            (
+                lidar_token,
+                log_token,
+                LIDAR_CHANNEL,
+                "",
+                _pickled([0.0, 0.0, 0.0]),
+                _pickled([1.0, 0.0, 0.0, 0.0]),
+            )
         ],
-        "camera": [(camera_token, log_token, CAMERA_CHANNEL, "", _pickled([1.7, 0.0, 1.5]),
-                    _pickled([0.5, -0.5, 0.5, -0.5]), _pickled(intrinsic),
-                    _pickled([-0.35, 0.12, 0.0, 0.0, -0.02]), 1920, 1080)],
-        "image": [
-            (t, image_next[i], image_prev[i], ego_tokens[clock.image_sweeps[i]], camera_token,
-             f"{plan.name}/{CAMERA_CHANNEL}/{t.hex()}.jpg", int(clock.image_us[i]))
-            for i, t in enumerate(image_tokens)
+        "lidar_pc": _rows(
+            lidar_tokens,
+            lidar_next,
+            lidar_prev,
+            ego_tokens,
+            lidar_token,
+            [scene_tokens[i // PCS_PER_SCENE] for i in range(len(lidar_tokens))],
+            [f"{plan.name}/{LIDAR_CHANNEL}/{t.hex()}.pcd" for t in lidar_tokens],
+            clock.lidar_us,
+        ),
+        "camera": [
+            (
+                camera_token,
+                log_token,
+                CAMERA_CHANNEL,
+                "",
+                _pickled([1.7, 0.0, 1.5]),
+                _pickled([0.5, -0.5, 0.5, -0.5]),
+                _pickled(intrinsic),
+                _pickled([-0.35, 0.12, 0.0, 0.0, -0.02]),
+                1920,
+                1080,
+            )
         ],
+        "image": _rows(
+            image_tokens,
+            image_next,
+            image_prev,
+            _pick(ego_tokens, clock.image_sweeps),
+            camera_token,
+            [f"{plan.name}/{CAMERA_CHANNEL}/{t.hex()}.jpg" for t in image_tokens],
+            clock.image_us,
+        ),
     }
 
 
-def _scene_rows(index: MapIndex, plan: LogPlan, key: tuple, log_token: bytes, scene_tokens: list[bytes],
-                ego_tokens: list[bytes], lane_at: np.ndarray) -> list[Row]:
+def _scene_rows(
+    index: MapIndex,
+    plan: LogPlan,
+    key: tuple,
+    log_token: bytes,
+    scene_tokens: list[bytes],
+    ego_tokens: list[bytes],
+    lane_at: np.ndarray,
+) -> list[Row]:
     """Scenes of 400 sweeps; the goal is the ego pose at the scene end, the route runs a bit past it."""
     lookahead = round(ROUTE_LOOKAHEAD_S * LIDAR_HZ)
     rows = []
     for s, token in enumerate(scene_tokens):
         first, last = s * PCS_PER_SCENE, (s + 1) * PCS_PER_SCENE - 1
-        rows.append((token, log_token, f"scene-{s:04d}", ego_tokens[last],
-                     _route(index, lane_at[first:last + 1 + lookahead])))
+        rows.append(
+            (
+                token,
+                log_token,
+                f"scene-{s:04d}",
+                ego_tokens[last],
+                _route(index, lane_at[first : last + 1 + lookahead]),
+            )
+        )
     return rows
 
 
@@ -622,8 +778,14 @@ def _tag_rows(key: tuple, lidar_tokens: list[bytes], types: list[list[str]]) -> 
     return [(t, sweep_token, kind, None) for t, (sweep_token, kind) in zip(tokens, pairs, strict=True)]
 
 
-def _traffic_light_rows(city: SimulatedCity, index: MapIndex, key: tuple, clock: Clock,
-                        lidar_tokens: list[bytes], ego_xy: np.ndarray) -> list[Row]:
+def _traffic_light_rows(
+    city: SimulatedCity,
+    index: MapIndex,
+    key: tuple,
+    clock: Clock,
+    lidar_tokens: list[bytes],
+    ego_xy: np.ndarray,
+) -> list[Row]:
     """Per sweep, the status of every signalised connector whose start lies near the ego."""
     connectors = [lane for lane in index.lanes if lane.is_connector and lane.signal_id is not None]
     if not connectors:
@@ -634,13 +796,28 @@ def _traffic_light_rows(city: SimulatedCity, index: MapIndex, key: tuple, clock:
     states = city.signal_state_at(clock.sim_s(clock.lidar_us))[:, column]
     near = np.linalg.norm(starts[None] - ego_xy[:, None], axis=-1) <= TRAFFIC_LIGHT_RADIUS_M
     sweep, conn = np.nonzero(near)
-    tokens = _tokens((*key, "traffic_light_status"), len(sweep))
-    return [(tokens[j], lidar_tokens[i], int(fids[c]), STATUS_OF_SIGNAL[Signal(states[i, c])])
-            for j, (i, c) in enumerate(zip(sweep, conn, strict=True))]
+    status = np.array([STATUS_OF_SIGNAL[signal] for signal in sorted(Signal)], dtype=object)
+    return _rows(
+        _tokens((*key, "traffic_light_status"), len(sweep)),
+        _pick(lidar_tokens, sweep),
+        fids[conn],
+        status[states[sweep, conn]],
+    )
 
 
-def _object_rows(city: SimulatedCity, plan: LogPlan, key: tuple, clock: Clock, lidar_tokens: list[bytes],
-                 ego_xy: np.ndarray) -> Tables:
+def _pick(tokens: list[bytes], index: np.ndarray) -> list[bytes | None]:
+    """Tokens at ``index``, None where the index is negative (no such row)."""
+    return [tokens[i] if i >= 0 else None for i in index.tolist()]
+
+
+def _object_rows(
+    city: SimulatedCity,
+    plan: LogPlan,
+    key: tuple,
+    clock: Clock,
+    lidar_tokens: list[bytes],
+    ego_xy: np.ndarray,
+) -> Tables:
     """category, track and lidar_box: one track per agent seen in the log, boxes chained along each track."""
     tracks = city.tracks
     boxes = _boxes(tracks, plan.span.agent_index, clock.sim_s(clock.lidar_us), ego_xy)
@@ -649,25 +826,43 @@ def _object_rows(city: SimulatedCity, plan: LogPlan, key: tuple, clock: Clock, l
     seen = np.unique(boxes.agent)
     track_tokens = dict(zip(seen.tolist(), _tokens((*key, "track"), len(seen)), strict=True))
     box_tokens = _tokens((*key, "lidar_box"), len(boxes.sweep))
-    next_box: list[bytes | None] = [None] * len(box_tokens)
-    prev_box: list[bytes | None] = [None] * len(box_tokens)
-    along_track = np.lexsort((boxes.sweep, boxes.agent))
-    for a, b in zip(along_track[:-1], along_track[1:], strict=True):
-        if boxes.agent[a] == boxes.agent[b]:
-            next_box[a], prev_box[b] = box_tokens[b], box_tokens[a]
-    extent = tracks.extent.astype(np.float64)  # length, width, height
+    along = np.lexsort((boxes.sweep, boxes.agent))
+    same = boxes.agent[along[1:]] == boxes.agent[along[:-1]]
+    next_box, prev_box = np.full(len(along), -1), np.full(len(along), -1)
+    next_box[along[:-1][same]] = along[1:][same]
+    prev_box[along[1:][same]] = along[:-1][same]
+    extent = tracks.extent.astype(np.float64)[boxes.agent]  # length, width, height
     xy = boxes.xy + plan.origin
     return {
         "category": [(t, name, f"{name}.") for name, t in category_of.items()],
-        "track": [(track_tokens[n], category_of[CATEGORY_OF_KIND[AgentKind(tracks.kind[n])]],
-                   float(extent[n, 1]), float(extent[n, 0]), float(extent[n, 2])) for n in seen.tolist()],
-        "lidar_box": [
-            (box_tokens[j], lidar_tokens[i], track_tokens[n], next_box[j], prev_box[j], float(xy[j, 0]),
-             float(xy[j, 1]), float(extent[n, 2] / 2), float(extent[n, 1]), float(extent[n, 0]),
-             float(extent[n, 2]), float(boxes.velocity[j, 0]), float(boxes.velocity[j, 1]), 0.0,
-             float(boxes.yaw[j]), float(tracks.confidence[n]))
-            for j, (i, n) in enumerate(zip(boxes.sweep.tolist(), boxes.agent.tolist(), strict=True))
+        "track": [
+            (
+                track_tokens[n],
+                category_of[CATEGORY_OF_KIND[AgentKind(tracks.kind[n])]],
+                float(tracks.extent[n, 1]),
+                float(tracks.extent[n, 0]),
+                float(tracks.extent[n, 2]),
+            )
+            for n in seen.tolist()
         ],
+        "lidar_box": _rows(
+            box_tokens,
+            _pick(lidar_tokens, boxes.sweep),
+            [track_tokens[n] for n in boxes.agent.tolist()],
+            _pick(box_tokens, next_box),
+            _pick(box_tokens, prev_box),
+            xy[:, 0],
+            xy[:, 1],
+            extent[:, 2] / 2,
+            extent[:, 1],
+            extent[:, 0],
+            extent[:, 2],
+            boxes.velocity[:, 0],
+            boxes.velocity[:, 1],
+            0.0,
+            boxes.yaw,
+            tracks.confidence.astype(np.float64)[boxes.agent],
+        ),
     }
 
 
@@ -681,7 +876,9 @@ def _write_db(path: Path, tables: Tables) -> None:
         connection.execute("PRAGMA synchronous = OFF")
         for table, rows in tables.items():
             connection.execute(create_table_sql(table))
-            connection.executemany(f"INSERT INTO {table} VALUES ({', '.join('?' * len(TABLES[table]))})", rows)
+            connection.executemany(
+                f"INSERT INTO {table} VALUES ({', '.join('?' * len(TABLES[table]))})", rows
+            )
         connection.commit()
         connection.execute("VACUUM")
     finally:
