@@ -20,6 +20,7 @@ from preprocess_helpers import preprocess_config, tree_digest
 from pipelines.preprocess import ConversionError, run
 from pipelines.sample.generate import SampleOptions, generate
 from pipelines.sample.lyft_writer import EPOCH_NS
+from pipelines.sample.road_network import build_road_map
 from pipelines.sample.simulate import simulate
 from pipelines.scene import LightState
 
@@ -91,7 +92,7 @@ def test_light_states_follow_the_simulated_signals(converted, small_city):
 
 def test_maps_and_manifest(converted, small_sample):
     lanes = pd.read_parquet(converted / "maps/lanes")
-    assert len(lanes) == 144 and all(len(c) == 40 for c in lanes["center_xy"])
+    assert len(lanes) == len(build_road_map().lanes) and all(len(c) == 40 for c in lanes["center_xy"])
     manifest = json.loads((converted / "train/manifest.json").read_text())
     assert manifest["complete"] and manifest["rows"]["frames"] == manifest["frames"] > 0
     source = manifest["sources"][0]

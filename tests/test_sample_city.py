@@ -7,7 +7,7 @@ import pytest
 import shapely
 
 from pipelines.sample.city import AgentKind, Signal
-from pipelines.sample.road_network import build_road_map
+from pipelines.sample.road_network import SIDE_DIRECTION, build_road_map, movements, signal_of
 
 VEHICLE_KINDS = (AgentKind.CAR, AgentKind.VAN, AgentKind.TRUCK, AgentKind.BUS, AgentKind.CYCLIST)
 
@@ -69,25 +69,41 @@ def test_vehicles_stay_on_lanes(sample_city):
     assert inside.all(), pts[~inside][:5]
 
 
+def _exit_side(position: np.ndarray, after: int) -> str | None:
+    """The arm a vehicle leaves the intersection by: where it first is 25 m from the centre after a step."""
+    far = np.flatnonzero(np.linalg.norm(position[after:], axis=1) > 25.0)
+    if len(far) == 0:
+        return None
+    p = position[after + far[0]]
+    return max(SIDE_DIRECTION, key=lambda side: float(np.dot(SIDE_DIRECTION[side], p)))
+
+
 def test_red_lights_are_obeyed(sample_city):
-    """No front bumper crosses a stop line while that approach's light is red."""
+    """No front bumper crosses a stop line while the light of the movement it then makes is red."""
     road_map, tr = sample_city.road_map, sample_city.tracks
     vehicles = np.flatnonzero(moving_vehicles(tr))
     heading = np.stack([np.cos(tr.yaw[:, vehicles]), np.sin(tr.yaw[:, vehicles])], -1)
     front = tr.position[:, vehicles] + heading * (tr.extent[vehicles, 0] / 2)[None, :, None]
-    crossings = 0
-    for k, signal_id in enumerate(sample_city.signal_ids):
-        a, b = road_map.traffic_lights[signal_id].stop_line
+    column = {sid: k for k, sid in enumerate(sample_city.signal_ids)}
+    crossings, violations = 0, []
+    for side in SIDE_DIRECTION:
+        a, b = road_map.traffic_lights[signal_of(side, "straight")].stop_line
         across = (b - a) / np.linalg.norm(b - a)
-        inward = -np.array([across[1], -across[0]])
-        inward = inward if np.dot(inward, -a) > 0 else -inward  # points toward the intersection centre
+        inward = -SIDE_DIRECTION[side]  # approaching from that side means driving towards the centre
         along = (front - a) @ inward
         lateral = (front - a) @ across
         on_approach = (lateral > 0) & (lateral < np.linalg.norm(b - a))
         crossed = (along[:-1] < 0) & (along[1:] >= 0) & on_approach[1:] & on_approach[:-1]
-        crossings += int(crossed.sum())
-        red = sample_city.signal_states[1:, k] == Signal.RED
-        assert not (crossed & red[:, None]).any(), signal_id
+        exits = {v: k for v, k in ((turn, ex) for turn, ex in movements(side).items())}
+        for k, j in zip(*np.nonzero(crossed), strict=True):
+            exit_side = _exit_side(tr.position[:, vehicles[j]], k + 1)
+            if exit_side is None:
+                continue
+            turn = next(t for t, ex in exits.items() if ex == exit_side)
+            crossings += 1
+            if sample_city.signal_states[k + 1, column[signal_of(side, turn)]] == Signal.RED:
+                violations.append((k, vehicles[j], side, turn))
+    assert violations == []
     assert crossings > 20  # the check saw real traffic through the intersection
 
 

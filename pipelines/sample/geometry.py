@@ -74,6 +74,7 @@ class Path:
         self.length = float(self.s[-1])
         t = tangents(self.points)
         self._heading = np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
+        self.curvature = np.gradient(self._heading, self.s)  # signed, 1/m, at every sample point
 
     def position(self, s: np.ndarray) -> np.ndarray:
         s = np.clip(s, 0.0, self.length)

@@ -110,7 +110,7 @@ class Crossers:
         self.progress = np.zeros(n)  # 0 at the current kerb, 1 at the far one
         self.forward = np.ones(n, bool)  # walking a -> b (else b -> a)
         self.crossing = np.zeros(n, bool)
-        self.v0 = rng.uniform(1.3, 1.6, n)
+        self.v0 = rng.uniform(1.4, 1.7, n)
         self.v = np.zeros(n)
         self.length = rng.uniform(0.45, 0.6, n)
         self.width = rng.uniform(0.45, 0.55, n)

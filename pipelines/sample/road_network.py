@@ -22,13 +22,13 @@ LANE_WIDTH = 3.5
 LANES_PER_DIRECTION = 2
 ROAD_HALF_WIDTH = LANE_WIDTH * LANES_PER_DIRECTION  # kerb line, from the road centre line
 STOP_LINE = 14.0  # distance of the stop lines (where arms start) from the intersection centre
-ARM_LENGTH = 90.0  # arms end here; the curved loops have this radius
+ARM_LENGTH = 120.0  # arms end here; the curved loops have this radius
 CROSSWALK_BAND = (10.0, 13.0)  # distance from the centre of the crosswalk's near and far edges
 VERGE = (ROAD_HALF_WIDTH, 9.5)  # lateral band between kerb and sidewalk: parking, street furniture
 SIDEWALK = (9.5, 12.5)
 SPEED_LIMIT = 13.4  # 30 mph
-ARM_SEGMENTS = 2
-LOOP_SEGMENTS = 12
+ARM_SEGMENTS = 3
+LOOP_SEGMENTS = 16
 POINT_STEP = 2.0
 CONNECTOR_STEP = 1.0
 
@@ -137,6 +137,11 @@ CONNECTOR_PATTERN = (("left", 0), ("straight", 0), ("straight", 1), ("right", 1)
 TURN_SPEED = {"left": 6.0, "straight": SPEED_LIMIT, "right": 4.5}
 
 
+def signal_of(side: str, turn: str) -> str:
+    """The light governing a movement: protected lefts have their own (``TL_NL``), through and right share one."""
+    return f"TL_{side}L" if turn == "left" else f"TL_{side}"
+
+
 def _connector_geometry(start: np.ndarray, start_dir: np.ndarray, end: np.ndarray, end_dir: np.ndarray,
                         turn: str) -> np.ndarray:
     if turn == "straight":
@@ -157,7 +162,7 @@ def build_road_map() -> RoadMap:
     lights = {}
     for side in SIDES:
         appr = approach_of[side]
-        connector_ids = []
+        connector_ids = {"through": [], "left": []}
         for (turn, i) in CONNECTOR_PATTERN:
             exit_dir = exit_of[movements(side)[turn]]
             src = by_id[f"{appr.group_ids[-1]}_{i}"]
@@ -176,22 +181,25 @@ def build_road_map() -> RoadMap:
                 successors=(dst["lane_id"],), predecessors=(src["lane_id"],),
                 left_neighbour=None, right_neighbour=None,
                 speed_limit_mps=TURN_SPEED[turn], group_id=f"C_{side}{movements(side)[turn]}",
-                lane_index=i, is_connector=True, turn=turn, signal_id=f"TL_{side}",
+                lane_index=i, is_connector=True, turn=turn, signal_id=signal_of(side, turn),
             ))
             src["successors"] = src["successors"] + (cid,)
             dst["predecessors"] = dst["predecessors"] + (cid,)
-            connector_ids.append(cid)
-        approach_lanes = tuple(f"{appr.group_ids[-1]}_{i}" for i in range(LANES_PER_DIRECTION))
+            connector_ids["left" if turn == "left" else "through"].append(cid)
         stop_a = boundaries[f"{appr.group_ids[-1]}_b0"][-1]
         stop_b = boundaries[f"{appr.group_ids[-1]}_b{LANES_PER_DIRECTION}"][-1]
+        across = (stop_b - stop_a) / ROAD_HALF_WIDTH
         outward = SIDE_DIRECTION[side]
-        lights[f"TL_{side}"] = TrafficLight(
-            signal_id=f"TL_{side}",
-            position=stop_b + (stop_b - stop_a) / ROAD_HALF_WIDTH * 1.5 + outward * 1.0,
-            stop_line=np.stack([stop_a, stop_b]),
-            approach_lane_ids=approach_lanes,
-            connector_ids=tuple(connector_ids),
-        )
+        for movement, lanes_used, head in (("through", range(LANES_PER_DIRECTION), stop_b + across * 1.5),
+                                           ("left", range(1), stop_a - across * 0.5)):
+            sid = signal_of(side, "left" if movement == "left" else "straight")
+            lights[sid] = TrafficLight(
+                signal_id=sid,
+                position=head + outward * 1.0,
+                stop_line=np.stack([stop_a, stop_b]),
+                approach_lane_ids=tuple(f"{appr.group_ids[-1]}_{i}" for i in lanes_used),
+                connector_ids=tuple(connector_ids[movement]),
+            )
     lanes = {d["lane_id"]: Lane(**d) for d in lane_dicts}
     return RoadMap(
         lanes=lanes,

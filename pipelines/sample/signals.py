@@ -1,9 +1,9 @@
-"""Traffic-signal controller of the intersection: split phasing plus an exclusive pedestrian phase.
+"""Traffic-signal controller of the intersection: protected phases plus an exclusive pedestrian phase.
 
-Each approach gets its own green (all of its movements at once), so no two vehicle streams ever cross
-inside the intersection; the all-red that follows each green lasts until the intersection is empty, and
-pedestrians walk only while every vehicle signal is red. This is what makes "no two boxes ever overlap"
-true by construction rather than by luck.
+Phases: north-south through (straight and right from both approaches), north-south protected lefts, the
+same east-west, then WALK. No two movements that are green together cross inside the intersection; the
+all-red that follows each green lasts until the intersection is empty, and pedestrians walk only while every
+vehicle signal is red. This is what makes "no two boxes ever overlap" true by construction, not by luck.
 """
 
 from __future__ import annotations
@@ -12,15 +12,16 @@ from dataclasses import dataclass
 
 from pipelines.sample.city import Signal
 
-APPROACH_ORDER = ("N", "E", "S", "W")
+PHASES = (("TL_N", "TL_S"), ("TL_NL", "TL_SL"), ("TL_E", "TL_W"), ("TL_EL", "TL_WL"))
+SIGNAL_IDS = tuple(sorted(s for phase in PHASES for s in phase))
 
 
 @dataclass
 class SignalTiming:
-    green_s: float = 14.0
-    yellow_s: float = 4.0
+    green_s: float = 9.0
+    yellow_s: float = 3.5
     min_all_red_s: float = 1.5
-    walk_s: float = 17.0
+    walk_s: float = 15.0
     min_ped_clear_s: float = 1.5
 
 
@@ -29,13 +30,9 @@ class SignalController:
 
     def __init__(self, timing: SignalTiming, start_phase: int = 0):
         self.timing = timing
-        self.index = start_phase % len(APPROACH_ORDER)
+        self.index = start_phase % len(PHASES)
         self.stage = "green"  # green -> yellow -> all_red -> (next approach | walk -> ped_clear)
         self.elapsed = 0.0
-
-    @property
-    def active_side(self) -> str | None:
-        return APPROACH_ORDER[self.index] if self.stage in ("green", "yellow") else None
 
     @property
     def walk_on(self) -> bool:
@@ -45,11 +42,10 @@ class SignalController:
         return self.timing.walk_s - self.elapsed if self.walk_on else 0.0
 
     def states(self) -> dict[str, Signal]:
-        out = {side: Signal.RED for side in APPROACH_ORDER}
-        if self.stage == "green":
-            out[APPROACH_ORDER[self.index]] = Signal.GREEN
-        elif self.stage == "yellow":
-            out[APPROACH_ORDER[self.index]] = Signal.YELLOW
+        out = {sid: Signal.RED for sid in SIGNAL_IDS}
+        if self.stage in ("green", "yellow"):
+            for sid in PHASES[self.index]:
+                out[sid] = Signal.GREEN if self.stage == "green" else Signal.YELLOW
         return out
 
     def step(self, dt: float, intersection_clear: bool, crosswalks_clear: bool) -> None:
@@ -60,7 +56,7 @@ class SignalController:
         elif self.stage == "yellow" and self.elapsed >= t.yellow_s:
             self._enter("all_red")
         elif self.stage == "all_red" and self.elapsed >= t.min_all_red_s and intersection_clear:
-            if self.index == len(APPROACH_ORDER) - 1:
+            if self.index == len(PHASES) - 1:
                 self._enter("walk")
             else:
                 self.index += 1

@@ -10,7 +10,7 @@ from tqdm import tqdm
 from pipelines.sample.city import AgentKind, HostDrive, SimulatedCity, Tracks
 from pipelines.sample.pedestrians import Crossers, Walkers
 from pipelines.sample.road_network import build_road_map
-from pipelines.sample.signals import APPROACH_ORDER, SignalController, SignalTiming
+from pipelines.sample.signals import PHASES, SIGNAL_IDS, SignalController, SignalTiming
 from pipelines.sample.street_objects import flicker, parked_cars, unknown_objects
 from pipelines.sample.vehicles import VehicleFleet
 
@@ -22,16 +22,16 @@ class SimulationConfig:
     seed: int = 0
     duration_s: float = 260.0
     warmup_s: float = 30.0  # simulated before the first recorded step, so traffic is in motion
-    vehicles: int = 60
+    vehicles: int = 42
     hosts: int = 6
-    walker_spacing_m: float = 60.0
+    walker_spacing_m: float = 32.0
 
 
 def simulate(config: SimulationConfig, progress: bool = False) -> SimulatedCity:
     """Simulate the city; the tracks start after the warm-up and last ``duration_s``."""
     rng = np.random.default_rng(config.seed)
     road_map = build_road_map()
-    controller = SignalController(SignalTiming(), start_phase=int(rng.integers(len(APPROACH_ORDER))))
+    controller = SignalController(SignalTiming(), start_phase=int(rng.integers(len(PHASES))))
     fleet = VehicleFleet(road_map, rng, config.vehicles, config.hosts)
     walkers = Walkers(rng, config.walker_spacing_m)
     crossers = Crossers(rng)
@@ -44,7 +44,7 @@ def simulate(config: SimulationConfig, progress: bool = False) -> SimulatedCity:
     pos = np.zeros((steps, moving, 2))
     yaw = np.zeros((steps, moving))
     vel = np.zeros((steps, moving, 2))
-    signal_states = np.zeros((steps, len(APPROACH_ORDER)), np.int8)
+    signal_states = np.zeros((steps, len(SIGNAL_IDS)), np.int8)
     walk = np.zeros(steps, bool)
     for t in tqdm(range(warm + steps), desc="simulating city", unit="step", disable=not progress):
         if t >= warm:
@@ -54,7 +54,7 @@ def simulate(config: SimulationConfig, progress: bool = False) -> SimulatedCity:
             yaw[k] = np.concatenate([p[1] for p in parts])
             vel[k] = np.concatenate([p[2] for p in parts])
             states = controller.states()
-            signal_states[k] = [states[s] for s in APPROACH_ORDER]
+            signal_states[k] = [states[s] for s in SIGNAL_IDS]
             walk[k] = controller.walk_on
         states = controller.states()
         fleet.step(DT, states)
@@ -100,7 +100,7 @@ def simulate(config: SimulationConfig, progress: bool = False) -> SimulatedCity:
     return SimulatedCity(
         seed=config.seed,
         road_map=road_map,
-        signal_ids=tuple(f"TL_{s}" for s in APPROACH_ORDER),
+        signal_ids=SIGNAL_IDS,
         signal_states=signal_states,
         pedestrian_walk=walk,
         tracks=tracks,

@@ -19,7 +19,6 @@ from pipelines.sample.geometry import Path
 
 MAX_ACCEL = 4.0  # hard bound of every vehicle's |acceleration|
 LANE_CHANGE_S = 4.0
-LOOKAHEAD = 120.0
 APPROACH_LENGTH = 45.0  # the connector is chosen, and lane changes stop, this far before the stop line
 STOP_MARGIN = 1.0  # front bumper stops this far before the stop line
 YELLOW_DECEL = 3.0  # a vehicle that would need harder braking than this at yellow goes on
@@ -55,11 +54,10 @@ class Carriageway:
         self.length = self.path.length
         lengths = [Path(r).length for r in direction.references]
         self.group_edges = np.concatenate([[0.0], np.cumsum(lengths)])
-        self.curvature = np.gradient(self.path._heading, self.path.s)
 
     def scale(self, u: np.ndarray, lateral: np.ndarray) -> np.ndarray:
         """Metres travelled along a lane per metre of reference coordinate (offset curves on bends)."""
-        return 1.0 - np.interp(u, self.path.s, self.curvature) * lateral
+        return 1.0 - np.interp(u, self.path.s, self.path.curvature) * lateral
 
     def group_at(self, u: float) -> int:
         return int(np.clip(np.searchsorted(self.group_edges, u, side="right") - 1, 0,
@@ -80,10 +78,12 @@ class VehicleFleet:
         self.way_by_exit = {w.direction.exit_side: k for k, w in enumerate(self.ways)}
         self.connectors = [lane for lane in road_map.lanes.values() if lane.is_connector]
         self.connector_paths = [Path(c.centerline) for c in self.connectors]
-        self.connector_side = np.array([c.signal_id[3:] for c in self.connectors])
-        self.connector_src_lane = np.array([c.lane_index for c in self.connectors])
-        self.connector_exit = np.array([self.way_by_exit[rn.movements(c.signal_id[3:])[c.turn]]
+        side_of_group = {w.direction.group_ids[-1]: w.direction.approach_side for w in self.ways}
+        self.connector_side = np.array([side_of_group[road_map.lanes[c.predecessors[0]].group_id]
                                         for c in self.connectors])
+        self.connector_src_lane = np.array([c.lane_index for c in self.connectors])
+        self.connector_exit = np.array([self.way_by_exit[rn.movements(side)[c.turn]]
+                                        for c, side in zip(self.connectors, self.connector_side, strict=True)])
         self._init_agents(count, hosts)
 
     # ----------------------------------------------------------------------------------------- set-up
@@ -92,15 +92,16 @@ class VehicleFleet:
         shares = np.array([t.share for t in VEHICLE_TYPES])
         types = rng.choice(len(VEHICLE_TYPES), size=count, p=shares / shares.sum())
         types[:hosts] = 0  # the data-collecting hosts are cars
+        types[hosts:hosts + len(VEHICLE_TYPES)] = np.arange(len(VEHICLE_TYPES))  # every type appears
         self.types = types
         self.kind = np.array([VEHICLE_TYPES[t].kind for t in types])
         draw = lambda field: np.array([rng.uniform(*getattr(VEHICLE_TYPES[t], field)) for t in types])  # noqa: E731
         self.length, self.width, self.height, self.v0 = draw("length"), draw("width"), draw("height"), draw("speed")
         self.is_cyclist = self.kind == AgentKind.CYCLIST
         self.is_long = self.length > 6.0
-        self.headway = rng.uniform(1.2, 1.7, count)
-        self.s0 = rng.uniform(2.0, 3.0, count)
-        self.a_max = np.where(self.is_long, 1.0, rng.uniform(1.2, 2.0, count))
+        self.headway = rng.uniform(1.0, 1.5, count)
+        self.s0 = rng.uniform(1.8, 2.6, count)
+        self.a_max = np.where(self.is_long, 1.2, rng.uniform(1.6, 2.6, count))
         self.b_comf = rng.uniform(1.8, 2.5, count)
         self.lc_rate = np.where(self.is_cyclist | self.is_long, 0.0, rng.uniform(0.005, 0.03, count))
         # Placement: spread over the four carriageways, far from the approaches, at standstill.
@@ -209,13 +210,38 @@ class VehicleFleet:
         self._signal_constraints(signals, gap, v_lead)
         v0 = self._desired_speed()
         acc = self._idm(gap, v_lead, v0)
-        acc = np.clip(acc, -MAX_ACCEL, np.minimum(self.a_max, MAX_ACCEL))
+        # |total acceleration| <= MAX_ACCEL: braking shares the budget with the centripetal part on curves.
+        lateral = self.v**2 * np.abs(self._curvature()) + self._lane_change_acceleration()
+        brake_limit = np.sqrt(np.maximum(MAX_ACCEL**2 - lateral**2, 0.0)) * 0.95  # margin: finite differences
+        acc = np.clip(acc, -brake_limit, np.minimum(self.a_max, MAX_ACCEL))
         acc = np.maximum(acc, -self.v / dt)  # never reverse
         self.acc = acc
         travel = self.v * dt + 0.5 * acc * dt * dt
         self.v = self.v + acc * dt
         self._advance(travel)
         self._lane_changes(dt)
+
+    def _lane_change_acceleration(self) -> np.ndarray:
+        """|Lateral acceleration| of the cosine lane-change profile (0 when not changing lanes)."""
+        changing = self.lc_from >= 0
+        phase = np.clip(self.lc_t / LANE_CHANGE_S, 0, 1)
+        peak = rn.LANE_WIDTH / 2 * (np.pi / LANE_CHANGE_S) ** 2
+        return np.where(changing, peak * np.abs(np.cos(np.pi * phase)), 0.0)
+
+    def _curvature(self) -> np.ndarray:
+        """Signed curvature of each vehicle's path at its position (lane offset included)."""
+        kappa = np.zeros(len(self.v))
+        lat = self.lateral()
+        for k, way in enumerate(self.ways):
+            m = ~self.on_connector & (self.way == k)
+            if m.any():
+                ref = np.interp(self.u[m], way.path.s, way.path.curvature)
+                kappa[m] = ref / (1.0 - ref * lat[m])
+        for c, path in enumerate(self.connector_paths):
+            m = self.on_connector & (self.conn == c)
+            if m.any():
+                kappa[m] = np.interp(self.s[m], path.s, path.curvature)
+        return kappa
 
     def _idm(self, gap: np.ndarray, v_lead: np.ndarray, v0: np.ndarray) -> np.ndarray:
         """IDM+ (Schakel et al. 2010): the free-road and interaction terms as a minimum, not a sum."""
@@ -309,12 +335,10 @@ class VehicleFleet:
 
     def _signal_constraints(self, signals: dict[str, Signal], gap: np.ndarray, v_lead: np.ndarray) -> None:
         """Stop lines act as standing obstacles at red, and at yellow for vehicles that can stop comfortably."""
-        for i in np.flatnonzero(~self.on_connector):
+        for i in np.flatnonzero(~self.on_connector & (self.next_conn >= 0)):
             way = self.ways[self.way[i]]
             to_line = way.length - self.u[i] - self.length[i] / 2 - STOP_MARGIN
-            if to_line > LOOKAHEAD:
-                continue
-            state = signals[way.direction.approach_side]
+            state = signals[self.connectors[self.next_conn[i]].signal_id]
             if state == Signal.GREEN:
                 self.latch[i] = 0
                 continue
@@ -355,7 +379,7 @@ class VehicleFleet:
     def _choose_connector(self, i: int) -> int:
         side = self.ways[self.way[i]].direction.approach_side
         options = [c for c, conn in enumerate(self.connectors)
-                   if conn.signal_id == f"TL_{side}" and self.connector_src_lane[c] == self.lane[i]
+                   if self.connector_side[c] == side and self.connector_src_lane[c] == self.lane[i]
                    and (conn.turn == "straight" or not self.is_long[i])
                    and not (self.is_cyclist[i] and conn.turn == "left")]
         return int(self.rng.choice(options))
