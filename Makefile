@@ -17,11 +17,16 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP) ## create .venv and install the project with dev extras (pinned by constraints.txt)
 
+SAMPLE := data/sample/nuplan/maps/nuplan-maps-v1.0.json  # written last by the generator
+
 sample: $(STAMP) ## write the Lyft and nuPlan sample datasets to data/sample/
 	$(PY) -m pipelines.sample
 
-preprocess: $(STAMP) ## convert the datasets to Parquet shards (not implemented yet: issue 3)
-	@echo "preprocess: not implemented yet (issue 3)"; exit 2
+$(SAMPLE): | $(STAMP)
+	$(PY) -m pipelines.sample
+
+preprocess: $(STAMP) | $(SAMPLE) ## convert both sample datasets to Parquet shards in data/shards (Hydra overrides: ARGS="...")
+	$(PY) -m pipelines.preprocess $(ARGS)
 
 train: $(STAMP) ## train PhysVarMix (not implemented yet: issue 5)
 	@echo "train: not implemented yet (issue 5)"; exit 2
@@ -29,7 +34,7 @@ train: $(STAMP) ## train PhysVarMix (not implemented yet: issue 5)
 evaluate: $(STAMP) ## closed-loop evaluation (not implemented yet: issue 6)
 	@echo "evaluate: not implemented yet (issue 6)"; exit 2
 
-demo: sample ## the whole main job on the sample (grows as preprocess, train, evaluate land)
+demo: sample preprocess ## the whole main job on the sample (grows as train and evaluate land)
 
 test: $(STAMP) ## run the test suite
 	$(PY) -m pytest

@@ -1,4 +1,8 @@
-"""``make bench``: run every benchmark of the project, print each result and write them as JSON."""
+"""``make bench``: run every benchmark, print one JSON line each and write them to ``outputs/bench/``.
+
+Figures are measured on the built-in sample in this process; where a published baseline exists (l5kit's
+~180 samples/s per core) the ratio is reported too, since this machine is shared and absolute times drift.
+"""
 
 from __future__ import annotations
 
@@ -6,44 +10,97 @@ import json
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+from omegaconf import OmegaConf
+
 OUT = Path("outputs/bench")
+L5KIT_SAMPLES_PER_S_PER_CORE = 180.0  # l5kit EgoDatasetVectorized, one core (shared/reference)
 
 
-def bench_sample() -> dict:
+def _bytes(paths) -> int:
+    total = 0
+    for p in paths:
+        p = Path(p)
+        total += sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
+    return total
+
+
+def bench_sample(work: Path) -> dict:
     """Seconds to simulate and write the default sample, and its size on disk."""
     from pipelines.sample.generate import SampleOptions, generate
 
-    root = Path(tempfile.mkdtemp(prefix="bench-sample-"))
-    try:
+    start = time.perf_counter()
+    timings = generate(SampleOptions(out=work / "sample"), progress=False)
+    total = time.perf_counter() - start
+    sizes = {f"{name}_bytes": _bytes([work / "sample" / name]) for name in ("lyft", "nuplan")}
+    return {"total_s": round(total, 2), **{k: round(v, 2) for k, v in timings.items()}, **sizes}
+
+
+def bench_preprocess(work: Path) -> dict:
+    """Conversion frames/s (one worker), shard vs source bytes per frame, and read-back rates."""
+    from pipelines.features import FeatureConfig, build_sample
+    from pipelines.preprocess import compose_config, make_dataset, run
+    from pipelines.shard_reader import load_maps, part_names, read_part
+
+    out = {}
+    for name in ("lyft", "nuplan"):
+        cfg = compose_config([f"dataset={name}", f"dataset.root={work / 'sample' / name}",
+                                  f"out_dir={work / 'shards'}", "progress=false", "num_workers=1"])
         start = time.perf_counter()
-        timings = generate(SampleOptions(out=root), progress=False)
-        total = time.perf_counter() - start
-        sizes = {name: sum(p.stat().st_size for p in (root / name).rglob("*") if p.is_file())
-                 for name in ("lyft", "nuplan")}
-    finally:
-        shutil.rmtree(root, ignore_errors=True)
-    return {"total_s": total, **timings, **{f"{k}_bytes": v for k, v in sizes.items()}}
+        run(cfg)
+        convert_s = time.perf_counter() - start
+        root = work / "shards" / name
+        splits = [d for d in root.iterdir() if d.is_dir() and not d.name.startswith("_") and d.name != "maps"]
+        frames = sum(json.loads((d / "manifest.json").read_text())["frames"] for d in splits)
+        dataset = make_dataset(OmegaConf.to_container(cfg.dataset, resolve=True),
+                               OmegaConf.to_container(cfg.features, resolve=True))
+        source = _bytes([p for s in [*cfg.dataset.splits, "maps"] for p in dataset.sources(s)])
+        shards = _bytes([root / s.name for s in splits] + [root / "maps"])
+        maps = load_maps(root, cfg.features.lane_points, cfg.features.crosswalk_points)
+        start = time.perf_counter()
+        scenes = [s for d in splits for n in part_names(d) for _, s in read_part(d, n, maps)]
+        read_s = time.perf_counter() - start
+        rng, fcfg = np.random.default_rng(0), FeatureConfig()
+        start, samples = time.perf_counter(), 0
+        while time.perf_counter() - start < 3.0:
+            scene = scenes[samples % len(scenes)]
+            build_sample(scene, int(rng.integers(scene.num_frames)), fcfg, 2.0, rng)
+            samples += 1
+        samples_per_s = samples / (time.perf_counter() - start)
+        out[name] = {
+            "frames": frames,
+            "convert_frames_per_s_per_core": round(frames / convert_s, 1),
+            "convert_vs_l5kit_per_core": round(frames / convert_s / L5KIT_SAMPLES_PER_S_PER_CORE, 1),
+            "source_bytes_per_frame": round(source / frames, 1),
+            "shard_bytes_per_frame": round(shards / frames, 1),
+            "shard_to_source_ratio": round(shards / source, 3),
+            "read_back_frames_per_s": round(frames / read_s, 1),
+            "window_samples_per_s_one_core": round(samples_per_s, 1),
+        }
+    return out
 
 
-def bench_mpc() -> dict:
+def bench_mpc(work: Path) -> dict:
     from modules.mpc import run_benchmark
 
     return run_benchmark()
 
 
-BENCHMARKS: dict[str, Callable[[], dict]] = {"sample": bench_sample, "mpc": bench_mpc}
+BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "mpc": bench_mpc}
 
 
 def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
-    for name, bench in BENCHMARKS.items():
-        result = bench()
-        line = json.dumps({"benchmark": name, **result})
-        print(line, flush=True)
-        (OUT / f"{name}.json").write_text(line + "\n")
+    work = Path(tempfile.mkdtemp(prefix="bench-"))
+    try:
+        for name, bench in BENCHMARKS.items():
+            line = json.dumps({"benchmark": name, **bench(work)})
+            print(line, flush=True)
+            (OUT / f"{name}.json").write_text(line + "\n")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return 0
 
 

@@ -19,6 +19,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import hydra
+from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
@@ -26,6 +27,13 @@ from pipelines.shards import MAP_TABLES, SCENE_TABLES, SCHEMA_VERSION, map_table
 from pipelines.units import MAP_SPLIT, Unit, UnitResult, content_hash, quick_fingerprint
 
 log = logging.getLogger("preprocess")
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose_config(overrides: list[str]) -> DictConfig:
+    """The preprocessing config as the command line would build it (for tests, benchmarks, notebooks)."""
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="preprocess", overrides=overrides)
 
 
 class ConversionError(RuntimeError):
@@ -69,10 +77,10 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
     result = UnitResult(unit.key, unit.split, fingerprint=fingerprint)
     try:
         if unit.split == MAP_SPLIT:
-            tables = map_tables(dataset.load_map())
+            tables = map_tables(dataset.load_map(unit.params[0]))
         else:
             records, result.skipped = dataset.read_unit(unit)
-            tables = scene_tables(records, dataset.load_map()) if records else {}
+            tables = scene_tables(records, dataset.load_map(records[0].map_id)) if records else {}
             result.frames = sum(r.num_frames for r in records)
     except ValueError as err:  # a source-level problem: the whole unit is skipped with its reason
         result.skipped = [(unit.source, str(err))]

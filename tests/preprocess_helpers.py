@@ -5,15 +5,13 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
+from pipelines.preprocess import compose_config
 
 
 def preprocess_config(*overrides: str) -> DictConfig:
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose(config_name="preprocess", overrides=["progress=false", *overrides])
+    return compose_config(["progress=false", *overrides])
 
 
 def tree_digest(root: Path) -> dict[str, str]:

@@ -36,7 +36,7 @@ class LyftDataset:
         """Units (the map, then scene blocks of every split) and (split, source, reason) for unusable sources."""
         units, problems = [], []
         map_fp = quick_fingerprint(self.map_path) if self.map_path.is_file() else "missing"
-        units.append(Unit(f"map-{MAP_ID}", MAP_SPLIT, str(self.map_path), map_fp))
+        units.append(Unit(f"map-{MAP_ID}", MAP_SPLIT, str(self.map_path), map_fp, (MAP_ID,)))
         for split in self.cfg["splits"]:
             path = self.root / "scenes" / f"{split}.zarr"
             try:
@@ -49,7 +49,8 @@ class LyftDataset:
                 units.append(Unit(f"{split}-b{k:05d}", split, str(path), f"{fp}:{map_fp}", (a, b)))
         return units, problems
 
-    def load_map(self) -> MapRecord:
+    def load_map(self, map_id: str) -> MapRecord:
+        """Lyft has one map for every scene."""
         return _load_map(str(self.map_path), str(self.cfg["meta_path"]), self.features["lane_points"],
                          self.features["crosswalk_points"]).record
 
