@@ -9,7 +9,8 @@ goal (CCIL). Features (documented in docs/shards.md):
 - agents (max_agents x history_frames x 7): x, y, cos yaw, sin yaw, vx, vy, category + 1 (0 = padding)
 - lanes (max_lanes x lane_points x 10): centre x, y, left x, y, right x, y, light green, yellow, red, unknown
 - crosswalks (max_crosswalks x crosswalk_points x 5): x, y, dx, dy to the next point, 1
-- target (future_steps x 3): future ego x, y, yaw in the newest frame's frame; ego_state0 (9) at that frame.
+- target (future_steps x 3): future ego x, y, yaw in the newest frame's frame; ego_state0 (9): the MPC state
+  (pose in that frame, velocities and accelerations in the ego's body frame).
 """
 
 from __future__ import annotations
@@ -242,10 +243,14 @@ def _targets(scene, t, origin, heading, cfg) -> dict[str, np.ndarray]:
 
 
 def ego_state(scene: SceneArrays, t: int, origin: np.ndarray, heading: float) -> np.ndarray:
-    """MPC initial state [x, y, psi, vx, vy, psi_dot, ax, ay, psi_ddot] at frame t, in the sample frame."""
+    """MPC initial state [x, y, psi, v_x, v_y, psi_dot, a_x, a_y, psi_ddot] at frame t.
+
+    Position and yaw are in the sample frame; velocities and accelerations are in the ego's body frame
+    (x along its heading), as the paper's dynamics x_{t+1} = x_t + v_x cos(psi) dt expect.
+    """
     k = scene.ego_kinematics[t]
-    h = np.array([heading])
-    xy = _to_frame(scene.ego_xy[t][None, None], origin[None], h)[0, 0]
-    v = _rotate(k[None, None, 0:2], h)[0, 0]
-    a = _rotate(k[None, None, 2:4], h)[0, 0]
+    yaw = np.array([scene.ego_yaw[t]])
+    xy = _to_frame(scene.ego_xy[t][None, None], origin[None], np.array([heading]))[0, 0]
+    v = _rotate(k[None, None, 0:2], yaw)[0, 0]
+    a = _rotate(k[None, None, 2:4], yaw)[0, 0]
     return np.array([xy[0], xy[1], _wrap(k[4] - heading), v[0], v[1], k[5], a[0], a[1], k[6]], np.float32)
