@@ -1,14 +1,14 @@
 """The batch contract between the datamodule and the model.
 
 Every tensor is float32 unless marked bool, expressed per causal frame in that frame's ego-perturbed
-goal-oriented coordinate system (docs: /shared/reference/baselines-and-conventions.md). Masks are True where
-the entry is valid. B = batch, L = causal_len (oldest frame first, newest last), A/P/C = agents/lanes/crosswalks,
-H = agent history frames, Q/R = points per lane/crosswalk, T = future steps.
+goal-oriented coordinate system (docs: /shared/reference/baselines-and-conventions.md). Masks are True
+where the entry is valid. B = batch, L = causal_len (oldest frame first, newest last), A/P/C =
+agents/lanes/crosswalks, H = agent history frames, Q/R = points per lane/crosswalk, T = future steps.
 
-The ego vector always starts with the goal: ego[..., :3] = (goal_x, goal_y, goal_valid). Behind it come the
-ego's own features, whose count depends on `InputSpec.ego_features` (Table 2's ego rows): none for "goal"
-(the paper's choice), the ego position (x, y) for "coordinate_only", the 7 agent features of the ego for
-"explicit". Ego dropout zeroes only these own features.
+The features themselves are pipelines/features.py's (docs/shards.md). The model reads the widths from
+`InputSpec` and assumes no layout inside a feature vector; ego dropout zeroes the whole ego vector.
+The MPC state `ego_state0` follows the paper's dynamics: v_x, a_x are along the ego's heading (longitudinal),
+v_y, a_y across it (x_{t+1} = x_t + v_x cos(psi) dt).
 """
 
 from __future__ import annotations
@@ -21,14 +21,11 @@ from torch import Tensor
 
 from modules.mpc import STATE_DIM
 
-EGO_GOAL_DIM = 3
-EGO_OWN_DIMS = {"goal": 0, "coordinate_only": 2, "explicit": 7}
-
 
 class PhysVarMixBatch(TypedDict):
     """Input of `PhysVarMix.forward`; shapes as documented per key."""
 
-    ego: Tensor  # [B, L, E], E = EGO_GOAL_DIM + EGO_OWN_DIMS[ego_features]
+    ego: Tensor  # [B, L, ego_dim]
     agents: Tensor  # [B, L, A, H, agent_feat_dim]
     agents_mask: Tensor  # bool [B, L, A]
     lanes: Tensor  # [B, L, P, Q, lane_feat_dim]
@@ -40,29 +37,37 @@ class PhysVarMixBatch(TypedDict):
     frame_mask: Tensor  # bool [B, L]; False for frames before the scene start (padding); the newest is valid
     target: Tensor  # [B, T, 3] future (x, y, yaw) of the ego in the newest frame
     target_mask: Tensor  # bool [B, T]
-    ego_state0: Tensor  # [B, 9] MPC state at step 0 in the newest frame
-    # Per-position training only (causal.train_aggregation = per_position): every frame's own future, in its own
-    # frame; frame_target[:, -1] equals target.
+    ego_state0: Tensor  # [B, 9] MPC state at step 0 in the newest frame (v, a along / across the heading)
+    # Per-position training only (causal.train_aggregation = per_position): every frame's own future, in its
+    # own frame; frame_target[:, -1] equals target.
     frame_target: NotRequired[Tensor]  # [B, L, T, 3]
     frame_target_mask: NotRequired[Tensor]  # bool [B, L, T]
     frame_ego_state0: NotRequired[Tensor]  # [B, L, 9]
 
 
 SCENE_KEYS = (
-    "ego", "agents", "agents_mask", "lanes", "lanes_mask", "lanes_point_mask",
-    "crosswalks", "crosswalks_mask", "crosswalks_point_mask",
+    "ego",
+    "agents",
+    "agents_mask",
+    "lanes",
+    "lanes_mask",
+    "lanes_point_mask",
+    "crosswalks",
+    "crosswalks_mask",
+    "crosswalks_point_mask",
 )
 
 
 @dataclass(frozen=True)
 class InputSpec:
-    """What the datamodule feeds (the model config's `inputs` section). Defaults are the paper's table;
-    perturb_std is applied by the datamodule only (Table 2 "Data.Std")."""
+    """What the datamodule feeds (the model config's `inputs` section). Defaults are the paper's table.
+    ego_mode and perturb_std are the datamodule's (Table 2's ego rows, "Data.Std"); the model ignores them."""
 
     causal_len: int = 15
     causal_interval: int = 2
     future_steps: int = 15
-    ego_features: str = "goal"
+    ego_dim: int = 7
+    ego_mode: str = "goal"
     perturb_std: float = 2.0
     num_agents: int = 30
     agent_history: int = 12
@@ -74,18 +79,14 @@ class InputSpec:
     crosswalk_points: int = 13
     cross_feat_dim: int = 5
 
-    @property
-    def ego_dim(self) -> int:
-        if self.ego_features not in EGO_OWN_DIMS:
-            raise ValueError(f"ego_features must be one of {sorted(EGO_OWN_DIMS)}, got {self.ego_features!r}")
-        return EGO_GOAL_DIM + EGO_OWN_DIMS[self.ego_features]
-
 
 def select_targets(batch: PhysVarMixBatch, per_position: bool) -> tuple[Tensor, Tensor, Tensor]:
     """(target [N, T, 3], target_mask [N, T], ego_state0 [N, 9]) aligned with the model's prediction rows:
     N = B for newest-frame prediction, N = B * L (frame-major within a sample) for per-position training."""
     if not per_position:
         return batch["target"], batch["target_mask"], batch["ego_state0"]
+    if "frame_target" not in batch:
+        raise KeyError("per-position training needs frame_target, frame_target_mask and frame_ego_state0")
     return (
         batch["frame_target"].flatten(0, 1),
         batch["frame_target_mask"].flatten(0, 1),
@@ -113,10 +114,11 @@ def random_batch(
     def entities(count: int, p: float = 0.8) -> Tensor:
         """Random entity validity per frame; padded frames hold no entity."""
         return valid(b, length, count, p=p) & frame_mask[..., None]
-    step_time = 0.2
-    speed = 10.0 * torch.rand(b, 1, generator=g)
-    progress = step_time * torch.arange(1, steps + 1)[None] * speed
-    target = torch.stack([progress, 0.05 * progress.square() / 10, 0.01 * progress], dim=-1) + 0.1 * normal(b, steps, 3)
+
+    speed = 10.0 * torch.rand(b, 1, generator=g)  # a gentle left curve at constant speed, 0.2 s steps
+    distance = speed * 0.2 * torch.arange(1, steps + 1)
+    target = torch.stack([distance, 0.005 * distance.square(), 0.01 * distance], dim=-1)
+    target = target + 0.1 * normal(b, steps, 3)
     ego_state0 = torch.zeros(b, STATE_DIM)
     ego_state0[:, 3] = speed[:, 0]
     batch: PhysVarMixBatch = {
@@ -137,6 +139,8 @@ def random_batch(
     if per_position:
         frame_target = target[:, None].expand(b, length, steps, 3) + 0.1 * normal(b, length, steps, 3)
         batch["frame_target"] = torch.cat([frame_target[:, :-1], target[:, None]], dim=1)
-        batch["frame_target_mask"] = torch.cat([valid(b, length - 1, steps, p=0.9), batch["target_mask"][:, None]], 1)
+        batch["frame_target_mask"] = torch.cat(
+            [valid(b, length - 1, steps, p=0.9), batch["target_mask"][:, None]], 1
+        )
         batch["frame_ego_state0"] = ego_state0[:, None].expand(b, length, STATE_DIM).clone()
     return batch

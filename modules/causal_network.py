@@ -1,5 +1,6 @@
-"""Causal network: a transformer over the window of per-frame scene embeddings in which a frame attends only to
-itself and earlier valid frames; plus the embedding cache that lets inference encode only the newest frame."""
+"""Causal network: a transformer over the window of per-frame scene embeddings in which a frame attends only
+to itself and earlier valid frames; plus the embedding cache that lets inference encode only the newest
+frame."""
 
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ class CausalNetwork(nn.Module):
 
 
 def mean_over_frames(hidden: Tensor, frame_mask: Tensor) -> Tensor:
-    """The paper's training aggregation h = mean_i H_i, over the valid frames of each window. [B, L, d] -> [B, d]"""
+    """The paper's training aggregation h = mean_i H_i over each window's valid frames. [B, L, d] -> [B, d]"""
     weights = frame_mask.to(hidden.dtype)[..., None]
     return (hidden * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
 

@@ -9,15 +9,12 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
+from modules.physics import wrap_angle
+
 if TYPE_CHECKING:
     from modules.physvarmix import PhysVarMixOutput
 
 VARIANCE_EPS = 1e-6
-
-
-def wrap_angle(angle: Tensor) -> Tensor:
-    """Angle differences in (-pi, pi]."""
-    return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
 def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
@@ -51,7 +48,8 @@ def categorical_kl_uniform(pi: Tensor, row_mask: Tensor) -> Tensor:
 
 def mixture_nll(mu: Tensor, log_var: Tensor, pi: Tensor, target: Tensor, step_mask: Tensor) -> Tensor:
     """Auxiliary loss: negative log-likelihood of the ground truth under the predicted mixture
-    p(y | h) = sum_k pi_k N(y | mu_k, Sigma_k) (Methods), per valid step, averaged over rows with a valid step.
+    p(y | h) = sum_k pi_k N(y | mu_k, Sigma_k) (Methods), per valid step, averaged over rows with a valid
+    step.
     mu, log_var [N, K, T, D], pi [N, K], target [N, T, D], step_mask [N, T]."""
     diff = target[:, None] - mu
     diff = torch.cat([diff[..., :2], wrap_angle(diff[..., 2:3]), diff[..., 3:]], dim=-1)
@@ -67,13 +65,17 @@ class PhysVarMixLoss(nn.Module):
     """L = L_pos + w_yaw L_yaw + w_unc L_unc + w_KL L_KL + w_aux L_aux; returns every term and the total."""
 
     def __init__(
-        self, yaw_weight: float = 1.0, unc_weight: float = 0.1, kl_weight: float = 0.01, aux_weight: float = 0.3
+        self,
+        yaw_weight: float = 1.0,
+        unc_weight: float = 0.1,
+        kl_weight: float = 0.01,
+        aux_weight: float = 0.3,
     ) -> None:
         super().__init__()
         self.weights = {"pos": 1.0, "yaw": yaw_weight, "unc": unc_weight, "kl": kl_weight, "aux": aux_weight}
 
     def forward(self, output: PhysVarMixOutput, target: Tensor, target_mask: Tensor) -> dict[str, Tensor]:
-        """target [N, T, 3], target_mask [N, T] aligned with the output rows (modules.batch.select_targets)."""
+        """target [N, T, 3], target_mask [N, T], aligned with the output rows (batch.select_targets)."""
         rows = output.row_mask
         steps = target_mask & rows[:, None]
         mixture = output.mixture

@@ -1,5 +1,6 @@
-"""Variational mixture head: K Gaussian trajectory modes with weights, plus a latent v propagated over the horizon
-by an LSTM whose per-step read-out shifts the mode means (how v enters is our choice: docs/paper-notes.md)."""
+"""Variational mixture head: K Gaussian trajectory modes with weights, plus a latent v propagated over the
+horizon by an LSTM whose per-step read-out shifts the mode means (how v enters is our choice:
+docs/paper-notes.md)."""
 
 from __future__ import annotations
 
@@ -23,22 +24,27 @@ class MixtureOutput:
 
 
 class LatentTrajectory(nn.Module):
-    """q(v | h) = N(mu_v, sigma_v^2) with mu_v from an LSTMCell (one step from a zero state) and a linear
+    """q(v | h) = N(mu_v, sigma_v^2) with mu_v from an LSTMCell (one step from a learned state) and a linear
     log-variance; v is sampled in training and its mean used in eval, fed to an LSTM at every future step, and
     each step's hidden state is read out linearly as an offset for every mode's mean at that step."""
 
-    def __init__(self, d_model: int, latent_dim: int, future_steps: int, out_dim: int, log_var_max: float) -> None:
+    def __init__(
+        self, d_model: int, latent_dim: int, future_steps: int, out_dim: int, log_var_max: float
+    ) -> None:
         super().__init__()
         self.future_steps = future_steps
         self.log_var_max = log_var_max
         self.mean = nn.LSTMCell(d_model, latent_dim)
+        # The appendix's (h_init, c_init), learned: a fixed zero state would leave weight_hh without gradient.
+        self.initial_state = nn.Parameter(0.1 * torch.randn(2, latent_dim))
         self.log_var = nn.Linear(d_model, latent_dim)
         self.transition = nn.LSTM(latent_dim, latent_dim, batch_first=True)
         self.readout = nn.Linear(latent_dim, out_dim)
 
     def forward(self, h: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """h [N, d] -> offsets [N, T, out_dim]."""
-        mu_v, _ = self.mean(h)
+        initial = self.initial_state[:, None].expand(-1, h.shape[0], -1)
+        mu_v, _ = self.mean(h, (initial[0], initial[1]))
         v = mu_v
         if self.training:
             log_var_v = self.log_var(h).clamp(max=self.log_var_max)
@@ -67,7 +73,9 @@ class VariationalMixtureHead(nn.Module):
         self.log_var = nn.Linear(d_model, size)
         self.pi = MLP(d_model, d_model, num_modes)
         self.latent = (
-            LatentTrajectory(d_model, latent_dim, future_steps, num_modes * act_dim, log_var_max) if latent else None
+            LatentTrajectory(d_model, latent_dim, future_steps, num_modes * act_dim, log_var_max)
+            if latent
+            else None
         )
 
     def forward(self, h: Tensor, generator: torch.Generator | None = None) -> MixtureOutput:

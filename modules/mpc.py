@@ -1,14 +1,15 @@
 """MPC smoother: the paper's 9-state vehicle model tracks a reference trajectory under box-bounded controls.
 
 State  x = [x, y, psi, v_x, v_y, psi_dot, a_x, a_y, psi_ddot], controls u = [a_x, a_y, psi_dot] (Methods,
-"MPC-Based Trajectory Refinement"). The position update uses v_x cos(psi) / v_x sin(psi), so the states are not
-linear in the controls and the tracking problem is a box-constrained nonlinear least-squares problem in the
-T x 3 control sequence. Two solvers sit behind `MPCSmoother.smooth`:
+"MPC-Based Trajectory Refinement"). The position update uses v_x cos(psi) / v_x sin(psi), so the states are
+not linear in the controls and the tracking problem is a box-constrained nonlinear least-squares problem in
+the T x 3 control sequence. Two solvers sit behind `MPCSmoother.smooth`:
 
 - ``slsqp``: scipy SLSQP per trajectory, the paper's reference (exact gradients, no autograd through it).
-- ``batched``: projected Gauss-Newton over the whole batch (reduced Newton system on the free controls, batched
-  Cholesky, a parallel line search), with a fixed iteration budget. Its gradient is the implicit-function gradient
-  of the Gauss-Newton optimality condition, obtained by one differentiable Newton step at the detached solution.
+- ``batched``: projected Gauss-Newton over the whole batch (reduced Newton system on the free controls,
+  batched Cholesky, a parallel line search), with a fixed iteration budget. Its gradient is the implicit-
+  function gradient of the Gauss-Newton optimality condition: one differentiable Newton step at the detached
+  solution.
 
 `python -m modules.mpc --bench` compares the two on 384 random feasible references and prints one JSON line.
 """
@@ -19,12 +20,14 @@ import argparse
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from scipy.optimize import minimize
+from scipy.optimize import Bounds, minimize
 from torch import Tensor
+
+from modules.physics import wrap_angle
 
 STATE_DIM = 9
 CONTROL_DIM = 3
@@ -33,7 +36,7 @@ _LINE_SEARCH_STEPS = (1.0, 0.5, 0.25, 0.1, 0.0)
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """Smoother settings; the defaults are the paper's table except where docs/paper-notes.md says otherwise."""
+    """Smoother settings; defaults are the paper's table except where docs/paper-notes.md says otherwise."""
 
     dt: float = 0.2
     pos_w: float = 1.0
@@ -53,13 +56,11 @@ class MPCConfig:
 
     def residual_scale(self) -> tuple[float, ...]:
         """Square roots of the weights of the 12 residuals stacked by `residuals`."""
-        weights = (
-            self.pos_w, self.pos_w, self.yaw_w,  # tracking of x, y, psi
-            self.acc_w, self.acc_w, self.yaw_vel_w, self.yaw_acc_w,  # state penalties a_x, a_y, psi_dot, psi_ddot
-            self.control_w, self.control_w, self.yaw_control_w,  # control effort
-            self.jerk_w, self.jerk_w,  # positional jerk
-        )
-        return tuple(math.sqrt(w) for w in weights)
+        tracking = (self.pos_w, self.pos_w, self.yaw_w)  # x, y, psi against the reference
+        states = (self.acc_w, self.acc_w, self.yaw_vel_w, self.yaw_acc_w)  # a_x, a_y, psi_dot, psi_ddot
+        effort = (self.control_w, self.control_w, self.yaw_control_w)  # u_ax, u_ay, u_psi_dot
+        jerk = (self.jerk_w, self.jerk_w)  # (a_{t+1} - a_t) / dt for x and y
+        return tuple(math.sqrt(w) for w in tracking + states + effort + jerk)
 
 
 def _exclusive_cumsum(z: Tensor) -> Tensor:
@@ -93,9 +94,18 @@ def residuals(controls: Tensor, reference: Tensor, x0: Tensor, config: MPCConfig
     previous_acc = torch.cat([x0[..., None, 6:8], states[..., :-1, 6:8]], dim=-2)
     jerk = (controls[..., :2] - previous_acc) / config.dt
     raw = torch.cat(
-        [states[..., :3] - reference, states[..., 6:8], states[..., 5:6], states[..., 8:9], controls, jerk], dim=-1
+        [states[..., :3] - reference, states[..., 6:8], states[..., 5:6], states[..., 8:9], controls, jerk],
+        dim=-1,
     )
     return raw * raw.new_tensor(config.residual_scale())
+
+
+def unwrap_yaw(reference: Tensor, x0: Tensor) -> Tensor:
+    """The reference with its yaw made continuous from x0's yaw (steps of at most pi), so that a reference on
+    another 2 pi branch than the state is not tracked the long way round. Identity for continuous input."""
+    yaw = torch.cat([x0[..., None, 2], reference[..., 2]], dim=-1)
+    steps = wrap_angle(yaw[..., 1:] - yaw[..., :-1])
+    return torch.cat([reference[..., :2], (x0[..., None, 2] + steps.cumsum(dim=-1))[..., None]], dim=-1)
 
 
 def cost(controls: Tensor, reference: Tensor, x0: Tensor, config: MPCConfig) -> Tensor:
@@ -107,14 +117,10 @@ class MPCSmoother:
     """Turns reference trajectories (x, y, yaw of steps 1..T) into dynamically feasible state sequences."""
 
     def __init__(self, **overrides: object) -> None:
-        known = {f.name for f in fields(MPCConfig)}
-        unknown = set(overrides) - known
-        if unknown:
-            raise TypeError(f"unknown MPC settings: {sorted(unknown)}")
-        if "u_min" in overrides:
-            overrides["u_min"] = tuple(overrides["u_min"])
-        if "u_max" in overrides:
-            overrides["u_max"] = tuple(overrides["u_max"])
+        """Keywords are MPCConfig's fields (an unknown one raises TypeError); bounds may come as lists."""
+        for bound in ("u_min", "u_max"):
+            if bound in overrides:
+                overrides[bound] = tuple(overrides[bound])
         self.config = MPCConfig(**overrides)
 
     def smooth(self, reference: Tensor, x0: Tensor, solver: str = "batched") -> Tensor:
@@ -124,36 +130,48 @@ class MPCSmoother:
 
     def solve(self, reference: Tensor, x0: Tensor, solver: str = "batched") -> Tensor:
         """Optimal controls [B, T, 3] for each reference."""
+        reference = unwrap_yaw(reference, x0)
         if solver == "batched":
             return self._solve_batched(reference, x0)
         if solver == "slsqp":
             return self._solve_slsqp(reference, x0)
         raise ValueError(f"unknown MPC solver {solver!r}: expected 'batched' or 'slsqp'")
 
-    def bounds(self, like: Tensor) -> tuple[Tensor, Tensor]:
+    def _bounds(self, like: Tensor) -> tuple[Tensor, Tensor]:
         return like.new_tensor(self.config.u_min), like.new_tensor(self.config.u_max)
 
     # --- batched projected Gauss-Newton -------------------------------------------------------------------
     # Residual rows per step: x, y (the only ones nonlinear in the controls), then 10 rows that are linear in
     # the controls, so their Jacobian and its Gauss-Newton product are constants computed once per solve.
     def _linear_jacobian(self, steps: int, like: Tensor) -> Tensor:
-        """d (residual rows 2..11) / d controls, [T*10, T*3]: identity, difference and cumulative-sum blocks."""
+        """d (residual rows 2..11) / d controls, [T*10, T*3]: identity, difference, cumulative-sum blocks."""
         dt = self.config.dt
         ones = like.new_ones(steps, steps)
         eye = torch.eye(steps, dtype=like.dtype, device=like.device)
         difference = (eye - torch.diag(ones.diagonal(-1), -1)) / dt  # (u_j - u_{j-1}) / dt
         heading = torch.tril(ones, -1) * dt  # psi_t moves with psi_dot controls of steps < t - 1
         jac = like.new_zeros(steps, 10, steps, CONTROL_DIM)
-        for row, column, block in ((0, 2, heading), (1, 0, eye), (2, 1, eye), (3, 2, eye), (4, 2, difference),
-                                   (5, 0, eye), (6, 1, eye), (7, 2, eye), (8, 0, difference), (9, 1, difference)):
+        for row, column, block in (
+            (0, 2, heading),
+            (1, 0, eye),
+            (2, 1, eye),
+            (3, 2, eye),
+            (4, 2, difference),
+            (5, 0, eye),
+            (6, 1, eye),
+            (7, 2, eye),
+            (8, 0, difference),
+            (9, 1, difference),
+        ):
             jac[:, row, :, column] = block
         jac = jac * like.new_tensor(self.config.residual_scale()[2:])[:, None, None]
         return jac.reshape(steps * 10, steps * CONTROL_DIM)
 
     def _position_jacobian(self, controls: Tensor, x0: Tensor) -> Tensor:
-        """d (x, y residual rows) / d controls, [B, T*2, T*3], in closed form. With i = t - 1 and j the control
-        step: dx_t/da_j = dt^2 sum_{s=j+2}^{t-1} cos(psi_s), dx_t/dpsidot_j = -dt^2 sum_{s=j+2}^{t-1} v_s sin(psi_s),
-        y alike with sin / cos; the a_y controls do not move the position."""
+        """d (x, y residual rows) / d controls, [B, T*2, T*3], in closed form. With j the control step:
+        dx_t/da_j = dt^2 sum_{s=j+2}^{t-1} cos(psi_s),
+        dx_t/dpsidot_j = -dt^2 sum_{s=j+2}^{t-1} v_s sin(psi_s), y alike with sin / cos; the a_y controls
+        do not move the position."""
         num, steps, dt = controls.shape[0], controls.shape[1], self.config.dt
         states = torch.cat([x0[:, None], rollout(controls, x0, dt)], dim=1)  # steps 0..T
         psi, speed = states[..., 2], states[..., 3]
@@ -172,39 +190,46 @@ class MPCSmoother:
     def _newton_step(
         self, controls: Tensor, reference: Tensor, x0: Tensor, position_jac: Tensor, linear_jac: Tensor
     ) -> Tensor:
-        """Projected Newton direction (Bertsekas): the Gauss-Newton system restricted to the controls not held at
-        a bound, zero on the held ones. Differentiable in reference and x0 through the residuals."""
-        lower, upper = self.bounds(controls)
+        """Projected Newton direction (Bertsekas): the Gauss-Newton system restricted to the controls not held
+        at a bound, zero on the held ones. Differentiable in reference and x0 through the residuals."""
+        lower, upper = self._bounds(controls)
         u = controls.flatten(1)
         lo, hi = lower.repeat(controls.shape[1]), upper.repeat(controls.shape[1])
         r = residuals(controls, reference, x0, self.config)
-        grad = (position_jac.mT @ r[..., :2].flatten(1)[..., None])[..., 0] + r[..., 2:].flatten(1) @ linear_jac
+        grad = (position_jac.mT @ r[..., :2].flatten(1)[..., None])[..., 0] + r[..., 2:].flatten(
+            1
+        ) @ linear_jac
         tol = 1e-6
         active = ((u <= lo + tol) & (grad > 0)) | ((u >= hi - tol) & (grad < 0))
         free = (~active).to(u.dtype)
-        hessian = (position_jac.mT @ position_jac + linear_jac.T @ linear_jac) * free[:, :, None] * free[:, None, :]
+        hessian = (
+            (position_jac.mT @ position_jac + linear_jac.T @ linear_jac) * free[:, :, None] * free[:, None, :]
+        )
         hessian = hessian + torch.diag_embed(1.0 - free + self.config.damping)
         step = -torch.cholesky_solve((grad * free)[..., None], torch.linalg.cholesky(hessian))[..., 0]
         return step.view_as(controls)
 
     def _solve_batched(self, reference: Tensor, x0: Tensor) -> Tensor:
-        lower, upper = self.bounds(reference)
+        lower, upper = self._bounds(reference)
         alphas = reference.new_tensor(_LINE_SEARCH_STEPS)[:, None, None, None]
         linear_jac = self._linear_jacobian(reference.shape[1], reference)
         with torch.no_grad():
             ref, state0 = reference.detach(), x0.detach()
-            trial_ref, trial_state0 = ref.expand(len(alphas), *ref.shape), state0.expand(len(alphas), *x0.shape)
+            # the line search evaluates every step length at once
+            trial_ref = ref.expand(len(alphas), *ref.shape)
+            trial_state0 = state0.expand(len(alphas), *x0.shape)
             controls = reference.new_zeros(reference.shape[:-1] + (CONTROL_DIM,)).clamp(lower, upper)
             for _ in range(self.config.iterations):
                 jac = self._position_jacobian(controls, state0)
                 step = self._newton_step(controls, ref, state0, jac, linear_jac)
                 trials = torch.maximum(torch.minimum(controls + alphas * step, upper), lower)
                 best = cost(trials, trial_ref, trial_state0, self.config).argmin(dim=0)
-                controls = trials[best, torch.arange(controls.shape[0])]
+                controls = trials[best, torch.arange(controls.shape[0], device=controls.device)]
         if not (reference.requires_grad or x0.requires_grad):
             return controls
-        # Implicit gradient: the Newton step vanishes at the optimum, so adding (step - step.detach()) keeps the
-        # value and gives d controls / d theta = -H_free^-1 J^T d r / d theta (zero for controls at a bound).
+        # Implicit gradient: the Newton step vanishes at the optimum, so adding (step - step.detach()) keeps
+        # the value and gives d controls / d theta = -H_free^-1 J^T d r / d theta (zero for controls at a
+        # bound).
         with torch.no_grad():
             jac = self._position_jacobian(controls, state0)
         step = self._newton_step(controls, reference, x0, jac, linear_jac)
@@ -212,33 +237,42 @@ class MPCSmoother:
 
     # --- SLSQP reference -----------------------------------------------------------------------------------
     def _solve_slsqp(self, reference: Tensor, x0: Tensor) -> Tensor:
-        ref64 = reference.detach().to("cpu", torch.float64)
-        x064 = x0.detach().to("cpu", torch.float64)
-        steps = reference.shape[1]
-        bounds = list(zip(self.config.u_min, self.config.u_max, strict=True)) * steps
-        solutions = []
-        for ref_i, x0_i in zip(ref64, x064, strict=True):
+        references = reference.detach().cpu().double().numpy()
+        states0 = x0.detach().cpu().double().numpy()
+        steps = references.shape[1]
+        bounds = Bounds(np.tile(self.config.u_min, steps), np.tile(self.config.u_max, steps))
+        options = {"maxiter": self.config.slsqp_maxiter, "ftol": self.config.slsqp_ftol}
+        solutions = [
+            minimize(
+                self._slsqp_objective,
+                np.clip(np.zeros(steps * CONTROL_DIM), bounds.lb, bounds.ub),  # the batched solver's start
+                args=(ref, state0),
+                jac=True,
+                method="SLSQP",
+                bounds=bounds,
+                options=options,
+            ).x
+            for ref, state0 in zip(references, states0, strict=True)
+        ]
+        return torch.from_numpy(np.stack(solutions)).view(-1, steps, CONTROL_DIM).to(reference)
 
-            def objective(u: np.ndarray, ref_i: Tensor = ref_i, x0_i: Tensor = x0_i) -> tuple[float, np.ndarray]:
-                controls = torch.from_numpy(u).view(steps, CONTROL_DIM).requires_grad_()
-                value = cost(controls, ref_i, x0_i, self.config)
-                (grad,) = torch.autograd.grad(value, controls)
-                return value.item(), grad.numpy().ravel()
-
-            start = np.clip(np.zeros(steps * CONTROL_DIM), *zip(*bounds, strict=True))
-            result = minimize(
-                objective, start, jac=True, method="SLSQP", bounds=bounds,
-                options={"maxiter": self.config.slsqp_maxiter, "ftol": self.config.slsqp_ftol},
-            )
-            solutions.append(torch.from_numpy(result.x).view(steps, CONTROL_DIM))
-        return torch.stack(solutions).to(reference.device, reference.dtype)
+    def _slsqp_objective(
+        self, u: np.ndarray, reference: np.ndarray, x0: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        """J and its exact gradient (autograd of the same cost), also when called under no_grad/inference."""
+        with torch.inference_mode(False), torch.enable_grad():
+            controls = torch.from_numpy(u).view(-1, CONTROL_DIM).requires_grad_()
+            value = cost(controls, torch.from_numpy(reference), torch.from_numpy(x0), self.config)
+            (grad,) = torch.autograd.grad(value, controls)
+        return value.item(), grad.numpy().ravel()
 
 
 def random_references(
     num: int, steps: int, config: MPCConfig, generator: torch.Generator | None = None, noise: float = 0.1
 ) -> tuple[Tensor, Tensor]:
-    """Feasible references: roll the dynamics out from random urban initial states under smooth random in-bound
-    controls, then add position/yaw noise of the size a network output carries. Returns (reference, x0)."""
+    """Feasible references: roll the dynamics out from random urban initial states under smooth random
+    in-bound controls, then add position/yaw noise of the size a network output carries.
+    Returns (reference, x0)."""
     g = generator
 
     def uniform(low: float, high: float, *shape: int) -> Tensor:
@@ -249,41 +283,58 @@ def random_references(
     x0[:, 3] = uniform(0.0, 15.0, num)
     x0[:, 5] = uniform(-0.2, 0.2, num)
     x0[:, 6] = uniform(-1.5, 1.5, num)
-    lower, upper = torch.tensor(config.u_min, dtype=torch.float64), torch.tensor(config.u_max, dtype=torch.float64)
+    lower, upper = (
+        torch.tensor(config.u_min, dtype=torch.float64),
+        torch.tensor(config.u_max, dtype=torch.float64),
+    )
     drift = torch.cumsum(0.3 * torch.randn(num, steps, CONTROL_DIM, generator=g, dtype=torch.float64), dim=1)
     controls = (0.3 * (lower + upper) + 0.25 * (upper - lower) * torch.tanh(drift)).clamp(lower, upper)
     states = rollout(controls, x0, config.dt)
-    reference = states[..., :3] + noise * torch.randn(num, steps, 3, generator=g, dtype=torch.float64) * \
-        torch.tensor([1.0, 1.0, 0.2], dtype=torch.float64)
+    reference = states[..., :3] + noise * torch.randn(
+        num, steps, 3, generator=g, dtype=torch.float64
+    ) * torch.tensor([1.0, 1.0, 0.2], dtype=torch.float64)
     return reference, x0
 
 
-def run_benchmark(batch: int = 64, samples: int = 6, steps: int = 15, seed: int = 0, repeats: int = 3) -> dict:
-    """Smooth the same batch x samples references with both solvers; time them and compare the costs."""
-    smoother = MPCSmoother()
-    reference64, x064 = random_references(batch * samples, steps, smoother.config, torch.Generator().manual_seed(seed))
-    reference, x0 = reference64.float(), x064.float()
-    smoother.solve(reference, x0, "batched")  # warm-up (vmap/jacfwd tracing, allocator)
-    batched_times = []
-    for _ in range(repeats):
+def run_benchmark(
+    batch: int = 64, samples: int = 6, steps: int = 15, seed: int = 0, repeats: int = 3
+) -> dict:
+    """Smooth the same batch x samples references with both solvers; time them and compare the costs.
+
+    Both run on one CPU thread (SLSQP is sequential anyway), so the speedup is the algorithm's, not extra
+    cores'; the batched time is the best of `repeats` runs after a warm-up."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        smoother = MPCSmoother()
+        generator = torch.Generator().manual_seed(seed)
+        reference64, x064 = random_references(batch * samples, steps, smoother.config, generator)
+        reference, x0 = reference64.float(), x064.float()
+        smoother.solve(reference, x0, "batched")  # warm-up
+        batched_times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            batched = smoother.solve(reference, x0, "batched")
+            batched_times.append(time.perf_counter() - start)
         start = time.perf_counter()
-        batched = smoother.solve(reference, x0, "batched")
-        batched_times.append(time.perf_counter() - start)
-    start = time.perf_counter()
-    slsqp = smoother.solve(reference64, x064, "slsqp")
-    slsqp_seconds = time.perf_counter() - start
-    batched_cost = cost(batched.double(), reference64, x064, smoother.config)
-    slsqp_cost = cost(slsqp, reference64, x064, smoother.config)
+        slsqp = smoother.solve(reference64, x064, "slsqp")
+        slsqp_seconds = time.perf_counter() - start
+    finally:
+        torch.set_num_threads(threads)
+    ratio = cost(batched.double(), reference64, x064, smoother.config) / cost(
+        slsqp, reference64, x064, smoother.config
+    )
     batched_seconds = min(batched_times)
     return {
         "trajectories": batch * samples,
         "batched_seconds": round(batched_seconds, 4),
         "slsqp_seconds": round(slsqp_seconds, 3),
         "speedup": round(slsqp_seconds / batched_seconds, 1),
-        "cost_ratio_median": round((batched_cost / slsqp_cost).median().item(), 5),
-        "cost_ratio_max": round((batched_cost / slsqp_cost).max().item(), 5),
+        "cost_ratio_median": round(ratio.median().item(), 6),
+        "cost_ratio_max": round(ratio.max().item(), 6),
         "device": "cpu",
-        "threads": torch.get_num_threads(),
+        "threads": 1,
+        "batched_dtype": "float32",
         "config": asdict(smoother.config),
     }
 

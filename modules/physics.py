@@ -12,11 +12,19 @@ from torch import Tensor
 SIGMA_FLOOR = 1e-6  # the appendix samples from N(mu, diag(max(sigma, 1e-6)))
 
 
-def sector_constraint(points: Tensor, origin: Tensor, heading: Tensor, r_max: float, theta_max: float) -> Tensor:
+def wrap_angle(angle: Tensor) -> Tensor:
+    """Angles (or angle differences) in (-pi, pi]."""
+    return torch.atan2(torch.sin(angle), torch.cos(angle))
+
+
+def sector_constraint(
+    points: Tensor, origin: Tensor, heading: Tensor, r_max: float, theta_max: float
+) -> Tensor:
     """Project points outside the sector {r <= r_max, |angle - heading| <= theta_max} onto its boundary.
 
-    points [..., T, 2] in the world frame, origin [..., 2], heading [...] (radians). Points inside are returned
-    unchanged (identity gradient); outside ones get the clamped radius and angle (appendix steps a-e).
+    points [..., T, 2] in the world frame, origin [..., 2], heading [...] (radians). Points inside are
+    returned unchanged (identity gradient); outside ones get the clamped radius and angle (appendix steps
+    a-e).
     """
     cos, sin = torch.cos(heading)[..., None], torch.sin(heading)[..., None]
     offset = points - origin[..., None, :]
@@ -41,7 +49,9 @@ def sector_constraint_per_step(
     xy = []
     previous, previous_heading = origin, heading
     for step in range(trajectory.shape[-2]):
-        point = sector_constraint(trajectory[..., step : step + 1, :2], previous, previous_heading, r_max, theta_max)
+        point = sector_constraint(
+            trajectory[..., step : step + 1, :2], previous, previous_heading, r_max, theta_max
+        )
         previous, previous_heading = point[..., 0, :], trajectory[..., step, 2]
         xy.append(previous)
     return torch.cat([torch.stack(xy, dim=-2), trajectory[..., 2:]], dim=-1)
@@ -56,9 +66,9 @@ def nms_sampling(
     samples_per_mode: int,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Draw samples_per_mode reparameterised trajectories per mode, sort them by their mode's weight, keep them
-    greedily while their endpoint (x, y) is farther than threshold from every kept one, and pad with the most
-    probable one. mu, sigma (standard deviations) [B, K, T, D], pi [B, K]
+    """Draw samples_per_mode reparameterised trajectories per mode, sort them by their mode's weight, keep
+    them greedily while their endpoint (x, y) is farther than threshold from every kept one, and pad with
+    the most probable one. mu, sigma (standard deviations) [B, K, T, D], pi [B, K]
     -> (trajectories [B, num_samples, T, D], probs [B, num_samples]), probs inherited from the modes."""
     batch, modes, steps, dim = mu.shape
     noise = torch.randn(
@@ -72,8 +82,8 @@ def nms_sampling(
     rows = torch.arange(batch, device=mu.device)
     picks = []
     for _ in range(num_samples):
-        # First surviving candidate in sorted order; argmax returns the first maximum, so a row with no survivor
-        # gets 0, the most probable candidate: that is the padding the appendix asks for.
+        # First surviving candidate in sorted order; argmax returns the first maximum, so a row with no
+        # survivor gets 0, the most probable candidate: that is the padding the appendix asks for.
         pick = alive.to(torch.uint8).argmax(dim=1)
         picks.append(pick)
         alive &= (endpoints - endpoints[rows, pick][:, None]).norm(dim=-1) > threshold
@@ -87,7 +97,7 @@ class SectorConstraint:
     """The sector constraint as configured (`sector:` in the model config), applied to the MPC references."""
 
     enabled: bool = True
-    mode: str = "origin"  # origin: the appendix (every point vs the current pose); per_step: vs the previous point
+    mode: str = "origin"  # the appendix: every point vs the current pose; "per_step": vs the previous point
     r_max: float = 50.0
     r_max_per_step: float = 4.0
     theta_max: float = math.pi / 4
@@ -100,10 +110,12 @@ class SectorConstraint:
         """trajectories [N, S, T, 3] (x, y, yaw), x0 [N, 9] the current state -> constrained trajectories."""
         if not self.enabled:
             return trajectories
-        origin, heading = x0[:, None, :2], x0[:, None, 2].expand(trajectories.shape[:2])
-        origin = origin.expand(*trajectories.shape[:2], 2)
+        rows, samples = trajectories.shape[:2]
+        origin, heading = x0[:, None, :2].expand(rows, samples, 2), x0[:, None, 2].expand(rows, samples)
         if self.mode == "per_step":
-            return sector_constraint_per_step(trajectories, origin, heading, self.r_max_per_step, self.theta_max)
+            return sector_constraint_per_step(
+                trajectories, origin, heading, self.r_max_per_step, self.theta_max
+            )
         xy = sector_constraint(trajectories[..., :2], origin, heading, self.r_max, self.theta_max)
         return torch.cat([xy, trajectories[..., 2:]], dim=-1)
 
@@ -121,6 +133,8 @@ class TrajectorySampler:
         self, mu: Tensor, sigma: Tensor, pi: Tensor, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:
         if self.enabled:
-            return nms_sampling(mu, sigma, pi, self.num_samples, self.threshold, self.samples_per_mode, generator)
+            return nms_sampling(
+                mu, sigma, pi, self.num_samples, self.threshold, self.samples_per_mode, generator
+            )
         probs, order = pi.sort(dim=1, descending=True)
         return mu.gather(1, order[:, :, None, None].expand_as(mu)), probs

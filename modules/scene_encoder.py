@@ -8,8 +8,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from modules.batch import EGO_GOAL_DIM
-
 
 @dataclass(frozen=True)
 class TransformerSpec:
@@ -40,27 +38,32 @@ class MLP(nn.Sequential):
     """Linear, LayerNorm, ReLU, Linear (the appendix's MLP_ego / MLP_agent; also MLP_pi)."""
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int) -> None:
-        super().__init__(nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim))
+        super().__init__(
+            nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim)
+        )
 
 
 class PolylineEncoder(nn.Module):
-    """MapTransformer: embed the points, run a local transformer within each polyline, max-pool valid points."""
+    """MapTransformer: embed the points, a local transformer within each polyline, max-pool valid points."""
 
     def __init__(self, feat_dim: int, transformer: TransformerSpec, num_layers: int) -> None:
         super().__init__()
         self.embed = LinearWithNorm(feat_dim, transformer.d_model)
         self.encoder = transformer.encoder(num_layers)
 
-    def forward(self, points: Tensor, point_mask: Tensor) -> Tensor:
-        """points [N, Q, F], point_mask [N, Q] -> [N, d]; polylines without a valid point give zeros (they are
-        masked downstream), and are not run at all, which also keeps attention away from all-masked rows."""
-        has_points = point_mask.any(dim=-1)
-        out = points.new_zeros(points.shape[0], self.embed[0].out_features)
-        if has_points.any():
-            mask = point_mask[has_points]
-            x = self.encoder(self.embed(points[has_points]), src_key_padding_mask=~mask)
-            out[has_points] = x.masked_fill(~mask[..., None], float("-inf")).amax(dim=1)
-        return out
+    def forward(self, polylines: Tensor, mask: Tensor, point_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """polylines [N, P, Q, F], mask [N, P], point_mask [N, P, Q] -> (tokens [N, P, d], valid [N, P]).
+
+        A polyline is valid when it is and has a valid point. Invalid ones are not run at all (zero tokens,
+        masked downstream), which also keeps attention away from fully masked rows."""
+        points = point_mask & mask[..., None]
+        valid = points.any(dim=-1)
+        tokens = polylines.new_zeros(*mask.shape, self.embed[0].out_features)
+        if valid.any():
+            kept = points[valid]
+            x = self.encoder(self.embed(polylines[valid]), src_key_padding_mask=~kept)
+            tokens[valid] = x.masked_fill(~kept[..., None], float("-inf")).amax(dim=1)
+        return tokens, valid
 
 
 class SceneEncoder(nn.Module):
@@ -87,12 +90,11 @@ class SceneEncoder(nn.Module):
         self.encoder = transformer.encoder(global_layers)
 
     def _drop_ego(self, ego: Tensor, generator: torch.Generator | None) -> Tensor:
-        """Ego dropout (Table 2): in training, zero a sample's own ego features (never the goal) w.p. p."""
+        """Ego dropout (Table 2, with explicit ego features): in training, zero a frame's ego input w.p. p."""
         if not self.training or self.ego_dropout == 0.0:
             return ego
         keep = torch.rand(ego.shape[0], 1, generator=generator, device=ego.device) >= self.ego_dropout
-        own = ego[:, EGO_GOAL_DIM:] * keep
-        return torch.cat([ego[:, :EGO_GOAL_DIM], own], dim=-1)
+        return ego * keep
 
     def forward(
         self,
@@ -108,20 +110,12 @@ class SceneEncoder(nn.Module):
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """Shapes as in modules/batch.py without the frame axis (N = batch x frames) -> [N, d_model]."""
-        n = ego.shape[0]
-        lane_points = lanes_point_mask & lanes_mask[..., None]
-        cross_points = crosswalks_point_mask & crosswalks_mask[..., None]
-        tokens = torch.cat(
-            [
-                self.ego(self._drop_ego(ego, generator))[:, None],
-                self.agent(agents.flatten(-2)),  # the 12 x 7 history flattened into MLP_agent
-                self.lane(lanes.flatten(0, 1), lane_points.flatten(0, 1)).view(n, lanes.shape[1], -1),
-                self.crosswalk(crosswalks.flatten(0, 1), cross_points.flatten(0, 1)).view(n, crosswalks.shape[1], -1),
-            ],
-            dim=1,
-        )
-        valid = torch.cat(
-            [ego.new_ones(n, 1, dtype=torch.bool), agents_mask, lane_points.any(-1), cross_points.any(-1)], dim=1
-        )
+        lane_tokens, lane_valid = self.lane(lanes, lanes_mask, lanes_point_mask)
+        cross_tokens, cross_valid = self.crosswalk(crosswalks, crosswalks_mask, crosswalks_point_mask)
+        ego_token = self.ego(self._drop_ego(ego, generator))[:, None]
+        agent_tokens = self.agent(agents.flatten(-2))  # the 12 x 7 history flattened into MLP_agent
+        tokens = torch.cat([ego_token, agent_tokens, lane_tokens, cross_tokens], dim=1)
+        ego_valid = agents_mask.new_ones(ego.shape[0], 1)
+        valid = torch.cat([ego_valid, agents_mask, lane_valid, cross_valid], dim=1)
         # The ego token is always a valid key, so no attention row is fully masked.
         return self.encoder(tokens, src_key_padding_mask=~valid)[:, 0]

@@ -5,7 +5,9 @@ builds the same arrays from its simulated state), so both see exactly the same i
 Every window frame gets its own frame: origin = ego position + N(0, std^2) noise, x-axis towards the scene
 goal (CCIL). Features (documented in docs/shards.md):
 
-- ego (7): x, y, cos yaw, sin yaw, vx, vy, 1 - or, with ``ego_mode=coordinate``, goal x, goal y, 1 (the rest 0)
+- ego (7), by ``ego_mode`` (Table 2's ego rows): ``goal`` (the paper's choice: no ego state, only the goal):
+  goal x, goal y, 1, 0, 0, 0, 0; ``full`` (explicit ego features): x, y, cos yaw, sin yaw, vx, vy, 1;
+  ``position`` (ego coordinate only): x, y, 0, 0, 0, 0, 1
 - agents (max_agents x history_frames x 7): x, y, cos yaw, sin yaw, vx, vy, category + 1 (0 = padding)
 - lanes (max_lanes x lane_points x 10): centre x, y, left x, y, right x, y, light green, yellow, red, unknown
 - crosswalks (max_crosswalks x crosswalk_points x 5): x, y, dx, dy to the next point, 1
@@ -120,7 +122,7 @@ class FeatureConfig:
     future_stride: int = 2  # stored frames per future step (10 Hz -> 5 Hz)
     causal_len: int = 15
     causal_interval: int = 2
-    ego_mode: str = "full"  # full | coordinate (goal only, Table 2 "ego coordinate only")
+    ego_mode: str = "goal"  # goal (the paper's) | full (explicit ego features) | position (ego coordinate only)
 
 
 def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: float,
@@ -145,14 +147,19 @@ def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: fl
 
 def _ego_features(scene, frames, origin, heading, cfg) -> np.ndarray:
     ego = np.zeros((len(frames), 7), np.float32)
-    if cfg.ego_mode == "coordinate":
+    if cfg.ego_mode == "goal":
         ego[:, 0:2] = _to_frame(scene.goal[None, None], origin, heading)[:, 0]
         ego[:, 2] = 1.0
         return ego
+    if cfg.ego_mode not in ("full", "position"):
+        raise ValueError(f"ego_mode must be goal, full or position, got {cfg.ego_mode!r}")
     xy = _to_frame(scene.ego_xy[frames][:, None], origin, heading)[:, 0]
-    yaw = scene.ego_yaw[frames] - heading
-    vel = _rotate(scene.ego_kinematics[frames, None, 0:2], heading)[:, 0]
-    ego[:] = np.column_stack([xy, np.cos(yaw), np.sin(yaw), vel, np.ones(len(frames))])
+    ego[:, 0:2] = xy
+    ego[:, 6] = 1.0
+    if cfg.ego_mode == "full":
+        yaw = scene.ego_yaw[frames] - heading
+        ego[:, 2:6] = np.column_stack([np.cos(yaw), np.sin(yaw),
+                                       _rotate(scene.ego_kinematics[frames, None, 0:2], heading)[:, 0]])
     return ego
 
 

@@ -92,7 +92,11 @@ def test_perturbation_moves_the_origin_with_the_configured_std(scene):
     xs_full = np.array([build_sample(scene, 40, FeatureConfig(ego_mode="full"), 2.0, rng)["ego"][-1, 0]
                         for _ in range(400)])
     assert 1.7 < xs_full.std() < 2.3  # the ego seen from a perturbed origin
-    assert xs.std() > 1.0  # coordinate mode: the goal seen from a perturbed origin
+    assert xs.std() > 1.0  # goal mode: the goal seen from a perturbed origin
+    position = build_sample(scene, 40, FeatureConfig(ego_mode="position"), 0.0, rng)["ego"][-1]
+    np.testing.assert_array_equal(position, [0, 0, 0, 0, 0, 0, 1])
+    with pytest.raises(ValueError, match="ego_mode"):
+        build_sample(scene, 40, FeatureConfig(ego_mode="bogus"), 0.0, rng)
 
 
 def test_lane_lights_and_radius(scene):

@@ -7,8 +7,9 @@ inputs:  # modules.batch.InputSpec: what the datamodule feeds (shared with it)
   causal_len: 15  # causal network history length H
   causal_interval: 2  # causal network interval I (dataset frames between window frames)
   future_steps: 15  # prediction horizon T (3 s at 5 Hz)
-  ego_features: goal  # goal | coordinate_only | explicit (Table 2 ego rows)
-  perturb_std: 2.0  # Table 2 "Data.Std" (m): applied by the datamodule, unused by the model
+  ego_dim: 7  # width of the ego vector (pipelines/features.py: 7 in every ego mode)
+  ego_mode: goal  # datamodule, Table 2 ego rows: goal (the paper's choice) | full | position
+  perturb_std: 2.0  # datamodule, Table 2 "Data.Std" (m)
   num_agents: 30
   agent_history: 12  # history frames for agents
   agent_feat_dim: 7
@@ -28,7 +29,7 @@ transformer:  # modules.scene_encoder.TransformerSpec: "General Transformer Para
 encoder:  # modules.scene_encoder.SceneEncoder
   local_layers: 6
   global_layers: 6
-  ego_dropout: 0.0  # Table 2 "Ego dropout": probability of zeroing the ego's own features (training)
+  ego_dropout: 0.0  # Table 2 "Ego dropout" (with ego_mode: full): P(zero a frame's ego input), training
 
 causal:  # modules.causal_network.CausalNetwork
   enabled: true  # false: Table 2 "w/o Causal" (the newest frame only)

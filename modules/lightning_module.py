@@ -1,0 +1,47 @@
+"""LightningModule: the PhysVarMix model, its loss and AdamW; logs every loss term per stage."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import lightning as L
+import torch
+
+from modules.batch import PhysVarMixBatch, select_targets
+from modules.losses import PhysVarMixLoss
+from modules.physvarmix import PhysVarMix, PhysVarMixOutput
+
+
+class PhysVarMixModule(L.LightningModule):
+    """Built from the model config (conf/model/physvarmix.yaml), e.g. by Hydra's `instantiate`: `loss` and
+    `optim` are this module's, every other section goes to `PhysVarMix`."""
+
+    def __init__(self, loss: Mapping[str, Any], optim: Mapping[str, Any], **model: Mapping[str, Any]) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = PhysVarMix(**model)
+        self.criterion = PhysVarMixLoss(**loss)
+        self.optim = dict(optim)
+
+    def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> PhysVarMixOutput:
+        return self.model(batch, generator)
+
+    def _step(self, batch: PhysVarMixBatch, stage: str) -> torch.Tensor:
+        output = self.model(batch)
+        target, target_mask, _ = select_targets(batch, self.model.per_position)
+        terms = self.criterion(output, target, target_mask)
+        batch_size = batch["frame_mask"].shape[0]
+        self.log_dict({f"{stage}/{name}": value for name, value in terms.items()}, batch_size=batch_size)
+        return terms["loss"]
+
+    def training_step(self, batch: PhysVarMixBatch, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "train")
+
+    def validation_step(self, batch: PhysVarMixBatch, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "val")
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.AdamW(
+            self.parameters(), lr=self.optim["lr"], weight_decay=self.optim["weight_decay"]
+        )

@@ -1,0 +1,219 @@
+"""The composed model, its config and its LightningModule on random tensors of the documented shapes."""
+
+from __future__ import annotations
+
+import lightning as L
+import pytest
+import torch
+from hydra.utils import instantiate
+from torch.utils.data import DataLoader
+
+from modules.batch import SCENE_KEYS, InputSpec, random_batch, select_targets
+from modules.lightning_module import PhysVarMixModule
+from modules.summary import compose_model_config
+from modules.summary import main as summary_main
+
+# Small widths, one layer per transformer, few entities: everything but the size test runs on this.
+TINY = [
+    "transformer.d_model=32",
+    "transformer.num_heads=4",
+    "transformer.dim_feedforward=64",
+    "transformer.dropout=0.0",
+    "encoder.local_layers=1",
+    "encoder.global_layers=1",
+    "causal.num_layers=1",
+    "inputs.causal_len=4",
+    "inputs.num_agents=5",
+    "inputs.agent_history=3",
+    "inputs.num_lanes=4",
+    "inputs.lane_points=6",
+    "inputs.num_crosswalks=3",
+    "inputs.crosswalk_points=5",
+]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors: on a shared 2-core machine a second intra-op thread costs far more than it gives."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def build(*overrides: str, seed: int = 0) -> tuple[PhysVarMixModule, InputSpec]:
+    config = compose_model_config([*TINY, *overrides])
+    torch.manual_seed(seed)
+    module = instantiate(config)
+    return module, module.model.inputs
+
+
+def batch_for(
+    spec: InputSpec, size: int = 3, seed: int = 0, per_position: bool = False
+) -> dict[str, torch.Tensor]:
+    return random_batch(spec, size, torch.Generator().manual_seed(seed), per_position=per_position)
+
+
+def loss_of(
+    module: PhysVarMixModule, batch: dict, generator: torch.Generator | None = None
+) -> dict[str, torch.Tensor]:
+    output = module.model(batch, generator)
+    target, target_mask, _ = select_targets(batch, module.model.per_position)
+    return module.criterion(output, target, target_mask)
+
+
+def test_parameter_count_matches_table_1(capsys: pytest.CaptureFixture[str]) -> None:
+    summary_main([])
+    total = int(capsys.readouterr().out.strip().splitlines()[-1].removeprefix("total_params="))
+    assert 2_250_000 <= total <= 2_750_000  # 2.5M +/- 10%
+
+
+def test_output_shapes_train_and_eval() -> None:
+    module, spec = build()
+    batch = batch_for(spec)
+    output = module.model(batch)
+    assert output.trajectories.shape == (3, 6, 15, 3) and output.states.shape == (3, 6, 15, 9)
+    assert output.probs.shape == (3, 6) and output.row_mask.all()
+    module.eval()
+    with torch.no_grad():
+        output = module.model(batch)
+    assert output.trajectories.shape == (3, 6, 15, 3) and torch.isfinite(output.states).all()
+
+
+def test_context_is_the_mean_in_training_and_the_newest_state_at_inference() -> None:
+    model = build()[0].model  # dropout 0: train and eval run the same arithmetic
+    embeddings = torch.randn(2, 4, 32, generator=torch.Generator().manual_seed(0))
+    frame_mask = torch.tensor([[False, True, True, True], [True] * 4])
+    hidden = model.causal_network(embeddings, frame_mask)
+    h, rows = model.context(embeddings, frame_mask)
+    assert torch.allclose(h[0], hidden[0, 1:].mean(0), atol=1e-6) and torch.allclose(h[1], hidden[1].mean(0))
+    model.eval()
+    h, rows = model.context(embeddings, frame_mask)
+    assert torch.allclose(h, hidden[:, -1], atol=1e-5) and rows.all()
+
+
+def frame_of(batch: dict[str, torch.Tensor], t: int) -> dict[str, torch.Tensor]:
+    """What a simulator step hands the model: frame t of the window (L = 1) and the current state."""
+    return {**{key: batch[key][:, t : t + 1] for key in SCENE_KEYS}, "ego_state0": batch["ego_state0"]}
+
+
+@pytest.mark.parametrize("interval", [1, 2])
+@pytest.mark.parametrize("padded", [0, 2])
+def test_incremental_inference_equals_full_recompute(interval: int, padded: int) -> None:
+    module, spec = build(f"inputs.causal_interval={interval}")
+    model = module.model.eval()
+    batch = batch_for(spec, size=2)
+    batch["frame_mask"][:] = True
+    batch["frame_mask"][:, :padded] = False  # the scene starts inside the window
+    between = batch_for(spec, size=2, seed=1)  # frames the simulator steps through between window frames
+    with torch.no_grad():
+        full = model(batch, torch.Generator().manual_seed(5))
+        cache = model.new_cache(2, batch["ego"])
+        for t in range(padded, spec.causal_len):
+            for _ in range(interval - 1 if t > padded else 0):
+                model.step(frame_of(between, t), cache)
+            incremental = model.step(frame_of(batch, t), cache, torch.Generator().manual_seed(5))
+    assert torch.allclose(incremental.mixture.mu, full.mixture.mu, atol=1e-5)
+    assert torch.allclose(incremental.mixture.pi, full.mixture.pi, atol=1e-6)
+    assert torch.allclose(incremental.trajectories, full.trajectories, atol=1e-3)
+
+
+def test_loss_decreases_when_training() -> None:
+    module, spec = build("optim.lr=1e-3")
+    batch = batch_for(spec, size=4)
+    optimizer = module.configure_optimizers()
+    losses = []
+    for step in range(8):
+        terms = loss_of(module, batch, torch.Generator().manual_seed(step))
+        optimizer.zero_grad()
+        terms["loss"].backward()
+        optimizer.step()
+        losses.append(terms["loss"].item())
+    assert all(torch.isfinite(torch.tensor(losses)))
+    assert sum(losses[-3:]) / 3 < 0.9 * sum(losses[:3]) / 3
+
+
+def test_gradients_reach_every_parameter_through_the_batched_mpc() -> None:
+    module, spec = build("encoder.ego_dropout=0.0")
+    terms = loss_of(module, batch_for(spec))
+    terms["loss"].backward()
+    missing = [name for name, p in module.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert not missing
+    # the position loss alone reaches the mode means through NMS sampling and the MPC's implicit gradient
+    module.zero_grad()
+    terms = loss_of(module, batch_for(spec))
+    terms["pos"].backward()
+    assert module.model.head.mu.weight.grad.abs().sum() > 0
+    assert module.model.scene_encoder.lane.embed[0].weight.grad.abs().sum() > 0
+
+
+def test_deterministic_under_a_seed() -> None:
+    first, spec = build(seed=1)
+    second, _ = build(seed=1)
+    batch = batch_for(spec)
+    a = loss_of(first, batch, torch.Generator().manual_seed(3))
+    b = loss_of(second, batch, torch.Generator().manual_seed(3))
+    assert all(torch.equal(a[name], b[name]) for name in a)
+
+
+def test_per_position_training_predicts_every_frame() -> None:
+    module, spec = build("causal.train_aggregation=per_position")
+    batch = batch_for(spec, per_position=True)
+    output = module.model(batch)
+    assert output.trajectories.shape[0] == 3 * spec.causal_len
+    assert torch.equal(output.row_mask, batch["frame_mask"].flatten())
+    loss_of(module, batch)["loss"].backward()
+    module.eval()
+    with torch.no_grad():
+        assert module.model(batch).trajectories.shape[0] == 3  # inference: the newest frame
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["inputs.ego_mode=full", "encoder.ego_dropout=0.5"],
+        ["inputs.ego_dim=3"],
+        ["causal.enabled=false"],
+        ["mpc.enabled=false"],
+        ["sector.enabled=false"],
+        ["sector.mode=per_step"],
+        ["nms.enabled=false"],
+        ["head.latent=false"],
+        ["loss.aux_weight=0", "optim.weight_decay=0"],
+    ],
+    ids=lambda o: ",".join(o),
+)
+def test_table_2_switches_run(overrides: list[str]) -> None:
+    module, spec = build(*overrides)
+    batch = batch_for(spec, size=2)
+    terms = loss_of(module, batch)
+    assert all(torch.isfinite(value) for value in terms.values())
+    terms["loss"].backward()
+
+
+def test_causal_switch_off_uses_only_the_newest_frame() -> None:
+    module, spec = build("causal.enabled=false")
+    model = module.model.eval()
+    batch = batch_for(spec, size=2)
+    older = dict(batch, agents=batch["agents"].clone())
+    older["agents"][:, :-1] += 10.0
+    with torch.no_grad():
+        a, b = model(batch, torch.Generator().manual_seed(0)), model(older, torch.Generator().manual_seed(0))
+    assert model.causal_network is None and torch.equal(a.mixture.mu, b.mixture.mu)
+
+
+def test_lightning_fast_dev_run() -> None:
+    module, spec = build()
+    loader = DataLoader([batch_for(spec, size=2, seed=s) for s in range(2)], batch_size=None)
+    trainer = L.Trainer(
+        fast_dev_run=True,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
+    trainer.fit(module, train_dataloaders=loader, val_dataloaders=loader)
+    logged = set(trainer.callback_metrics)
+    for stage in ("train", "val"):
+        assert {f"{stage}/{name}" for name in ("loss", "pos", "yaw", "unc", "kl", "aux")} <= logged
