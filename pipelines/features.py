@@ -115,8 +115,10 @@ class FeatureConfig:
     max_agents: int = 30
     agent_radius_m: float = 50.0
     max_lanes: int = 30
+    lane_points: int = 20
     lane_radius_m: float = 35.0
     max_crosswalks: int = 12
+    crosswalk_points: int = 13
     crosswalk_radius_m: float = 35.0
     future_steps: int = 15
     future_stride: int = 2  # stored frames per future step (10 Hz -> 5 Hz)
@@ -203,8 +205,8 @@ def _nearest(polylines_in_frame: np.ndarray, radius: float, count: int) -> tuple
 
 
 def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]:
-    n, p = len(frames), scene.lanes.shape[1] if scene.lanes.ndim == 3 else 0
-    feats = np.zeros((n, cfg.max_lanes, max(p, 1), 10), np.float32)
+    n, p = len(frames), cfg.lane_points
+    feats = np.zeros((n, cfg.max_lanes, p, 10), np.float32)
     mask = np.zeros((n, cfg.max_lanes), bool)
     if len(scene.lanes) == 0:
         return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.zeros(feats.shape[:3], bool)}
@@ -221,8 +223,7 @@ def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]
 
 
 def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:
-    n = len(origin)
-    q = scene.crosswalks.shape[1] if scene.crosswalks.ndim == 3 and len(scene.crosswalks) else 1
+    n, q = len(origin), cfg.crosswalk_points
     feats = np.zeros((n, cfg.max_crosswalks, q, 5), np.float32)
     mask = np.zeros((n, cfg.max_crosswalks), bool)
     if len(scene.crosswalks):

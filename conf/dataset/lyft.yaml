@@ -6,3 +6,5 @@ label_threshold: 0.5      # l5kit's agent filter: keep agents whose real-class p
 map_path: ${.root}/semantic_map/semantic_map.pb
 meta_path: ${.root}/meta.json
 allow_missing_map: false  # true: convert with empty map polylines (and a warning) when the map is absent
+train_split: train        # the splits training reads from the shards
+val_split: validate

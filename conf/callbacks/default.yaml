@@ -1,0 +1,13 @@
+checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${hydra:runtime.output_dir}/checkpoints
+  monitor: val/loss
+  mode: min
+  save_last: true
+  save_top_k: 1
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step
+progress:
+  _target_: lightning.pytorch.callbacks.TQDMProgressBar
+  refresh_rate: 5

@@ -1,0 +1,13 @@
+# datamodules.shard_datamodule.ShardDataModule: streams data/shards/<dataset>/<split>.
+_target_: datamodules.shard_datamodule.ShardDataModule
+shards_dir: ${paths.shards_dir}/${dataset.name}
+train_split: ${dataset.train_split}
+val_split: ${dataset.val_split}
+features: ${features}
+inputs: ${model.inputs}   # causal window, ego mode and perturbation std come from the model's input spec
+global_batch_size: 16     # over all devices; the per-device batch is this / world size
+num_workers: 0
+seed: ${seed}
+sample_stride: 2          # every 2nd frame ends a training window
+val_sample_stride: 25
+pin_memory: false

@@ -1,0 +1,25 @@
+# python train.py [dataset=lyft|nuplan] [trainer=cpu|gpu|ddp_cpu|ddp_4gpu] [logger=wandb|csv] [experiment=...]
+defaults:
+  - dataset: lyft
+  - features: default
+  - model: physvarmix
+  - datamodule: shards
+  - trainer: cpu
+  - logger: wandb
+  - callbacks: default
+  - paths: default
+  - _self_
+  - optional experiment: null
+
+task_name: train
+seed: 0
+ckpt_path: null           # a checkpoint to resume from
+
+hydra:
+  run:
+    dir: ${paths.output_dir}/${task_name}/${dataset.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${paths.output_dir}/${task_name}_multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,63 @@
+"""LightningDataModule over the Parquet shards of one dataset (``make preprocess`` output)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+from torch.utils.data.dataloader import default_collate
+
+from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
+from pipelines.features import FeatureConfig
+
+
+class ShardDataModule(L.LightningDataModule):
+    """Training windows with the ego perturbation, validation windows without; global batch fixed in config.
+
+    The per-device batch is ``global_batch_size / world_size`` (an error if it does not divide), so a run on
+    4 GPUs x 5 nodes sees the same batches per step as the paper's configuration whatever the cluster.
+    """
+
+    def __init__(self, shards_dir: str, train_split: str, val_split: str, features: dict, inputs: dict,
+                 global_batch_size: int = 32, num_workers: int = 0, seed: int = 0, sample_stride: int = 1,
+                 val_sample_stride: int = 5, pin_memory: bool = True):
+        super().__init__()
+        self.shards_dir = Path(shards_dir)
+        self.train_split, self.val_split = train_split, val_split
+        self.feature_config = FeatureConfig(
+            history_frames=features["history_frames"], max_agents=features["max_agents"],
+            agent_radius_m=features["agent_radius_m"], max_lanes=features["max_lanes"],
+            lane_points=features["lane_points"], lane_radius_m=features["lane_radius_m"],
+            max_crosswalks=features["max_crosswalks"], crosswalk_points=features["crosswalk_points"],
+            crosswalk_radius_m=features["crosswalk_radius_m"], future_steps=inputs["future_steps"],
+            future_stride=round(features["future_step_s"] * features["frame_rate_hz"]),
+            causal_len=inputs["causal_len"], causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"])
+        self.lane_points, self.crosswalk_points = features["lane_points"], features["crosswalk_points"]
+        self.perturb_std = float(inputs["perturb_std"])
+        self.global_batch_size, self.num_workers, self.seed = global_batch_size, num_workers, seed
+        self.sample_stride, self.val_sample_stride, self.pin_memory = sample_stride, val_sample_stride, pin_memory
+        self.batch_size = global_batch_size
+
+    def setup(self, stage: str | None = None) -> None:
+        world = self.trainer.world_size if self.trainer is not None else 1
+        if self.global_batch_size % world:
+            raise ValueError(f"global_batch_size {self.global_batch_size} is not divisible by the world size {world}")
+        self.batch_size = self.global_batch_size // world
+
+    def _dataset(self, split: str, train: bool) -> ShardWindowDataset:
+        return ShardWindowDataset(
+            str(self.shards_dir / split), self.feature_config, self.perturb_std if train else 0.0,
+            self.lane_points, self.crosswalk_points, shuffle=train, seed=self.seed,
+            sample_stride=self.sample_stride if train else self.val_sample_stride)
+
+    def _loader(self, split: str, train: bool) -> EpochDataLoader:
+        start = self.trainer.current_epoch if (train and self.trainer is not None) else 0
+        return EpochDataLoader(self._dataset(split, train), batch_size=self.batch_size, num_workers=self.num_workers,
+                               collate_fn=default_collate, pin_memory=self.pin_memory, drop_last=train,
+                               start_epoch=start)
+
+    def train_dataloader(self) -> EpochDataLoader:
+        return self._loader(self.train_split, train=True)
+
+    def val_dataloader(self) -> EpochDataLoader:
+        return self._loader(self.val_split, train=False)

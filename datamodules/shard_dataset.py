@@ -1,0 +1,126 @@
+"""Stream causal-window samples from Parquet shards, split exactly over DDP ranks and dataloader workers.
+
+Every sample is (part file, scene, end frame t). The epoch's sample list is the parts in an epoch-seeded
+order, each part's samples in order; rank r, worker w of W workers gets one contiguous slice of equal length
+(the remainder, fewer than ranks x workers samples, is dropped, like DistributedSampler(drop_last=True)),
+so every kept sample is seen exactly once per epoch over all ranks, each worker reads only the parts its
+slice touches, and all ranks yield the same number of batches (no DDP hang). Shuffling is epoch-seeded:
+the order of the parts and the order of the samples inside each part (a shuffle buffer one part long).
+Each sample's perturbation noise comes from a generator seeded by (seed, epoch, part, scene, t), so the
+samples are identical whatever the number of workers; only their grouping into batches depends on it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from pipelines.features import FeatureConfig, build_sample
+from pipelines.shard_reader import MapArrays, load_maps, part_names, read_part
+
+
+@dataclass(frozen=True)
+class SampleIndex:
+    """The samples of one split: for each part, its scenes' ids and end frames."""
+
+    parts: tuple[str, ...]
+    scene_ids: tuple[tuple[str, ...], ...]
+    frames: tuple[tuple[int, ...], ...]  # frames per scene, aligned with scene_ids
+
+    @classmethod
+    def scan(cls, split_dir: Path) -> SampleIndex:
+        parts = tuple(part_names(split_dir))
+        ids, frames = [], []
+        for name in parts:
+            table = pq.read_table(split_dir / "scenes" / name, columns=["scene_id", "num_frames"])
+            ids.append(tuple(table.column("scene_id").to_pylist()))
+            frames.append(tuple(table.column("num_frames").to_pylist()))
+        if not parts:
+            raise ValueError(f"{split_dir}: no shards (run `make preprocess` first)")
+        return cls(parts, tuple(ids), tuple(frames))
+
+
+def distributed_slot() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+class ShardWindowDataset(IterableDataset):
+    """Causal-window samples of one split as dicts of numpy arrays (collated by the DataLoader)."""
+
+    def __init__(self, split_dir: str, features: FeatureConfig, perturb_std: float, lane_points: int,
+                 crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1):
+        self.split_dir = Path(split_dir)
+        self.features = features
+        self.perturb_std = perturb_std
+        self.lane_points, self.crosswalk_points = lane_points, crosswalk_points
+        self.shuffle, self.seed = shuffle, seed
+        self.sample_stride = sample_stride
+        self.index = SampleIndex.scan(self.split_dir)
+        self.epoch = 0
+        self._maps: dict[str, MapArrays] | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _end_frames(self, num_frames: int) -> range:
+        return range(0, max(num_frames - self.features.future_stride, 0), self.sample_stride)
+
+    def epoch_samples(self) -> list[tuple[int, int, int]]:
+        """(part, scene, t) in this epoch's order."""
+        rng = np.random.default_rng([self.seed, self.epoch])
+        order = rng.permutation(len(self.index.parts)) if self.shuffle else np.arange(len(self.index.parts))
+        out = []
+        for p in order:
+            part = [(int(p), s, t) for s, n in enumerate(self.index.frames[p]) for t in self._end_frames(n)]
+            out += [part[i] for i in rng.permutation(len(part))] if self.shuffle else part
+        return out
+
+    def __len__(self) -> int:
+        """Samples one rank yields per epoch (all its workers together)."""
+        return len(self.epoch_samples()) // distributed_slot()[1]
+
+    def my_samples(self) -> list[tuple[int, int, int]]:
+        """This rank's and worker's contiguous slice of the epoch (worker slices differ by at most one)."""
+        rank, world = distributed_slot()
+        info = get_worker_info()
+        workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
+        samples = self.epoch_samples()
+        per_rank = len(samples) // world
+        base = rank * per_rank
+        return samples[base + per_rank * worker // workers: base + per_rank * (worker + 1) // workers]
+
+    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+        if self._maps is None:
+            self._maps = load_maps(self.split_dir.parent, self.lane_points, self.crosswalk_points)
+        loaded_part, scenes = -1, []
+        for part, scene, t in self.my_samples():
+            if part != loaded_part:
+                scenes = [s for _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
+                loaded_part = part
+            rng = np.random.default_rng([self.seed, self.epoch, part, scene, t])
+            yield build_sample(scenes[scene], t, self.features, self.perturb_std, rng)
+
+
+class EpochDataLoader(DataLoader):
+    """A DataLoader that tells its IterableDataset the epoch each time an epoch's iteration starts.
+
+    Lightning only calls ``set_epoch`` on samplers; worker processes are created when iteration starts, so
+    setting the epoch here reaches every worker's copy of the dataset.
+    """
+
+    def __init__(self, *args, start_epoch: int = 0, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._next_epoch = start_epoch
+
+    def __iter__(self):
+        self.dataset.set_epoch(self._next_epoch)
+        self._next_epoch += 1
+        return super().__iter__()

@@ -1,0 +1,48 @@
+"""``python train.py``: train PhysVarMix on the shards of a dataset (Hydra; see conf/train.yaml).
+
+Builds the datamodule, the LightningModule, the logger and callbacks from the config, saves the resolved
+config in the run folder, trains, and prints the run folder as the last line.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+import lightning as L
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+
+def train(cfg: DictConfig) -> Path:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    L.seed_everything(cfg.seed, workers=True)
+    shards = Path(cfg.datamodule.shards_dir)
+    if not (shards / cfg.datamodule.train_split).is_dir():
+        raise FileNotFoundError(f"no shards at {shards / cfg.datamodule.train_split}: run `make preprocess` first")
+    datamodule = instantiate(cfg.datamodule, _convert_="all")
+    model = instantiate(cfg.model, _convert_="all")
+    logger = instantiate(cfg.logger)
+    callbacks = [instantiate(c) for c in cfg.callbacks.values()]
+    trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks, default_root_dir=str(run_dir))
+    if trainer.is_global_zero:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        OmegaConf.save(cfg, run_dir / "config_resolved.yaml", resolve=True)
+    trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.ckpt_path)
+    return run_dir
+
+
+@hydra.main(config_path="conf", config_name="train", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        run_dir = train(cfg)
+    except FileNotFoundError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+    print(run_dir)
+
+
+if __name__ == "__main__":
+    main()
