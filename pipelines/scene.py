@@ -116,3 +116,9 @@ def resample_polyline(points: np.ndarray, count: int) -> np.ndarray:
         return np.repeat(points[:1], count, axis=0)
     t = np.linspace(0.0, s[-1], count)
     return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
+
+
+def min_scene_frames(features: dict) -> int:
+    """Frames a scene needs to give one sample with a full agent history and a full future."""
+    frames_per_step = round(features["future_step_s"] * features["frame_rate_hz"])
+    return features["history_frames"] + features["future_steps"] * frames_per_step

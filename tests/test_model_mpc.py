@@ -13,13 +13,7 @@ from modules.mpc import MPCConfig, MPCSmoother, cost, random_references, residua
 CONFIG = MPCConfig()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny tensors: on a shared 2-core machine a second intra-op thread costs far more than it gives."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def paper_step(state: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pipelines.lyft.reader import LyftZarr, read_block, read_world_to_ecef
 from pipelines.lyft.semantic_map import LyftMap, read_semantic_map
-from pipelines.scene import MapRecord, SceneRecord
+from pipelines.scene import MapRecord, SceneRecord, min_scene_frames
 from pipelines.units import MAP_SPLIT, Unit, quick_fingerprint
 
 log = logging.getLogger(__name__)
@@ -27,10 +27,6 @@ class LyftDataset:
         if not self.map_path.is_file() and not cfg.get("allow_missing_map", False):
             raise ValueError(f"missing map: no semantic map at {self.map_path} "
                              "(set dataset.allow_missing_map=true to convert without map polylines)")
-
-    def min_frames(self) -> int:
-        steps_per_target = round(self.features["future_step_s"] * self.features["frame_rate_hz"])
-        return self.features["history_frames"] + self.features["future_steps"] * steps_per_target
 
     def plan(self) -> tuple[list[Unit], list[tuple[str, str, str]]]:
         """Units (the map, then scene blocks of every split) and (split, source, reason) for unusable sources."""
@@ -59,7 +55,7 @@ class LyftDataset:
                              self.features["crosswalk_points"])
         store = LyftZarr.open(Path(unit.source))
         return read_block(store, unit.params, lyft_map, unit.split, self.cfg["label_threshold"],
-                          self.min_frames())
+                          min_scene_frames(self.features))
 
     def sources(self, split: str) -> list[Path]:
         """The release files a split's shards come from (the maps 'split': map and meta.json)."""

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pipelines.nuplan.map_reader import read_map, resolve_map
 from pipelines.nuplan.reader import read_log
-from pipelines.scene import MapRecord, SceneRecord
+from pipelines.scene import MapRecord, SceneRecord, min_scene_frames
 from pipelines.units import MAP_SPLIT, Unit, quick_fingerprint
 
 log = logging.getLogger(__name__)
@@ -42,10 +42,6 @@ class NuplanDataset:
         self.cfg, self.features = cfg, features
         self.root = Path(cfg["root"])
         self.maps_root = Path(cfg["maps_root"])
-
-    def min_frames(self) -> int:
-        steps_per_target = round(self.features["future_step_s"] * self.features["frame_rate_hz"])
-        return self.features["history_frames"] + self.features["future_steps"] * steps_per_target
 
     def split_dir(self, split: str) -> Path:
         return self.root / "nuplan-v1.1" / "splits" / split
@@ -87,7 +83,7 @@ class NuplanDataset:
 
     def read_unit(self, unit: Unit) -> tuple[list[SceneRecord], list[tuple[str, str]]]:
         records, skipped, _ = read_log(Path(unit.source), unit.split, self.features["frame_rate_hz"],
-                                       self.min_frames())
+                                       min_scene_frames(self.features))
         return records, skipped
 
     def sources(self, split: str) -> list[Path]:
