@@ -1,0 +1,47 @@
+"""Every config group option composes, and the objects they name instantiate."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose_with(name: str, overrides: list[str], hydra_config: bool = False):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name=name, overrides=overrides, return_hydra_config=hydra_config)
+
+
+@pytest.mark.parametrize("launcher", ["slurm", "submitit_slurm"])
+def test_preprocess_runs_as_a_slurm_job_array(launcher):
+    cfg = compose_with("preprocess", [f"hydra/launcher={launcher}", "shard_index=3", "num_shards=8"],
+                       hydra_config=True)
+    assert cfg.hydra.launcher._target_.endswith("SlurmLauncher")
+    assert cfg.shard_index == 3 and cfg.num_shards == 8
+
+
+@pytest.mark.parametrize("dataset", ["lyft", "nuplan"])
+def test_preprocess_dataset_options(dataset):
+    cfg = compose_with("preprocess", [f"dataset={dataset}"])
+    assert cfg.dataset.name == dataset and cfg.dataset.splits
+
+
+@pytest.mark.parametrize("trainer", sorted(p.stem for p in (CONF / "trainer").glob("*.yaml")))
+def test_every_trainer_composes(trainer):
+    cfg = compose_with("train", [f"trainer={trainer}"])
+    assert cfg.trainer._target_ == "lightning.pytorch.Trainer"
+    if trainer == "ddp_4gpu":
+        assert (cfg.trainer.devices, cfg.trainer.num_nodes, cfg.trainer.strategy) == (4, 5, "ddp")
+        assert cfg.trainer.precision == "bf16-mixed"
+
+
+@pytest.mark.parametrize("dataset", ["lyft", "nuplan"])
+def test_datamodule_and_model_instantiate(dataset, tmp_path):
+    cfg = compose_with("train", [f"dataset={dataset}", f"paths.shards_dir={tmp_path}"])
+    assert cfg.datamodule.shards_dir == f"{tmp_path}/{dataset}"
+    model = instantiate(cfg.model, _convert_="all")
+    assert sum(p.numel() for p in model.parameters()) > 2_000_000
