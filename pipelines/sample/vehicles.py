@@ -23,6 +23,7 @@ APPROACH_LENGTH = 45.0  # the connector is chosen, and lane changes stop, this f
 STOP_MARGIN = 1.0  # front bumper stops this far before the stop line
 YELLOW_DECEL = 3.0  # a vehicle that would need harder braking than this at yellow goes on
 SPLIT_ZONE = 15.0  # connectors leaving the same lane are treated as one lane for this long
+LANE_OFFSETS = np.array([rn.lane_offset(i) for i in range(rn.LANES_PER_DIRECTION)])
 
 
 @dataclass(frozen=True)
@@ -110,14 +111,13 @@ class VehicleFleet:
         self.u = np.zeros(count)
         self.conn = np.full(count, -1)
         self.s = np.zeros(count)
-        self.lane = np.where(self.is_cyclist, rn.LANES_PER_DIRECTION - 1, rng.integers(0, 2, count))
+        self.lane = np.zeros(count, int)
         self.v = np.zeros(count)
         self.acc = np.zeros(count)
         self.lc_from = np.full(count, -1)
         self.lc_t = np.zeros(count)
         self.next_conn = np.full(count, -1)
         self.latch = np.zeros(count, int)  # 0 none, 1 stop, 2 go (yellow decision)
-        order = rng.permutation(count)
         slots = []
         for k, way in enumerate(self.ways):
             for lane in range(rn.LANES_PER_DIRECTION):
@@ -127,15 +127,10 @@ class VehicleFleet:
                     u += rng.uniform(16.0, 26.0)
         if len(slots) < count:
             raise ValueError(f"{count} vehicles do not fit on the sample city's {len(slots)} lane slots")
-        chosen = rng.choice(len(slots), size=count, replace=False)
-        lane_for = {}
-        for i, slot in zip(order, chosen, strict=True):
+        for i, slot in enumerate(rng.choice(len(slots), size=count, replace=False)):
             k, lane, u = slots[slot]
-            if self.is_cyclist[i]:
-                lane = rn.LANES_PER_DIRECTION - 1
-            lane_for[i] = (k, lane, u)
-        for i, (k, lane, u) in lane_for.items():
-            self.way[i], self.lane[i], self.u[i] = k, lane, u
+            self.way[i], self.u[i] = k, u
+            self.lane[i] = rn.LANES_PER_DIRECTION - 1 if self.is_cyclist[i] else lane  # cyclists keep right
         self._separate_initial_overlaps()
 
     def _separate_initial_overlaps(self) -> None:
@@ -159,7 +154,7 @@ class VehicleFleet:
     # ---------------------------------------------------------------------------------------- queries
     def lateral(self) -> np.ndarray:
         """Current lateral offset from the reference line (lane-change profile included)."""
-        off = np.array([rn.lane_offset(i) for i in range(rn.LANES_PER_DIRECTION)])
+        off = LANE_OFFSETS
         lat = off[self.lane]
         changing = self.lc_from >= 0
         w = 0.5 * (1 - np.cos(np.pi * np.clip(self.lc_t / LANE_CHANGE_S, 0, 1)))
@@ -174,7 +169,7 @@ class VehicleFleet:
         lat = self.lateral()
         lat_rate = np.zeros(n)
         changing = self.lc_from >= 0
-        off = np.array([rn.lane_offset(i) for i in range(rn.LANES_PER_DIRECTION)])
+        off = LANE_OFFSETS
         phase = np.clip(self.lc_t / LANE_CHANGE_S, 0, 1)
         lat_rate[changing] = ((off[self.lane] - off[np.maximum(self.lc_from, 0)]) * 0.5 * np.pi / LANE_CHANGE_S
                               * np.sin(np.pi * phase))[changing]
