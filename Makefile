@@ -28,8 +28,13 @@ $(SAMPLE): | $(STAMP)
 preprocess: $(STAMP) | $(SAMPLE) ## convert both sample datasets to Parquet shards in data/shards (Hydra overrides: ARGS="...")
 	$(PY) -m pipelines.preprocess $(ARGS)
 
-train: $(STAMP) ## train PhysVarMix (not implemented yet: issue 5)
-	@echo "train: not implemented yet (issue 5)"; exit 2
+SHARDS := data/shards/lyft/train/manifest.json
+
+$(SHARDS): | $(SAMPLE)
+	$(PY) -m pipelines.preprocess
+
+train: $(STAMP) | $(SHARDS) ## train PhysVarMix on the Lyft sample shards on the CPU (Hydra overrides: ARGS="...")
+	$(PY) train.py $(ARGS)
 
 evaluate: $(STAMP) ## closed-loop evaluation (not implemented yet: issue 6)
 	@echo "evaluate: not implemented yet (issue 6)"; exit 2

@@ -11,13 +11,14 @@ from pathlib import Path
 
 import hydra
 import lightning as L
-from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
+from lightning.pytorch.loggers import WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
 
 def train(cfg: DictConfig) -> Path:
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    """Train as configured; returns the run folder (``paths.run_dir``)."""
+    run_dir = Path(cfg.paths.run_dir)
     L.seed_everything(cfg.seed, workers=True)
     shards = Path(cfg.datamodule.shards_dir)
     if not (shards / cfg.datamodule.train_split).is_dir():
@@ -31,6 +32,8 @@ def train(cfg: DictConfig) -> Path:
         run_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, run_dir / "config_resolved.yaml", resolve=True)
     trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.ckpt_path)
+    if isinstance(logger, WandbLogger) and trainer.is_global_zero:
+        logger.experiment.finish()  # flushes the offline run folder (summary, history) before we return
     return run_dir
 
 

@@ -24,11 +24,16 @@ class ShardDataModule(L.LightningDataModule):
         super().__init__()
         self.shards_dir = Path(shards_dir)
         self.train_split, self.val_split = train_split, val_split
+        for key, model_key in (("lane_points", "lane_points"), ("crosswalk_points", "crosswalk_points")):
+            if features[key] != inputs[model_key]:
+                raise ValueError(f"the shards store {features[key]} {key} per polyline but the model expects "
+                                 f"{inputs[model_key]} (model.inputs.{model_key})")
+        # Counts and the window come from the model's input spec, radii and rates from the feature config.
         self.feature_config = FeatureConfig(
-            history_frames=features["history_frames"], max_agents=features["max_agents"],
-            agent_radius_m=features["agent_radius_m"], max_lanes=features["max_lanes"],
+            history_frames=inputs["agent_history"], max_agents=inputs["num_agents"],
+            agent_radius_m=features["agent_radius_m"], max_lanes=inputs["num_lanes"],
             lane_points=features["lane_points"], lane_radius_m=features["lane_radius_m"],
-            max_crosswalks=features["max_crosswalks"], crosswalk_points=features["crosswalk_points"],
+            max_crosswalks=inputs["num_crosswalks"], crosswalk_points=features["crosswalk_points"],
             crosswalk_radius_m=features["crosswalk_radius_m"], future_steps=inputs["future_steps"],
             future_stride=round(features["future_step_s"] * features["frame_rate_hz"]),
             causal_len=inputs["causal_len"], causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"])

@@ -17,12 +17,16 @@ class PhysVarMixModule(L.LightningModule):
     """Built from the model config (conf/model/physvarmix.yaml), e.g. by Hydra's `instantiate`: `loss` and
     `optim` are this module's, every other section goes to `PhysVarMix`."""
 
-    def __init__(self, loss: Mapping[str, Any], optim: Mapping[str, Any], **model: Mapping[str, Any]) -> None:
+    def __init__(self, loss: Mapping[str, Any], optim: Mapping[str, Any], max_nonfinite_in_a_row: int = 20,
+                 **model: Mapping[str, Any]) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.model = PhysVarMix(**model)
         self.criterion = PhysVarMixLoss(**loss)
         self.optim = dict(optim)
+        self.max_nonfinite_in_a_row = max_nonfinite_in_a_row
+        self.nonfinite_total = 0
+        self.nonfinite_in_a_row = 0
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> PhysVarMixOutput:
         return self.model(batch, generator)
@@ -35,8 +39,18 @@ class PhysVarMixModule(L.LightningModule):
         self.log_dict({f"{stage}/{name}": value for name, value in terms.items()}, batch_size=batch_size)
         return terms["loss"]
 
-    def training_step(self, batch: PhysVarMixBatch, batch_idx: int) -> torch.Tensor:
-        return self._step(batch, "train")
+    def training_step(self, batch: PhysVarMixBatch, batch_idx: int) -> torch.Tensor | None:
+        """A non-finite loss skips the step (returning None: no backward, no optimiser step) and is counted;
+        ``max_nonfinite_in_a_row`` of them in a row stop the run with a clear message."""
+        loss = self._step(batch, "train")
+        finite = bool(torch.isfinite(loss))
+        self.nonfinite_total += not finite
+        self.nonfinite_in_a_row = 0 if finite else self.nonfinite_in_a_row + 1
+        self.log("train/nonfinite_steps", float(self.nonfinite_total), batch_size=batch["frame_mask"].shape[0])
+        if self.nonfinite_in_a_row >= self.max_nonfinite_in_a_row:
+            raise FloatingPointError(f"{self.nonfinite_in_a_row} training steps in a row had a non-finite loss "
+                                     f"(the last at batch {batch_idx}): lower optim.lr or check the data")
+        return loss if finite else None
 
     def validation_step(self, batch: PhysVarMixBatch, batch_idx: int) -> torch.Tensor:
         return self._step(batch, "val")

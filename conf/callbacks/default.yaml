@@ -1,6 +1,6 @@
 checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
-  dirpath: ${hydra:runtime.output_dir}/checkpoints
+  dirpath: ${paths.run_dir}/checkpoints
   monitor: val/loss
   mode: min
   save_last: true

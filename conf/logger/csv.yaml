@@ -1,3 +1,3 @@
 _target_: lightning.pytorch.loggers.CSVLogger
-save_dir: ${hydra:runtime.output_dir}
+save_dir: ${paths.run_dir}
 name: csv

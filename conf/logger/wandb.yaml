@@ -3,7 +3,7 @@ _target_: lightning.pytorch.loggers.WandbLogger
 project: physvarmix
 entity: null
 mode: offline
-save_dir: ${hydra:runtime.output_dir}
+save_dir: ${paths.run_dir}
 tags:
   - ${dataset.name}
 log_model: false

@@ -2,6 +2,7 @@
 # the paper's hyper-parameter table unless a comment says otherwise (the reasons are in docs/paper-notes.md).
 # Table 2 (ablations) as overrides: docs/paper-notes.md, "Table 2 switches".
 _target_: modules.lightning_module.PhysVarMixModule
+max_nonfinite_in_a_row: 20  # non-finite losses skip their step; this many in a row stop the run
 
 inputs:  # modules.batch.InputSpec: what the datamodule feeds (shared with it)
   causal_len: 15  # causal network history length H

@@ -1,0 +1,95 @@
+"""train.py end to end on preprocessed samples: both datasets, wandb offline, resume, non-finite losses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from preprocess_helpers import preprocess_config
+
+from modules.summary import compose_model_config
+from pipelines.preprocess import run
+from pipelines.sample.generate import SampleOptions, generate
+from train import train
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+# Small widths and one layer per transformer; the input shapes stay those of the shards.
+TINY_MODEL = ["model.transformer.d_model=32", "model.transformer.num_heads=4", "model.transformer.dim_feedforward=32",
+              "model.encoder.local_layers=1", "model.encoder.global_layers=1", "model.causal.num_layers=1",
+              "model.inputs.causal_len=3", "model.mpc.iterations=2"]
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("train_data")
+    generate(SampleOptions(lyft_train_scenes=2, lyft_validate_scenes=1, nuplan_logs=1, nuplan_scenes_per_log=5,
+                           out=root / "sample"), progress=False)
+    for name in ("lyft", "nuplan"):
+        cfg = preprocess_config(f"dataset={name}", f"dataset.root={root / 'sample' / name}",
+                                f"out_dir={root / 'shards'}")
+        if name == "nuplan":
+            cfg.dataset.maps_root = str(root / "sample" / name / "maps")
+        assert run(cfg) == 0
+    return root / "shards"
+
+
+def train_config(shards: Path, run_dir: Path, *overrides: str):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="train", overrides=[
+            f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "datamodule.global_batch_size=2",
+            "datamodule.sample_stride=40", "trainer.limit_val_batches=1",
+            *TINY_MODEL, *overrides])
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("dataset", ["lyft", "nuplan"])
+def test_fast_dev_run(shards, tmp_path, dataset):
+    cfg = train_config(shards, tmp_path, f"dataset={dataset}", "logger=csv", "+trainer.fast_dev_run=true")
+    assert train(cfg) == tmp_path
+    assert (tmp_path / "config_resolved.yaml").is_file()
+
+
+def test_wandb_offline_run_holds_the_metrics_and_checkpoints(shards, tmp_path):
+    cfg = train_config(shards, tmp_path, "trainer.max_steps=2", "trainer.val_check_interval=2",
+                       "trainer.log_every_n_steps=1")
+    train(cfg)
+    runs = list((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1
+    (records,) = runs[0].glob("*.wandb")  # the offline run's record log (protobuf): metric keys appear verbatim
+    data = records.read_bytes()
+    for key in (b"train/loss", b"train/kl", b"val/loss"):
+        assert key in data, key
+    assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_resume_continues_the_step_count(shards, tmp_path):
+    first = train_config(shards, tmp_path / "a", "logger=csv", "trainer.max_steps=2", "trainer.val_check_interval=2")
+    train(first)
+    ckpt = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    assert torch.load(ckpt, weights_only=False)["global_step"] == 2
+    second = train_config(shards, tmp_path / "b", "logger=csv", "trainer.max_steps=4", "trainer.val_check_interval=2",
+                          f"ckpt_path={ckpt}")
+    train(second)
+    assert torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 4
+
+
+def test_non_finite_losses_are_skipped_then_stop_the_run(monkeypatch):
+    overrides = [o.removeprefix("model.") for o in TINY_MODEL] + ["max_nonfinite_in_a_row=3"]
+    module = instantiate(compose_model_config(overrides), _convert_="all")
+    monkeypatch.setattr(module, "_step", lambda batch, stage: torch.tensor(float("nan")))
+    monkeypatch.setattr(module, "log", lambda *args, **kwargs: None)
+    batch = {"frame_mask": torch.ones(2, 3, dtype=torch.bool)}
+    assert module.training_step(batch, 0) is None and module.training_step(batch, 1) is None
+    with pytest.raises(FloatingPointError, match="3 training steps in a row had a non-finite loss"):
+        module.training_step(batch, 2)
+    assert module.nonfinite_total == 3
