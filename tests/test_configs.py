@@ -45,3 +45,24 @@ def test_datamodule_and_model_instantiate(dataset, tmp_path):
     assert cfg.datamodule.shards_dir == f"{tmp_path}/{dataset}"
     model = instantiate(cfg.model, _convert_="all")
     assert sum(p.numel() for p in model.parameters()) > 2_000_000
+
+
+EXPERIMENTS = sorted(str(p.relative_to(CONF / "experiment").with_suffix("")) for p in
+                     (CONF / "experiment").rglob("*.yaml") if "ring_road" not in p.parts)
+
+
+def test_all_thirteen_table_2_rows_exist():
+    assert sum(e.startswith("ablation/") for e in EXPERIMENTS) == 13
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_composes_and_instantiates(experiment, tmp_path):
+    cfg = compose_with("train", [f"experiment={experiment}", f"paths.shards_dir={tmp_path}"])
+    model = instantiate(cfg.model, _convert_="all")
+    assert model.model is not None
+    if experiment.startswith("paper_"):
+        assert cfg.trainer.num_nodes == 5 and cfg.model.inputs.perturb_std == 2.0
+    if experiment == "ablation/wo_mpc":
+        assert cfg.model.mpc.enabled is False
+    if experiment == "ablation/ego_coordinate_only":
+        assert cfg.model.inputs.ego_mode == "position"
