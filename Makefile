@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: help install sample preprocess train evaluate demo test bench lint clean
+.PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -38,6 +38,9 @@ train: $(STAMP) | $(SHARDS) ## train PhysVarMix on the Lyft sample shards on the
 
 evaluate: $(STAMP) ## closed-loop evaluation (not implemented yet: issue 6)
 	@echo "evaluate: not implemented yet (issue 6)"; exit 2
+
+ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
+	$(PY) -m pipelines.ring_road
 
 demo: sample preprocess ## the whole main job on the sample (grows as train and evaluate land)
 

@@ -44,12 +44,7 @@ def train_config(shards: Path, run_dir: Path, *overrides: str):
             *TINY_MODEL, *overrides])
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize("dataset", ["lyft", "nuplan"])

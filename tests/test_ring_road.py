@@ -1,0 +1,150 @@
+"""Ring-road experiment (issue 7): exact expert data, the sliding history window, the closed-loop metric,
+one short fit of every configured method, and the pipeline's outputs on a tiny run."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import lightning as L
+import pandas as pd
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+from torch.utils.data import DataLoader
+
+from datamodules.ring_road import ExpertStream, Perturbation
+from modules.ring_road.evaluation import closed_loop, radius_errors, start_histories
+from modules.ring_road.features import agent_features, ccil_features
+from modules.ring_road.ring import circle_pose, pure_pursuit, recovery_path, to_frame
+from modules.ring_road.simulator import unroll
+from pipelines.ring_road import link_latest, run
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+METHODS = ("bc", "bc_perturb", "urban_driver", "ccil", "physvarmix")
+
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def config(*overrides: str):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("ring_road", overrides=list(overrides))
+
+
+def expert_policy(history: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """The perfect policy: 1 m of arc further along the circle from the newest pose."""
+    angle = torch.atan2(history[:, -1, 1], history[:, -1, 0])
+    return circle_pose(radius, angle + 1.0 / radius)
+
+
+def test_expert_data_is_exact() -> None:
+    stream = ExpertStream(64, 10, 3, (10.0, 100.0), seed=0, perturbation=None)
+    batch = stream.sample(torch.Generator().manual_seed(0), torch.Generator().manual_seed(1))
+    history, future, radius = (batch[k].double() for k in ("history", "future", "radius"))
+    assert history.shape == (64, 10, 3) and future.shape == (64, 3, 3)
+    assert radius.min() >= 10 and radius.max() <= 100
+    poses = torch.cat([history, future], dim=1)
+    angle = torch.atan2(history[:, -1, 1], history[:, -1, 0])
+    for offset in range(-9, 4):  # every pose, directly: offset metres of arc from the current one
+        expected = angle + offset / radius
+        got = poses[:, 9 + offset]
+        torch.testing.assert_close(got[:, 0], radius * torch.cos(expected), atol=2e-4, rtol=0)
+        torch.testing.assert_close(got[:, 1], radius * torch.sin(expected), atol=2e-4, rtol=0)
+        yaw_error = torch.remainder(got[:, 2] - expected - math.pi / 2 + math.pi, 2 * math.pi) - math.pi
+        assert yaw_error.abs().max() < 1e-5
+    # The target in the agent frame: a chord of 1 m of arc, turning 1/r to the left.
+    local = to_frame(future[:, :1], history[:, -1])[:, 0]
+    turn = 1 / radius
+    expected = torch.stack([radius * torch.sin(turn), radius * (1 - torch.cos(turn)), turn], dim=-1)
+    torch.testing.assert_close(local, expected, atol=2e-5, rtol=0)
+
+
+def test_features_have_the_appendix_sizes_and_the_expert_never_sees_an_offset() -> None:
+    history = start_histories(50.0, 8, 10, seed=0)
+    radius = torch.full((8,), 50.0)
+    features = agent_features(history, radius)
+    assert features.shape == (8, 32)
+    assert features[:, -2:].abs().max() < 1e-5  # the nearest circle point is the agent itself
+    ccil, _ = ccil_features(history, radius, torch.zeros(8, 10, 2))
+    assert ccil.shape == (8, 20)
+    assert ccil.abs().max() < 1e-4
+
+
+def test_pure_pursuit_is_the_expert_on_the_circle_and_steers_back_off_it() -> None:
+    history = start_histories(50.0, 4, 10, seed=0)
+    radius = torch.full((4,), 50.0)
+    torch.testing.assert_close(pure_pursuit(history[:, -1], radius, 10.0), expert_policy(history, radius))
+    outside = history[:, -1].clone()
+    outside[:, :2] *= 52.0 / 50.0
+    path = recovery_path(outside, radius, 30, Perturbation().lookahead)
+    error = (path[..., :2].norm(dim=-1) - 50.0).abs()
+    assert error[:, 0].min() > 1.5 and error[:, -1].max() < 0.5
+
+
+def test_rollout_drops_the_oldest_pose() -> None:
+    seen = []
+
+    def recording(history: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+        seen.append(history.clone())
+        return history[:, -1] + torch.tensor([1.0, 0.0, 0.0])
+
+    history = torch.arange(2 * 4 * 3, dtype=torch.float32).view(2, 4, 3)
+    poses = unroll(recording, history, torch.ones(2), steps=3)
+    for before, after, pose in zip(seen, seen[1:], poses.unbind(1), strict=False):
+        assert after.shape == before.shape
+        torch.testing.assert_close(after, torch.cat([before[:, 1:], pose[:, None]], dim=1))
+    torch.testing.assert_close(seen[2][:, 0], history[:, 2])  # the oldest poses left first
+
+
+def test_the_expert_scores_zero_radius_error_and_a_drifting_policy_does_not() -> None:
+    history = start_histories(50.0, 10, 10, seed=3)
+    errors = radius_errors(closed_loop(expert_policy, history, 50.0, 100), 50.0, 2.0)
+    for name, values in errors.items():
+        assert values.abs().max() < 1e-3, name
+
+    def one_metre_out(history: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+        return expert_policy(history, radius + 1.0)
+
+    off = radius_errors(closed_loop(one_metre_out, history, 50.0, 100), 50.0, 0.5)
+    for name in ("mean_abs_error", "max_abs_error", "final_abs_error"):
+        torch.testing.assert_close(off[name], torch.ones(10, dtype=off[name].dtype), atol=1e-3, rtol=0)
+    assert (off["pct_beyond_threshold"] == 100.0).all()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_each_method_trains(method: str, tmp_path: Path) -> None:
+    """A few AdamW steps on one fixed batch from the method's own data config: finite, and the loss drops."""
+    cfg = config(f"experiment/ring_road=[{method}]", "data.batch_size=64")
+    spec = cfg.methods[method]
+    L.seed_everything(0, verbose=False)
+    stream = instantiate(OmegaConf.merge(cfg.data, spec.get("data", {}))).stream
+    batch = next(iter(stream))
+    module = instantiate(spec.module)
+    trainer = L.Trainer(
+        max_steps=20, accelerator="cpu", log_every_n_steps=1, enable_checkpointing=False,
+        enable_progress_bar=False, enable_model_summary=False,
+        logger=L.pytorch.loggers.CSVLogger(tmp_path, name="", version=""),
+    )
+    trainer.fit(module, DataLoader([batch] * 20, batch_size=None))
+    losses = torch.tensor(pd.read_csv(tmp_path / "metrics.csv")["train/loss"].dropna().to_numpy())
+    assert len(losses) == 20 and torch.isfinite(losses).all()
+    assert losses[-5:].mean() < losses[:5].mean()
+
+
+def test_pipeline_writes_every_output(tmp_path: Path) -> None:
+    cfg = config("trainer.max_steps=2", "data.batch_size=16", "evaluation.repetitions=3",
+                 "evaluation.steps=4")
+    run_dir = tmp_path / "ring_road" / "2000-01-01_00-00-00"
+    results = run(cfg, run_dir)
+    link_latest(run_dir)
+    assert set(results) == set(METHODS)
+    assert (tmp_path / "ring_road" / "latest").resolve() == run_dir.resolve()
+    for name in ("config.yaml", "report.md", "results.json", "ring_road.png", "ring_road_bc.png"):
+        assert (run_dir / name).stat().st_size > 0, name
+    rollouts = pd.read_parquet(run_dir / "rollouts.parquet")
+    assert list(rollouts.columns) == ["method", "repetition", "step", "x", "y", "yaw"]
+    assert len(rollouts) == len(METHODS) * 3 * 5
+    assert "${" not in (run_dir / "config.yaml").read_text()
