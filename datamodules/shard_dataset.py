@@ -106,7 +106,9 @@ class ShardWindowDataset(IterableDataset):
                 scenes = [s for _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
                 loaded_part = part
             rng = np.random.default_rng([self.seed, self.epoch, part, scene, t])
-            yield build_sample(scenes[scene], t, self.features, self.perturb_std, rng)
+            sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng)
+            sample["sample_id"] = f"{self.index.scene_ids[part][scene]}@{t}"  # for checks and debugging
+            yield sample
 
 
 class EpochDataLoader(DataLoader):

@@ -44,6 +44,9 @@ class PhysVarMixModule(L.LightningModule):
         ``max_nonfinite_in_a_row`` of them in a row stop the run with a clear message."""
         loss = self._step(batch, "train")
         finite = bool(torch.isfinite(loss))
+        if self._trainer is not None and self.trainer.world_size > 1:
+            # Every rank must skip together: one rank without a backward pass would hang DDP's all-reduce.
+            finite = self.trainer.strategy.reduce_boolean_decision(finite, all=True)
         self.nonfinite_total += not finite
         self.nonfinite_in_a_row = 0 if finite else self.nonfinite_in_a_row + 1
         self.log("train/nonfinite_steps", float(self.nonfinite_total), batch_size=batch["frame_mask"].shape[0])

@@ -35,7 +35,8 @@ def test_every_trainer_composes(trainer):
     cfg = compose_with("train", [f"trainer={trainer}"])
     assert cfg.trainer._target_ == "lightning.pytorch.Trainer"
     if trainer == "ddp_4gpu":
-        assert (cfg.trainer.devices, cfg.trainer.num_nodes, cfg.trainer.strategy) == (4, 5, "ddp")
+        assert (cfg.trainer.devices, cfg.trainer.num_nodes) == (4, 5)
+        assert cfg.trainer.strategy.startswith("ddp")
         assert cfg.trainer.precision == "bf16-mixed"
 
 

@@ -88,3 +88,54 @@ def test_non_finite_losses_are_skipped_then_stop_the_run(monkeypatch):
     with pytest.raises(FloatingPointError, match="3 training steps in a row had a non-finite loss"):
         module.training_step(batch, 2)
     assert module.nonfinite_total == 3
+
+
+def test_samples_split_exactly_over_ranks_and_workers(shards, monkeypatch):
+    """Every rank x worker slice is disjoint, equal-sized per rank, and together they cover the epoch."""
+    import datamodules.shard_dataset as sd
+    from pipelines.features import FeatureConfig
+
+    dataset = sd.ShardWindowDataset(str(shards / "lyft" / "train"), FeatureConfig(), 2.0, 20, 13, shuffle=True,
+                                    seed=0, sample_stride=7)
+    dataset.set_epoch(3)
+    everything = dataset.epoch_samples()
+    world, workers = 2, 3
+    slices = {}
+    for rank in range(world):
+        monkeypatch.setattr(sd, "distributed_slot", lambda rank=rank: (rank, world))
+        for worker in range(workers):
+            info = type("Info", (), {"num_workers": workers, "id": worker})
+            monkeypatch.setattr(sd, "get_worker_info", lambda info=info: info)
+            slices[rank, worker] = dataset.my_samples()
+    seen = [s for part in slices.values() for s in part]
+    assert len(seen) == len(set(seen)) == (len(everything) // world) * world
+    assert set(seen) <= set(everything) and len(everything) - len(seen) < world
+    per_rank = [sum(len(slices[r, w]) for w in range(workers)) for r in range(world)]
+    assert per_rank[0] == per_rank[1]
+    dataset.set_epoch(4)
+    assert dataset.epoch_samples() != everything and sorted(dataset.epoch_samples()) == sorted(everything)
+
+
+def test_ddp_on_two_cpu_processes_keeps_replicas_identical(shards, tmp_path):
+    """trainer=ddp_cpu (gloo): both ranks end with the same weights; each saw its own half of the epoch."""
+    import json
+    import subprocess
+    import sys
+
+    overrides = [f"paths.shards_dir={shards}", f"hydra.run.dir={tmp_path}", "trainer=ddp_cpu", "logger=csv",
+                 "datamodule.global_batch_size=4", "datamodule.sample_stride=25", "trainer.max_steps=-1",
+                 "trainer.max_epochs=1", "trainer.limit_val_batches=1", "trainer.val_check_interval=1.0",
+                 "trainer.check_val_every_n_epoch=1", "callbacks.progress.refresh_rate=0",
+                 "+callbacks.replica._target_=modules.callbacks.ReplicaCheck",
+                 f"+callbacks.replica.out_dir={tmp_path / 'replica'}", *TINY_MODEL]
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, str(root / "train.py"), *overrides], cwd=root, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ranks = [json.loads((tmp_path / "replica" / f"replica_rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["world_size"] == 2 and ranks[0]["global_step"] == ranks[1]["global_step"] > 0
+    assert ranks[0]["weights_sum"] == ranks[1]["weights_sum"]
+    assert ranks[0]["weights_abs_sum"] == ranks[1]["weights_abs_sum"]
+    a, b = set(ranks[0]["samples"]), set(ranks[1]["samples"])
+    assert a and b and not a & b and len(a) == len(b)
+    assert not (tmp_path / "train_ddp_process_1").exists()  # one run folder for both ranks

@@ -3,7 +3,7 @@ _target_: lightning.pytorch.Trainer
 accelerator: gpu
 devices: 4
 num_nodes: 5
-strategy: ddp
+strategy: ddp_find_unused_parameters_true  # the encoders skip empty polylines, so a rank may not use every weight
 precision: bf16-mixed
 max_epochs: 30
 gradient_clip_val: 1.0
