@@ -82,13 +82,75 @@ def bench_preprocess(work: Path) -> dict:
     return out
 
 
+def _matmul_peak_flops(size: int = 1024, seconds: float = 2.0) -> float:
+    """This machine's achievable float32 matmul rate, measured now (the denominator of the FLOP fraction)."""
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    start, count = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        a @ b
+        count += 1
+    return 2 * size**3 * count / (time.perf_counter() - start)
+
+
+def bench_training(work: Path) -> dict:
+    """Dataloader samples/s (one worker), training samples/s and the FLOP fraction of a training step (CPU)."""
+    import torch
+    from hydra.utils import instantiate
+    from torch.utils.data.dataloader import default_collate
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from datamodules.shard_datamodule import ShardDataModule
+    from modules.summary import compose_model_config
+    from pipelines.preprocess import compose_config
+
+    features = OmegaConf.to_container(compose_config([]).features, resolve=True)
+    model_cfg = compose_model_config([])
+    inputs = OmegaConf.to_container(model_cfg.inputs, resolve=True)
+    dm = ShardDataModule(str(work / "shards" / "lyft"), "train", "validate", features, inputs, global_batch_size=8)
+    dataset = dm._dataset("train", train=True)
+    stream = iter(dataset)
+    start, loaded = time.perf_counter(), []
+    while time.perf_counter() - start < 5.0:
+        loaded.append(next(stream))
+    loader_rate = len(loaded) / (time.perf_counter() - start)
+    batch = default_collate([{k: v for k, v in s.items() if k != "sample_id"} for s in loaded[:8]])
+    module = instantiate(model_cfg, _convert_="all")
+    optimiser = module.configure_optimizers()
+
+    def step() -> None:
+        optimiser.zero_grad()
+        loss = module._step(batch, "bench")  # noqa: SLF001 - the LightningModule's own training computation
+        loss.backward()
+        optimiser.step()
+
+    module.log_dict = lambda *args, **kwargs: None
+    step()
+    with FlopCounterMode(display=False) as counter:
+        step()
+    flops = counter.get_total_flops()
+    start, steps = time.perf_counter(), 0
+    while time.perf_counter() - start < 20.0 or steps < 2:
+        step()
+        steps += 1
+    step_s = (time.perf_counter() - start) / steps
+    peak = _matmul_peak_flops()
+    return {"threads": torch.get_num_threads(), "batch": 8,
+            "dataloader_samples_per_s_per_worker": round(loader_rate, 1),
+            "train_step_s": round(step_s, 3), "train_samples_per_s": round(8 / step_s, 2),
+            "step_gflop": round(flops / 1e9, 2), "achieved_gflop_per_s": round(flops / step_s / 1e9, 2),
+            "matmul_peak_gflop_per_s": round(peak / 1e9, 2), "flop_fraction_of_peak": round(flops / step_s / peak, 3)}
+
+
 def bench_mpc(work: Path) -> dict:
     from modules.mpc import run_benchmark
 
     return run_benchmark()
 
 
-BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "mpc": bench_mpc}
+BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "training": bench_training, "mpc": bench_mpc}
 
 
 def main() -> int:
