@@ -17,7 +17,8 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP) ## create .venv and install the project with dev extras (pinned by constraints.txt)
 
-SAMPLE := data/sample/nuplan/maps/nuplan-maps-v1.0.json  # written last by the generator
+# The generator writes this file last: its presence means a complete sample.
+SAMPLE := data/sample/nuplan/maps/nuplan-maps-v1.0.json
 
 sample: $(STAMP) ## write the Lyft and nuPlan sample datasets to data/sample/
 	$(PY) -m pipelines.sample
@@ -42,7 +43,7 @@ evaluate: $(STAMP) ## closed-loop evaluation (not implemented yet: issue 6)
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
 	$(PY) -m pipelines.ring_road
 
-demo: sample preprocess ## the whole main job on the sample (grows as train and evaluate land)
+demo: sample preprocess train ## the whole main job on the sample: sample, preprocess, a short CPU training run (evaluate: issue 6)
 
 test: $(STAMP) ## run the test suite
 	$(PY) -m pytest
