@@ -49,7 +49,8 @@ class ShardDataModule(L.LightningDataModule):
             raise ValueError(f"global_batch_size {self.global_batch_size} is not divisible by the world size {world}")
         self.batch_size = self.global_batch_size // world
 
-    def _dataset(self, split: str, train: bool) -> ShardWindowDataset:
+    def window_dataset(self, split: str, train: bool) -> ShardWindowDataset:
+        """The streaming dataset of a split: perturbed and shuffled for training, neither for validation."""
         return ShardWindowDataset(
             str(self.shards_dir / split), self.feature_config, self.perturb_std if train else 0.0,
             self.lane_points, self.crosswalk_points, shuffle=train, seed=self.seed,
@@ -57,9 +58,9 @@ class ShardDataModule(L.LightningDataModule):
 
     def _loader(self, split: str, train: bool) -> EpochDataLoader:
         start = self.trainer.current_epoch if (train and self.trainer is not None) else 0
-        return EpochDataLoader(self._dataset(split, train), batch_size=self.batch_size, num_workers=self.num_workers,
-                               collate_fn=default_collate, pin_memory=self.pin_memory, drop_last=train,
-                               start_epoch=start)
+        return EpochDataLoader(self.window_dataset(split, train), batch_size=self.batch_size,
+                               num_workers=self.num_workers, collate_fn=default_collate, pin_memory=self.pin_memory,
+                               drop_last=train, start_epoch=start)
 
     def train_dataloader(self) -> EpochDataLoader:
         return self._loader(self.train_split, train=True)

@@ -110,7 +110,7 @@ def bench_training(work: Path) -> dict:
     model_cfg = compose_model_config([])
     inputs = OmegaConf.to_container(model_cfg.inputs, resolve=True)
     dm = ShardDataModule(str(work / "shards" / "lyft"), "train", "validate", features, inputs, global_batch_size=8)
-    dataset = dm._dataset("train", train=True)
+    dataset = dm.window_dataset("train", train=True)
     stream = iter(dataset)
     start, loaded = time.perf_counter(), []
     while time.perf_counter() - start < 5.0:
