@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road
+.PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road ablations
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -39,6 +39,12 @@ train: $(STAMP) | $(SHARDS) ## train PhysVarMix on the Lyft sample shards on the
 
 evaluate: $(STAMP) ## closed-loop evaluation (not implemented yet: issue 6)
 	@echo "evaluate: not implemented yet (issue 6)"; exit 2
+
+ABLATIONS := $(shell ls conf/experiment/ablation | sed 's/\.yaml$$//; s/^/ablation\//' | paste -sd, -)
+
+ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra multirun); then python -m pipelines.tables
+	$(PY) train.py -m experiment=$(ABLATIONS) seed=0,1,2 $(ARGS)
+	@echo "closed-loop evaluation of these runs lands with issue 6; then: $(PY) -m pipelines.tables outputs/ablation_multirun"
 
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
 	$(PY) -m pipelines.ring_road

@@ -1,0 +1,42 @@
+"""Table 2 aggregation on prepared run folders (what train.py + the evaluation write)."""
+
+from __future__ import annotations
+
+import json
+
+from omegaconf import OmegaConf
+
+from pipelines.tables import main
+
+
+def prepare(root, row: str, seed: int, collision: float, l2: float, finished: bool = True) -> None:
+    run = root / f"{row}_seed{seed}"
+    run.mkdir(parents=True)
+    OmegaConf.save(OmegaConf.create({"ablation_row": row, "seed": seed}), run / "config_resolved.yaml")
+    if finished:
+        (run / "report.json").write_text(json.dumps({"collision_pct": collision, "offroad_pct": 1.0,
+                                                     "discomfort_pct": 2.0, "l2_m": l2}))
+
+
+def test_rows_in_paper_order_with_mean_and_std(tmp_path, capsys):
+    for seed, (c, l2) in enumerate([(3.0, 1.0), (4.0, 2.0), (5.0, 3.0)]):
+        prepare(tmp_path, "std_2", seed, c, l2)
+    prepare(tmp_path, "wo_mpc", 0, 10.0, 1.5)
+    prepare(tmp_path, "wo_mpc", 1, 12.0, 1.5, finished=False)  # a run without a report is not counted
+    assert main([str(tmp_path)]) == 0
+    md = (tmp_path / "table2.md").read_text().splitlines()
+    labels = [line.split(" | ")[0].lstrip("| ") for line in md[2:]]
+    assert labels[0] == "Explicit ego features" and labels[-1] == "w/o Auxiliary Losses" and len(labels) == 13
+    ours = next(line for line in md if line.startswith("| Augmentation std=2 (Ours)"))
+    # mean and population std of (3, 4, 5) and (1, 2, 3), computed by hand
+    assert "| 4.00 ± 0.82 | 1.00 ± 0.00 | 2.00 ± 0.00 | 2.00 ± 0.82 | 3 |" in ours
+    assert "| 10.00 ± 0.00 |" in next(line for line in md if line.startswith("| w/o MPC Smoothing"))
+    assert "| -- | -- | -- | -- | 0 |" in next(line for line in md if line.startswith("| w/o Causal"))
+    tex = (tmp_path / "table2.tex").read_text()
+    assert r"4.00\,$\pm$\,0.82" in tex and r"\checkmark" in tex
+    assert "rows without finished runs" in capsys.readouterr().out
+
+
+def test_missing_folder_is_a_one_line_error(tmp_path, capsys):
+    assert main([str(tmp_path / "nope")]) == 2
+    assert capsys.readouterr().err.strip() == f"error: {tmp_path / 'nope'} is not a directory"
