@@ -139,3 +139,28 @@ def test_ddp_on_two_cpu_processes_keeps_replicas_identical(shards, tmp_path):
     a, b = set(ranks[0]["samples"]), set(ranks[1]["samples"])
     assert a and b and not a & b and len(a) == len(b)
     assert not (tmp_path / "train_ddp_process_1").exists()  # one run folder for both ranks
+
+
+def test_two_nodes_simulated_with_torchrun(shards, tmp_path):
+    """Two torchrun launches on 127.0.0.1 (node_rank 0 and 1, one process each) form one 2-rank DDP run."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    overrides = [f"paths.shards_dir={shards}", f"hydra.run.dir={tmp_path}", "trainer=ddp_cpu", "trainer.devices=1",
+                 "+trainer.num_nodes=2", "logger=csv", "datamodule.global_batch_size=4", "datamodule.sample_stride=25",
+                 "trainer.max_steps=3", "trainer.val_check_interval=3", "trainer.limit_val_batches=1",
+                 "callbacks.progress.refresh_rate=0", "+callbacks.replica._target_=modules.callbacks.ReplicaCheck",
+                 f"+callbacks.replica.out_dir={tmp_path / 'replica'}", *TINY_MODEL]
+    nodes = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node_rank", str(r),
+                               "--nproc_per_node", "1", "--master_addr", "127.0.0.1", "--master_port", "29617",
+                               str(root / "train.py"), *overrides], cwd=root, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for r in (0, 1)]
+    outputs = [node.communicate(timeout=600)[0] for node in nodes]
+    assert [node.returncode for node in nodes] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
+    ranks = [json.loads((tmp_path / "replica" / f"replica_rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["world_size"] == 2 and ranks[0]["global_step"] == ranks[1]["global_step"] == 3
+    assert ranks[0]["weights_sum"] == ranks[1]["weights_sum"]
+    assert not set(ranks[0]["samples"]) & set(ranks[1]["samples"])
+    assert all(out.strip().splitlines()[-1] == str(tmp_path) for out in outputs)  # both print the one run folder
