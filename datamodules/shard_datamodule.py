@@ -9,6 +9,7 @@ from torch.utils.data.dataloader import default_collate
 
 from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
 from pipelines.features import FeatureConfig
+from pipelines.scene import frames_per_future_step
 
 
 class ShardDataModule(L.LightningDataModule):
@@ -35,7 +36,7 @@ class ShardDataModule(L.LightningDataModule):
             lane_points=features["lane_points"], lane_radius_m=features["lane_radius_m"],
             max_crosswalks=inputs["num_crosswalks"], crosswalk_points=features["crosswalk_points"],
             crosswalk_radius_m=features["crosswalk_radius_m"], future_steps=inputs["future_steps"],
-            future_stride=round(features["future_step_s"] * features["frame_rate_hz"]),
+            future_stride=frames_per_future_step(features),
             causal_len=inputs["causal_len"], causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"])
         self.lane_points, self.crosswalk_points = features["lane_points"], features["crosswalk_points"]
         self.perturb_std = float(inputs["perturb_std"])

@@ -90,9 +90,7 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
         result.rows[name] = table.num_rows
     path = record_path(out_dir, unit.key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(result.to_json())
-    os.replace(tmp, path)
+    _atomic_text(path, result.to_json())
     return result
 
 

@@ -118,7 +118,11 @@ def resample_polyline(points: np.ndarray, count: int) -> np.ndarray:
     return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
 
 
+def frames_per_future_step(features: dict) -> int:
+    """Stored frames between two target steps (10 Hz frames, 5 Hz targets: 2)."""
+    return round(features["future_step_s"] * features["frame_rate_hz"])
+
+
 def min_scene_frames(features: dict) -> int:
     """Frames a scene needs to give one sample with a full agent history and a full future."""
-    frames_per_step = round(features["future_step_s"] * features["frame_rate_hz"])
-    return features["history_frames"] + features["future_steps"] * frames_per_step
+    return features["history_frames"] + features["future_steps"] * frames_per_future_step(features)

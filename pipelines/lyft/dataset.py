@@ -45,14 +45,16 @@ class LyftDataset:
                 units.append(Unit(f"{split}-b{k:05d}", split, str(path), f"{fp}:{map_fp}", (a, b)))
         return units, problems
 
+    def _lyft_map(self) -> LyftMap:
+        return _load_map(str(self.map_path), str(self.cfg["meta_path"]), self.features["lane_points"],
+                         self.features["crosswalk_points"])
+
     def load_map(self, map_id: str) -> MapRecord:
         """Lyft has one map for every scene."""
-        return _load_map(str(self.map_path), str(self.cfg["meta_path"]), self.features["lane_points"],
-                         self.features["crosswalk_points"]).record
+        return self._lyft_map().record
 
     def read_unit(self, unit: Unit) -> tuple[list[SceneRecord], list[tuple[str, str]]]:
-        lyft_map = _load_map(str(self.map_path), str(self.cfg["meta_path"]), self.features["lane_points"],
-                             self.features["crosswalk_points"])
+        lyft_map = self._lyft_map()
         store = LyftZarr.open(Path(unit.source))
         return read_block(store, unit.params, lyft_map, unit.split, self.cfg["label_threshold"],
                           min_scene_frames(self.features))
