@@ -8,7 +8,7 @@ import lightning as L
 from torch.utils.data.dataloader import default_collate
 
 from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
-from pipelines.features import FeatureConfig
+from pipelines.features import feature_config
 from pipelines.scene import frames_per_future_step
 
 
@@ -25,19 +25,8 @@ class ShardDataModule(L.LightningDataModule):
         super().__init__()
         self.shards_dir = Path(shards_dir)
         self.train_split, self.val_split = train_split, val_split
-        for key, model_key in (("lane_points", "lane_points"), ("crosswalk_points", "crosswalk_points")):
-            if features[key] != inputs[model_key]:
-                raise ValueError(f"the shards store {features[key]} {key} per polyline but the model expects "
-                                 f"{inputs[model_key]} (model.inputs.{model_key})")
         # Counts and the window come from the model's input spec, radii and rates from the feature config.
-        self.feature_config = FeatureConfig(
-            history_frames=inputs["agent_history"], max_agents=inputs["num_agents"],
-            agent_radius_m=features["agent_radius_m"], max_lanes=inputs["num_lanes"],
-            lane_points=features["lane_points"], lane_radius_m=features["lane_radius_m"],
-            max_crosswalks=inputs["num_crosswalks"], crosswalk_points=features["crosswalk_points"],
-            crosswalk_radius_m=features["crosswalk_radius_m"], future_steps=inputs["future_steps"],
-            future_stride=frames_per_future_step(features),
-            causal_len=inputs["causal_len"], causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"])
+        self.feature_config = feature_config(features, inputs, frames_per_future_step(features))
         self.lane_points, self.crosswalk_points = features["lane_points"], features["crosswalk_points"]
         self.perturb_std = float(inputs["perturb_std"])
         self.global_batch_size, self.num_workers, self.seed = global_batch_size, num_workers, seed

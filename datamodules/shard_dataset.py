@@ -103,7 +103,7 @@ class ShardWindowDataset(IterableDataset):
         loaded_part, scenes = -1, []
         for part, scene, t in self.my_samples():
             if part != loaded_part:
-                scenes = [s for _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
+                scenes = [s for _, _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
                 loaded_part = part
             rng = np.random.default_rng([self.seed, self.epoch, part, scene, t])
             sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng)

@@ -134,6 +134,14 @@ class PhysVarMix(nn.Module):
             batch_size, self.transformer.d_model, self.inputs.causal_len, self.inputs.causal_interval, like
         )
 
+    def observe(
+        self, frame: Mapping[str, Tensor], cache: SceneEmbeddingCache, generator: torch.Generator | None = None
+    ) -> None:
+        """Encode the newest frame (scene keys with L = 1) into the cache without predicting: the frames
+        between two replanning steps, and the logged history before the simulation starts."""
+        ones = frame["ego"].new_ones(frame["ego"].shape[:2], dtype=torch.bool)
+        cache.push(self.encode(frame, ones, generator)[:, -1])
+
     def step(
         self,
         frame: Mapping[str, Tensor],
@@ -142,7 +150,6 @@ class PhysVarMix(nn.Module):
     ) -> PhysVarMixOutput:
         """One simulation step: encode only the newest frame (the scene keys with L = 1, plus ego_state0
         [B, 9]), push its embedding and predict from the cached window. Call in eval mode."""
-        ones = frame["ego"].new_ones(frame["ego"].shape[:2], dtype=torch.bool)
-        cache.push(self.encode(frame, ones, generator)[:, -1])
+        self.observe(frame, cache, generator)
         h, row_mask = self.context(*cache.window())
         return self.decode(h, frame["ego_state0"], row_mask, generator)

@@ -60,7 +60,7 @@ def bench_preprocess(work: Path) -> dict:
         shards = _bytes([root / s.name for s in splits] + [root / "maps"])
         maps = load_maps(root, cfg.features.lane_points, cfg.features.crosswalk_points)
         start = time.perf_counter()
-        scenes = [s for d in splits for n in part_names(d) for _, s in read_part(d, n, maps)]
+        scenes = [s for d in splits for n in part_names(d) for _, _, s in read_part(d, n, maps)]
         read_s = time.perf_counter() - start
         rng, fcfg = np.random.default_rng(0), FeatureConfig()
         start, samples = time.perf_counter(), 0

@@ -37,6 +37,7 @@ class SceneArrays:
     agent_yaw: np.ndarray  # (A,)
     agent_velocity: np.ndarray  # (A, 2)
     agent_category: np.ndarray  # (A,)
+    agent_extent: np.ndarray  # (A, 2) length, width (collision checks in closed loop)
     light_onehot: np.ndarray  # (F, N_lanes_near, 4) float32: green, yellow, red, unknown per map lane
     lanes: np.ndarray  # (N, P, 6) float64 centre, left, right of the lanes near this scene
     crosswalks: np.ndarray  # (M, Q, 2) float64
@@ -48,7 +49,7 @@ class SceneArrays:
 
 
 def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, agent_xy, agent_yaw,
-                agent_velocity, agent_category, light_frame, light_lane_index, light_state,
+                agent_velocity, agent_category, agent_extent, light_frame, light_lane_index, light_state,
                 lane_geometry, lane_has_light, crosswalks, margin_m: float) -> SceneArrays:
     """Index a scene: a dense (frame, track) table, and only the map elements within reach of its ego path."""
     tracks, track_index = np.unique(agent_track, return_inverse=True)
@@ -70,7 +71,8 @@ def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, a
     cw_near = _boxes_overlap(crosswalks, lo, hi)
     ts = timestamp_ns * 1e-9
     return SceneArrays(ego_xy, ego_yaw, ts, np.asarray(goal, np.float64), slot, agent_xy, agent_yaw,
-                       agent_velocity, agent_category, light, lane_geometry[lane_ids], crosswalks[cw_near],
+                       agent_velocity, agent_category, np.asarray(agent_extent, np.float32).reshape(-1, 2), light,
+                       lane_geometry[lane_ids], crosswalks[cw_near],
                        _ego_kinematics(ego_xy, ego_yaw, ts))
 
 
@@ -127,6 +129,39 @@ class FeatureConfig:
     ego_mode: str = "goal"  # goal (the paper's) | full (explicit ego features) | position (ego coordinate only)
 
 
+def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureConfig:
+    """The builder's settings: counts and the window from the model's input spec (``model.inputs``), radii
+    from the feature config (``conf/features``); an error if the shards' polyline resolution differs."""
+    for key in ("lane_points", "crosswalk_points"):
+        if features[key] != inputs[key]:
+            raise ValueError(f"the shards store {features[key]} {key} per polyline but the model expects "
+                             f"{inputs[key]} (model.inputs.{key})")
+    return FeatureConfig(
+        history_frames=inputs["agent_history"], max_agents=inputs["num_agents"],
+        agent_radius_m=features["agent_radius_m"], max_lanes=inputs["num_lanes"], lane_points=features["lane_points"],
+        lane_radius_m=features["lane_radius_m"], max_crosswalks=inputs["num_crosswalks"],
+        crosswalk_points=features["crosswalk_points"], crosswalk_radius_m=features["crosswalk_radius_m"],
+        future_steps=inputs["future_steps"], future_stride=future_stride, causal_len=inputs["causal_len"],
+        causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"])
+
+
+def goal_frame(scene: SceneArrays, origin: np.ndarray) -> np.ndarray:
+    """Headings (n,) of the goal-oriented frames at the origins (n, 2): x-axis towards the scene goal."""
+    to_goal = scene.goal - origin
+    return np.arctan2(to_goal[:, 1], to_goal[:, 0])
+
+
+def frame_features(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, heading: np.ndarray,
+                   cfg: FeatureConfig) -> dict[str, np.ndarray]:
+    """The scene inputs (ego, agents, lanes, crosswalks and their masks) of the given frames, each in its
+    own frame (origin (n, 2), heading (n,)); the ego is ``scene``'s (the log's, or the simulated one)."""
+    out = {"ego": _ego_features(scene, frames, origin, heading, cfg)}
+    out.update(_agent_features(scene, frames, origin, heading, cfg))
+    out.update(_lane_features(scene, frames, origin, heading, cfg))
+    out.update(_crosswalk_features(scene, origin, heading, cfg))
+    return out
+
+
 def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: float,
                  rng: np.random.Generator) -> dict[str, np.ndarray]:
     """All arrays of the causal window ending at frame ``t`` (frames before the scene start are masked)."""
@@ -134,16 +169,23 @@ def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: fl
     valid = window >= 0
     frames = np.maximum(window, 0)
     origin = scene.ego_xy[frames] + rng.normal(0.0, perturb_std, (len(frames), 2)) * (perturb_std > 0)
-    to_goal = scene.goal - origin
-    heading = np.arctan2(to_goal[:, 1], to_goal[:, 0])
-    out = {"frame_mask": valid}
-    out["ego"] = _ego_features(scene, frames, origin, heading, cfg)
-    out.update(_agent_features(scene, frames, origin, heading, cfg))
-    out.update(_lane_features(scene, frames, origin, heading, cfg))
-    out.update(_crosswalk_features(scene, origin, heading, cfg))
+    heading = goal_frame(scene, origin)
+    out = {"frame_mask": valid, **frame_features(scene, frames, origin, heading, cfg)}
     out.update(_targets(scene, t, origin[-1], heading[-1], cfg))
     for key in ("agents_mask", "lanes_mask", "crosswalks_mask"):
         out[key] &= valid[:, None]
+    return out
+
+
+def build_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.ndarray]:
+    """The closed-loop input at frame ``t``: the newest frame's scene inputs (L = 1, no perturbation, as in
+    validation), ``ego_state0`` and the frame itself (``origin`` (2,), ``heading`` ()) to map plans back."""
+    frames = np.array([t])
+    origin = scene.ego_xy[frames]
+    heading = goal_frame(scene, origin)
+    out = frame_features(scene, frames, origin, heading, cfg)
+    out["ego_state0"] = ego_state(scene, t, origin[0], heading[0])
+    out["origin"], out["heading"] = origin[0], heading[0]
     return out
 
 

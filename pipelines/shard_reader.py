@@ -54,8 +54,8 @@ def part_names(split_dir: Path) -> list[str]:
 
 
 def read_part(split_dir: Path, name: str, maps: dict[str, MapArrays],
-              margin_m: float = 80.0) -> Iterator[tuple[str, SceneArrays]]:
-    """The scenes of one part file, indexed for sample building."""
+              margin_m: float = 80.0) -> Iterator[tuple[str, str, SceneArrays]]:
+    """(scene id, map id, scene) for the scenes of one part file, indexed for sample building."""
     tables = {t: pq.read_table(split_dir / t / name) for t in ("scenes", "frames", "agents", "traffic_lights")}
     scenes = tables["scenes"].to_pydict()
     cols = {t: {c: tables[t].column(c).to_numpy(zero_copy_only=False) for c in tables[t].column_names}
@@ -68,12 +68,13 @@ def read_part(split_dir: Path, name: str, maps: dict[str, MapArrays],
         lt = _slice(cols["traffic_lights"], bounds["traffic_lights"].get(scene_id))
         light_lane = np.array([m.lane_index.get(x, -1) for x in lt["lane_id"]], np.int64)
         keep = light_lane >= 0
-        yield scene_id, index_scene(
+        yield scene_id, scenes["map_id"][i], index_scene(
             ego_xy=np.column_stack([f["ego_x"], f["ego_y"]]), ego_yaw=f["ego_yaw"],
             timestamp_ns=f["timestamp_ns"], goal=(scenes["goal_x"][i], scenes["goal_y"][i]),
             agent_frame=a["frame_index"], agent_track=a["track_id"], agent_xy=np.column_stack([a["x"], a["y"]]),
             agent_yaw=a["yaw"], agent_velocity=np.column_stack([a["vx"], a["vy"]]),
-            agent_category=a["category"], light_frame=lt["frame_index"][keep], light_lane_index=light_lane[keep],
+            agent_category=a["category"], agent_extent=np.column_stack([a["length"], a["width"]]),
+            light_frame=lt["frame_index"][keep], light_lane_index=light_lane[keep],
             light_state=lt["state"][keep], lane_geometry=m.lane_geometry, lane_has_light=m.lane_has_light,
             crosswalks=m.crosswalks, margin_m=margin_m)
 

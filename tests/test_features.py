@@ -25,7 +25,8 @@ def straight_scene(speed: float = 5.0, goal=(400.0, 30.0)):
         ego_xy=ego_xy, ego_yaw=np.zeros(F), timestamp_ns=(t * 1e9).astype(np.int64), goal=goal,
         agent_frame=frames[order], agent_track=tracks[order], agent_xy=agent_xy[order],
         agent_yaw=np.full(2 * F, 0.5, np.float32), agent_velocity=np.zeros((2 * F, 2), np.float32),
-        agent_category=np.ones(2 * F, np.int8), light_frame=np.array([10], np.int32),
+        agent_category=np.ones(2 * F, np.int8), agent_extent=np.tile([4.5, 1.9], (2 * F, 1)),
+        light_frame=np.array([10], np.int32),
         light_lane_index=np.array([0]), light_state=np.array([LightState.RED], np.int8),
         lane_geometry=lane, lane_has_light=np.array([True]), crosswalks=np.zeros((0, 13, 2)), margin_m=80.0)
 

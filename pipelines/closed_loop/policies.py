@@ -1,0 +1,118 @@
+"""Closed-loop policies. Each sees the simulator's per-step inputs (stacked ``build_step`` arrays of all
+scenes, numpy) and returns a ``Plan`` in the world frame; the simulator executes its start.
+
+- ``PhysVarMixPolicy``: the model, incrementally (its embedding cache holds the window's frames).
+- ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
+- ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from modules.batch import SCENE_KEYS
+from modules.physvarmix import PhysVarMix
+from pipelines.closed_loop.scenes import EvalScene
+
+
+@dataclass
+class Plan:
+    """Poses [B, P, 3] (x, y, yaw, world) at ``times`` [P] seconds after the planning frame, and what the
+    renderer draws (world frame): mode means, their weights, NMS samples and their weights."""
+
+    times: np.ndarray
+    poses: np.ndarray
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def to_world(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Points [B, ..., >=2] in the step frames (origin [B, 2], heading [B]) -> world; a third channel is a
+    yaw and gets the heading added."""
+    c, s = np.cos(heading), np.sin(heading)
+    shape = (len(origin),) + (1,) * (local.ndim - 2)
+    c, s = c.reshape(shape), s.reshape(shape)
+    out = local.astype(np.float64).copy()
+    out[..., 0] = origin[:, 0].reshape(shape) + c * local[..., 0] - s * local[..., 1]
+    out[..., 1] = origin[:, 1].reshape(shape) + s * local[..., 0] + c * local[..., 1]
+    if local.shape[-1] > 2:
+        out[..., 2] = local[..., 2] + heading.reshape(shape)
+    return out
+
+
+class PhysVarMixPolicy:
+    """Encodes every frame once (``observe`` or ``plan``) and plans from the cached causal window; executes
+    the most probable trajectory (index 0), MPC-smoothed when the model's MPC is on."""
+
+    def __init__(self, model: PhysVarMix, step_s: float, device: str | torch.device = "cpu") -> None:
+        self.model = model.eval()
+        self.step_s = step_s
+        self.device = torch.device(device)
+        self.like = next(model.parameters())
+
+    def reset(self, scenes: list[EvalScene], seed: int) -> None:
+        self.cache = self.model.new_cache(len(scenes), self.like)
+        self.generator = torch.Generator(self.device).manual_seed(seed)
+
+    def _frame(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        keys = (*SCENE_KEYS, "ego_state0")
+        return {k: torch.from_numpy(inputs[k]).to(self.device, non_blocking=True) for k in keys}
+
+    @torch.no_grad()
+    def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
+        self.model.observe(self._frame(inputs), self.cache)
+
+    @torch.no_grad()
+    def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
+        out = self.model.step(self._frame(inputs), self.cache, self.generator)
+        origin, heading = inputs["origin"], inputs["heading"]
+        trajectories = out.trajectories.float().cpu().numpy()
+        steps = trajectories.shape[2]
+        extras = {"modes": to_world(out.mixture.mu[..., :2].float().cpu().numpy(), origin, heading),
+                  "mode_probs": out.mixture.pi.float().cpu().numpy(),
+                  "samples": to_world(out.references[..., :2].float().cpu().numpy(), origin, heading),
+                  "sample_probs": out.probs.float().cpu().numpy()}
+        return Plan(self.step_s * np.arange(1, steps + 1), to_world(trajectories[:, 0], origin, heading), extras)
+
+
+class LogReplayPolicy:
+    """The oracle: the logged ego poses of the next frames (``frame_s`` apart)."""
+
+    def __init__(self, frame_s: float, horizon_frames: int = 30) -> None:
+        self.frame_s, self.horizon = frame_s, horizon_frames
+
+    def reset(self, scenes: list[EvalScene], seed: int) -> None:
+        self.scenes = scenes
+
+    def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
+        pass
+
+    def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
+        frames = t + np.arange(1, self.horizon + 1)
+        poses = np.stack([np.column_stack([s.arrays.ego_xy[idx], s.arrays.ego_yaw[idx]])
+                          for s in self.scenes for idx in [np.minimum(frames, s.arrays.num_frames - 1)]])
+        return Plan(self.frame_s * np.arange(1, self.horizon + 1), poses)
+
+
+class ConstantVelocityPolicy:
+    """Straight ahead at the current speed along the current heading."""
+
+    def __init__(self, step_s: float, steps: int = 15) -> None:
+        self.step_s, self.steps = step_s, steps
+
+    def reset(self, scenes: list[EvalScene], seed: int) -> None:
+        pass
+
+    def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
+        pass
+
+    def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
+        x0 = inputs["ego_state0"].astype(np.float64)  # x, y, psi, v_x (along the heading), ...
+        times = self.step_s * np.arange(1, self.steps + 1)
+        local = np.zeros((len(x0), self.steps, 3))
+        local[..., 0] = x0[:, None, 0] + np.cos(x0[:, None, 2]) * x0[:, None, 3] * times
+        local[..., 1] = x0[:, None, 1] + np.sin(x0[:, None, 2]) * x0[:, None, 3] * times
+        local[..., 2] = x0[:, None, 2]
+        return Plan(times, to_world(local, inputs["origin"], inputs["heading"]))

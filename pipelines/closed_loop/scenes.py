@@ -1,0 +1,44 @@
+"""The scenes a closed-loop evaluation drives through: read from the shards, in scene-id order, with the
+frames to replay as history and the frames to simulate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipelines.features import SceneArrays
+from pipelines.shard_reader import load_maps, part_names, read_part
+
+
+@dataclass
+class EvalScene:
+    """A logged scene and its simulated span: frames [0, start) replay the log as the ego's history (the
+    policy only observes them), frames [start, end) are driven by the policy (start is the log's pose)."""
+
+    scene_id: str
+    map_id: str
+    arrays: SceneArrays
+    start: int
+    end: int
+
+
+def load_scenes(split_dir: Path, lane_points: int, crosswalk_points: int, history_frames: int,
+                horizon_frames: int | None, num_scenes: int | None = None) -> list[EvalScene]:
+    """The first ``num_scenes`` scenes of a split by scene id (all if None) long enough to simulate at least
+    one step after ``history_frames`` of history; each simulated for ``horizon_frames`` (None: to its end)."""
+    if not (split_dir / "scenes").is_dir():
+        raise FileNotFoundError(f"no shards at {split_dir}: run `make preprocess` first")
+    maps = load_maps(split_dir.parent, lane_points, crosswalk_points)
+    scenes = []
+    for name in part_names(split_dir):
+        for scene_id, map_id, arrays in read_part(split_dir, name, maps):
+            if arrays.num_frames < history_frames + 2:
+                continue
+            end = arrays.num_frames if horizon_frames is None else min(arrays.num_frames,
+                                                                       history_frames + horizon_frames + 1)
+            scenes.append(EvalScene(scene_id, map_id, arrays, history_frames, end))
+    scenes.sort(key=lambda s: s.scene_id)
+    if not scenes:
+        raise ValueError(f"{split_dir}: no scene has more than {history_frames + 1} frames")
+    return scenes if num_scenes is None else scenes[:num_scenes]
+

@@ -1,0 +1,104 @@
+"""Scores rollouts with the closed-loop metrics: one set of torchmetrics per seed (they reduce over DDP
+ranks in ``compute``), and the per-scene values for the per-scene table."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from modules.metrics.boxes import box_corners, footprint_boxes
+from modules.metrics.closed_loop import (
+    CollisionRate,
+    ComfortViolationRate,
+    DiscomfortRate,
+    DistanceToReferenceRate,
+    DrivableAreaRate,
+    L2Error,
+    LateralDeviationRate,
+)
+from pipelines.closed_loop.drivable import DrivableArea
+from pipelines.closed_loop.simulator import Rollout, agent_boxes
+
+
+@dataclass(frozen=True)
+class EgoFootprint:
+    """The ego's box: Lyft poses are the box centre, nuPlan's the rear axle (centre_offset m behind it)."""
+
+    length: float
+    width: float
+    centre_offset: float = 0.0
+
+
+class RolloutScorer:
+    """Metric names are the report's keys without ``_pct`` / ``_m``; ``offroad`` is the dataset's primary
+    definition (``lateral`` for Lyft, ``drivable`` for nuPlan)."""
+
+    def __init__(self, footprint: EgoFootprint, frame_s: float, offroad: str,
+                 drivable: dict[str, DrivableArea] | None = None, lateral_m: float = 2.0,
+                 l5kit_m: float = 4.0, drivable_m: float = 0.3, discomfort_mps2: float = 3.0) -> None:
+        if offroad not in ("lateral", "drivable"):
+            raise ValueError(f"offroad must be lateral or drivable, got {offroad!r}")
+        if offroad == "drivable" and not drivable:
+            raise ValueError("offroad=drivable needs the maps' drivable areas")
+        self.footprint, self.offroad, self.drivable = footprint, offroad, drivable or {}
+        self.metrics = {
+            "collision": CollisionRate(footprint.length, footprint.width, footprint.centre_offset),
+            "offroad_lateral": LateralDeviationRate(lateral_m),
+            "offroad_l5kit": DistanceToReferenceRate(l5kit_m),
+            "discomfort": DiscomfortRate(frame_s, discomfort_mps2),
+            "comfort_violation": ComfortViolationRate(frame_s),
+            "l2": L2Error(),
+        }
+        if self.drivable:
+            self.metrics["offroad_drivable"] = DrivableAreaRate(drivable_m)
+
+    def to(self, device: torch.device | str) -> RolloutScorer:
+        for m in self.metrics.values():
+            m.to(device)
+        return self
+
+    def arguments(self, rollout: Rollout, scenes) -> dict[str, tuple[torch.Tensor, ...]]:
+        """Each metric's update arguments for a rollout (tensors, float64)."""
+        t = {k: torch.as_tensor(v) for k, v in (("sim", rollout.sim_pose), ("log", rollout.log_pose),
+                                                ("log_valid", rollout.log_valid), ("mask", rollout.mask),
+                                                ("simulated", rollout.simulated))}
+        boxes, valid = agent_boxes(scenes, rollout.sim_pose.shape[1])
+        args = {
+            "collision": (t["sim"], torch.as_tensor(boxes), torch.as_tensor(valid), t["mask"]),
+            "offroad_lateral": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
+            "offroad_l5kit": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
+            "discomfort": (t["sim"][..., :2], t["mask"]),
+            "comfort_violation": (t["sim"], t["mask"]),
+            "l2": (t["sim"][..., :2], t["log"][..., :2], t["simulated"]),
+        }
+        if "offroad_drivable" in self.metrics:
+            args["offroad_drivable"] = (torch.as_tensor(self.corner_outside(rollout)), t["mask"])
+        return args
+
+    def corner_outside(self, rollout: Rollout) -> np.ndarray:
+        """[B, T, 4] metres each footprint corner lies outside its map's drivable area."""
+        f = self.footprint
+        corners = box_corners(footprint_boxes(torch.as_tensor(rollout.sim_pose), f.length, f.width,
+                                              f.centre_offset)).numpy()
+        return np.stack([self.drivable[m].outside_m(c) for m, c in zip(rollout.map_ids, corners, strict=True)])
+
+    def update(self, rollout: Rollout, scenes) -> dict[str, np.ndarray]:
+        """Add a rollout to the metrics; returns its per-scene values (rates as 0/1, means as values)."""
+        args = self.arguments(rollout, scenes)
+        per_scene = {}
+        for name, metric in self.metrics.items():
+            per_scene[name] = metric.per_scene(*args[name]).double().numpy()
+            metric.update(*args[name])
+        first = self.metrics["collision"].first_collision(*args["collision"]).numpy()
+        per_scene["first_collision_s"] = np.where(
+            first >= 0, rollout.time_s[np.arange(len(first)), np.maximum(first, 0)], np.nan)
+        per_scene["offroad"] = per_scene[f"offroad_{self.offroad}"]
+        return per_scene
+
+    def compute(self) -> dict[str, float]:
+        """Report values (every rank gets the reduced ones): ``<name>_pct`` for rates, ``l2_m``."""
+        out = {("l2_m" if name == "l2" else f"{name}_pct"): float(m.compute()) for name, m in self.metrics.items()}
+        out["offroad_pct"] = out[f"offroad_{self.offroad}_pct"]
+        return out

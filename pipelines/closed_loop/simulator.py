@@ -1,0 +1,147 @@
+"""Log-replay closed-loop simulation: the ego follows the policy, every other agent replays the log.
+
+All scenes of a batch step together. Each frame, every scene's simulated state goes through the same
+feature builder as the shards (``pipelines.features.build_step`` on the scene with its ego replaced by the
+simulated one), the policy plans (or only observes, between replanning frames), and the ego moves to the
+plan's pose one frame later (linear interpolation on the plan's time grid: the plan's first step is
+executed). The ego's history, velocities and accelerations are the simulated ones (backward differences of
+the simulated poses, from the log's state at the first simulated frame).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pipelines.closed_loop.policies import Plan
+from pipelines.closed_loop.scenes import EvalScene
+from pipelines.features import FeatureConfig, build_step
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    frame_s: float = 0.1  # the shards' frame interval (10 Hz)
+    replan_every: int = 1  # frames between two plans (1: replan every frame, as l5kit's closed loop)
+
+
+@dataclass
+class Rollout:
+    """A batch of simulated scenes, aligned on frames [B, T] (T = the longest scene's end)."""
+
+    scene_ids: list[str]
+    map_ids: list[str]
+    seed: int
+    time_s: np.ndarray  # [B, T] from the scene's first frame
+    sim_pose: np.ndarray  # [B, T, 3] x, y, yaw world (the log's up to the start frame)
+    log_pose: np.ndarray  # [B, T, 3]
+    log_valid: np.ndarray  # bool [B, T]: frames the scene has
+    mask: np.ndarray  # bool [B, T]: evaluated frames, start .. end - 1
+    simulated: np.ndarray  # bool [B, T]: frames the policy produced, start + 1 .. end - 1
+    plans: dict[int, Plan] = field(default_factory=dict)  # planning frame -> plan of every scene
+    policy_s: float = 0.0  # wall time inside the policy
+    total_s: float = 0.0  # wall time of the whole rollout
+
+
+def agent_boxes(scenes: list[EvalScene], frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Logged agent boxes [B, T, A, 5] (x, y, yaw, length, width) and validity [B, T, A] on T frames."""
+    width = max((s.arrays.slot.shape[1] for s in scenes), default=0)
+    boxes = np.zeros((len(scenes), frames, width, 5))
+    valid = np.zeros((len(scenes), frames, width), bool)
+    for b, s in enumerate(scenes):
+        a, n = s.arrays, min(frames, s.arrays.num_frames)
+        rows = a.slot[:n]
+        ok = rows >= 0
+        r = np.where(ok, rows, 0)
+        box = np.concatenate([a.agent_xy[r], a.agent_yaw[r][..., None], a.agent_extent[r]], axis=-1)
+        boxes[b, :n, : rows.shape[1]] = np.where(ok[..., None], box, 0.0)
+        valid[b, :n, : rows.shape[1]] = ok
+    return boxes, valid
+
+
+def _interpolate(plan: Plan, current: np.ndarray, elapsed_s: float) -> np.ndarray:
+    """Poses [B, 3] at ``elapsed_s`` along the plans (time 0 = the current poses [B, 3]); held at the end."""
+    times = np.concatenate([[0.0], plan.times])
+    poses = np.concatenate([current[:, None], plan.poses], axis=1)
+    poses[..., 2] = current[:, None, 2] + np.unwrap(poses[..., 2] - current[:, None, 2], axis=1)
+    k = int(np.clip(np.searchsorted(times, elapsed_s, side="right") - 1, 0, len(times) - 2))
+    w = np.clip((elapsed_s - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
+    out = (1 - w) * poses[:, k] + w * poses[:, k + 1]
+    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
+class Simulator:
+    def __init__(self, features: FeatureConfig, cfg: SimulationConfig = SimulationConfig()) -> None:
+        self.features, self.cfg = features, cfg
+
+    def inputs(self, scenes: list, frames: list[int]) -> dict[str, np.ndarray]:
+        """Stacked ``build_step`` arrays of every scene at its frame."""
+        steps = [build_step(s, t, self.features) for s, t in zip(scenes, frames, strict=True)]
+        return {k: np.stack([step[k] for step in steps]) for k in steps[0]}
+
+    def run(self, scenes: list[EvalScene], policy, seed: int, keep_plans: bool = False) -> Rollout:
+        """Simulate every scene from its start to its end; ``keep_plans`` records each plan (for renders)."""
+        began = time.perf_counter()
+        policy_s = 0.0
+        frames = max(s.end for s in scenes)
+        live = [replace(s.arrays, ego_xy=s.arrays.ego_xy.copy(), ego_yaw=s.arrays.ego_yaw.copy(),
+                        ego_kinematics=s.arrays.ego_kinematics.copy()) for s in scenes]
+        log_pose, log_valid, time_s = self._log(scenes, frames)
+        policy.reset(scenes, seed)
+        plan, planned_at, plans = None, 0, {}
+        start = min(s.start for s in scenes)
+        for t in range(frames - 1):
+            at = [min(t, s.end - 1) for s in scenes]
+            inputs = self.inputs(live, at)
+            tic = time.perf_counter()
+            if t < start:
+                policy.observe(inputs, t)
+                policy_s += time.perf_counter() - tic
+                continue
+            if (t - start) % self.cfg.replan_every == 0:
+                plan, planned_at = policy.plan(inputs, t), t
+                if keep_plans:
+                    plans[t] = plan
+            else:
+                policy.observe(inputs, t)
+            policy_s += time.perf_counter() - tic
+            current = np.stack([np.append(a.ego_xy[f], a.ego_yaw[f]) for a, f in zip(live, at, strict=True)])
+            nxt = _interpolate(plan, current, (t + 1 - planned_at) * self.cfg.frame_s)
+            for b, s in enumerate(scenes):
+                if t + 1 < s.end:
+                    self._advance(live[b], t + 1, nxt[b])
+        sim_pose = np.zeros_like(log_pose)
+        for b, a in enumerate(live):
+            n = min(frames, a.num_frames)
+            sim_pose[b, :n] = np.column_stack([a.ego_xy[:n], a.ego_yaw[:n]])
+        index = np.arange(frames)[None]
+        starts = np.array([[s.start] for s in scenes])
+        ends = np.array([[s.end] for s in scenes])
+        mask = (index >= starts) & (index < ends)
+        return Rollout([s.scene_id for s in scenes], [s.map_id for s in scenes], seed, time_s, sim_pose, log_pose,
+                       log_valid, mask, mask & (index > starts), plans, policy_s, time.perf_counter() - began)
+
+    def _advance(self, scene, t: int, pose: np.ndarray) -> None:
+        """Put the ego at ``pose`` in frame t; its velocities and accelerations by backward differences."""
+        dt = self.cfg.frame_s
+        scene.ego_xy[t], scene.ego_yaw[t] = pose[:2], pose[2]
+        prev = scene.ego_kinematics[t - 1]
+        v = (pose[:2] - scene.ego_xy[t - 1]) / dt
+        yaw = prev[4] + (pose[2] - prev[4] + np.pi) % (2 * np.pi) - np.pi
+        rate = (yaw - prev[4]) / dt
+        scene.ego_kinematics[t] = [v[0], v[1], (v[0] - prev[0]) / dt, (v[1] - prev[1]) / dt, yaw, rate,
+                                   (rate - prev[5]) / dt]
+
+    @staticmethod
+    def _log(scenes: list[EvalScene], frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pose = np.zeros((len(scenes), frames, 3))
+        valid = np.zeros((len(scenes), frames), bool)
+        time_s = np.zeros((len(scenes), frames))
+        for b, s in enumerate(scenes):
+            a, n = s.arrays, min(frames, s.arrays.num_frames)
+            pose[b, :n] = np.column_stack([a.ego_xy[:n], a.ego_yaw[:n]])
+            valid[b, :n] = True
+            time_s[b, :n] = a.timestamp_s[:n] - a.timestamp_s[0]
+        return pose, valid, time_s
