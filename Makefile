@@ -37,8 +37,15 @@ $(SHARDS): | $(SAMPLE)
 train: $(STAMP) | $(SHARDS) ## train PhysVarMix on the Lyft sample shards on the CPU (Hydra overrides: ARGS="...")
 	$(PY) train.py $(ARGS)
 
-evaluate: $(STAMP) ## closed-loop evaluation (not implemented yet: issue 6)
-	@echo "evaluate: not implemented yet (issue 6)"; exit 2
+# The newest checkpoint of a dataset's training runs (make train writes Lyft's); CKPT=... overrides.
+latest_ckpt = $(shell ls -t outputs/train/$(1)/*/checkpoints/last.ckpt 2>/dev/null | head -1)
+CKPT ?= $(call latest_ckpt,lyft)
+CKPT_NUPLAN ?= $(or $(call latest_ckpt,nuplan),$(CKPT))
+
+evaluate: $(STAMP) ## closed-loop evaluation of the newest checkpoint on the Lyft and nuPlan samples (CKPT=..., ARGS="...")
+	@test -n "$(CKPT)" || { echo "error: no checkpoint under outputs/train/lyft: run make train first (or CKPT=...)" >&2; exit 1; }
+	$(PY) evaluate.py ckpt=$(CKPT) dataset=lyft $(ARGS)
+	$(PY) evaluate.py ckpt=$(CKPT_NUPLAN) dataset=nuplan $(ARGS)
 
 ABLATIONS := $(shell ls conf/experiment/ablation | sed 's/\.yaml$$//; s/^/ablation\//' | paste -sd, -)
 
@@ -49,7 +56,8 @@ ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra mu
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
 	$(PY) -m pipelines.ring_road
 
-demo: sample preprocess train ## the whole main job on the sample: sample, preprocess, a short CPU training run (evaluate: issue 6)
+demo: sample preprocess train ## the whole main job on the sample: sample, preprocess, a short CPU training run, closed-loop evaluation
+	$(MAKE) evaluate
 
 test: $(STAMP) ## run the test suite
 	$(PY) -m pytest

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -23,6 +22,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from pipelines.atomic import write_text_atomic
 from pipelines.shards import MAP_TABLES, SCENE_TABLES, SCHEMA_VERSION, map_tables, scene_tables, write_parquet
 from pipelines.units import MAP_SPLIT, Unit, UnitResult, content_hash, quick_fingerprint
 
@@ -90,7 +90,7 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
         result.rows[name] = table.num_rows
     path = record_path(out_dir, unit.key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_text(path, result.to_json())
+    write_text_atomic(path, result.to_json())
     return result
 
 
@@ -179,7 +179,7 @@ def _source_hashes(out: Path, paths: list[Path]) -> list[dict]:
             cache[str(p)] = hit
         entries.append({k: hit[k] for k in ("path", "size", "sha256")})
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_text(cache_path, json.dumps(cache, sort_keys=True, indent=1))
+    write_text_atomic(cache_path, json.dumps(cache, sort_keys=True, indent=1))
     return entries
 
 
@@ -204,13 +204,7 @@ def write_manifests(out: Path, dataset, units: list[Unit], problems, dataset_cfg
                               + [[source, reason] for where, source, reason in problems if where == split]),
         }
         (out / split).mkdir(parents=True, exist_ok=True)
-        _atomic_text(out / split / "manifest.json", json.dumps(manifest, sort_keys=True, indent=1))
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+        write_text_atomic(out / split / "manifest.json", json.dumps(manifest, sort_keys=True, indent=1))
 
 
 def _summarise(name: str, results: dict[str, UnitResult], problems, out: Path) -> int:

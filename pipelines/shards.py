@@ -7,13 +7,13 @@ copies), map geometry once per map; features are built when a sample is loaded. 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipelines.atomic import atomic_path
 from pipelines.scene import MapRecord, SceneRecord
 
 SCHEMA_VERSION = 1
@@ -117,8 +117,6 @@ def _table(name: str, columns: dict[str, list[np.ndarray]]) -> pa.Table:
 
 def write_parquet(table: pa.Table, path: Path) -> None:
     """Write under a temporary name in the same folder, then rename: no partial file ever looks finished."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(table, tmp, compression="zstd", compression_level=9, row_group_size=ROW_GROUP_ROWS,
-                   use_dictionary=["scene_id", "map_id", "source", "lane_id"], write_statistics=True)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd", compression_level=9, row_group_size=ROW_GROUP_ROWS,
+                       use_dictionary=["scene_id", "map_id", "source", "lane_id"], write_statistics=True)

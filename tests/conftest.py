@@ -6,8 +6,10 @@ from dataclasses import replace
 
 import pytest
 import torch
+from preprocess_helpers import preprocess_config
 
-from pipelines.sample.generate import SampleOptions, write_sample
+from pipelines.preprocess import run
+from pipelines.sample.generate import SampleOptions, generate, write_sample
 from pipelines.sample.simulate import simulate
 
 
@@ -35,3 +37,19 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def shards(tmp_path_factory):
+    """A small sample (Lyft 2 + 1 scenes, one nuPlan log of 5 scenes) converted to shards: training and
+    evaluation tests share it. Returns the shards folder; the sample is beside it."""
+    root = tmp_path_factory.mktemp("small_sample")
+    generate(SampleOptions(lyft_train_scenes=2, lyft_validate_scenes=1, nuplan_logs=1, nuplan_scenes_per_log=5,
+                           out=root / "sample"), progress=False)
+    for name in ("lyft", "nuplan"):
+        cfg = preprocess_config(f"dataset={name}", f"dataset.root={root / 'sample' / name}",
+                                f"out_dir={root / 'shards'}")
+        if name == "nuplan":
+            cfg.dataset.maps_root = str(root / "sample" / name / "maps")
+        assert run(cfg) == 0
+    return root / "shards"

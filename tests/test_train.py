@@ -6,43 +6,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
-from preprocess_helpers import preprocess_config
+from train_helpers import TINY_MODEL, train_config
 
 from modules.summary import compose_model_config
-from pipelines.preprocess import run
-from pipelines.sample.generate import SampleOptions, generate
 from train import train
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
-# Small widths and one layer per transformer; the input shapes stay those of the shards.
-TINY_MODEL = ["model.transformer.d_model=32", "model.transformer.num_heads=4", "model.transformer.dim_feedforward=32",
-              "model.encoder.local_layers=1", "model.encoder.global_layers=1", "model.causal.num_layers=1",
-              "model.inputs.causal_len=3", "model.mpc.iterations=2"]
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("train_data")
-    generate(SampleOptions(lyft_train_scenes=2, lyft_validate_scenes=1, nuplan_logs=1, nuplan_scenes_per_log=5,
-                           out=root / "sample"), progress=False)
-    for name in ("lyft", "nuplan"):
-        cfg = preprocess_config(f"dataset={name}", f"dataset.root={root / 'sample' / name}",
-                                f"out_dir={root / 'shards'}")
-        if name == "nuplan":
-            cfg.dataset.maps_root = str(root / "sample" / name / "maps")
-        assert run(cfg) == 0
-    return root / "shards"
-
-
-def train_config(shards: Path, run_dir: Path, *overrides: str):
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose(config_name="train", overrides=[
-            f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "datamodule.global_batch_size=2",
-            "datamodule.sample_stride=40", "trainer.limit_val_batches=1",
-            *TINY_MODEL, *overrides])
-
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -43,6 +43,7 @@ class RolloutScorer:
         if offroad == "drivable" and not drivable:
             raise ValueError("offroad=drivable needs the maps' drivable areas")
         self.footprint, self.offroad, self.drivable = footprint, offroad, drivable or {}
+        self.device = torch.device("cpu")
         self.metrics = {
             "collision": CollisionRate(footprint.length, footprint.width, footprint.centre_offset),
             "offroad_lateral": LateralDeviationRate(lateral_m),
@@ -55,18 +56,23 @@ class RolloutScorer:
             self.metrics["offroad_drivable"] = DrivableAreaRate(drivable_m)
 
     def to(self, device: torch.device | str) -> RolloutScorer:
+        """Metric states on the device of the process group (NCCL reduces CUDA tensors only)."""
+        self.device = torch.device(device)
         for m in self.metrics.values():
-            m.to(device)
+            m.to(self.device)
         return self
 
     def arguments(self, rollout: Rollout, scenes) -> dict[str, tuple[torch.Tensor, ...]]:
         """Each metric's update arguments for a rollout (tensors, float64)."""
-        t = {k: torch.as_tensor(v) for k, v in (("sim", rollout.sim_pose), ("log", rollout.log_pose),
+        def tensor(array: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(array, device=self.device)
+
+        t = {k: tensor(v) for k, v in (("sim", rollout.sim_pose), ("log", rollout.log_pose),
                                                 ("log_valid", rollout.log_valid), ("mask", rollout.mask),
                                                 ("simulated", rollout.simulated))}
         boxes, valid = agent_boxes(scenes, rollout.sim_pose.shape[1])
         args = {
-            "collision": (t["sim"], torch.as_tensor(boxes), torch.as_tensor(valid), t["mask"]),
+            "collision": (t["sim"], tensor(boxes), tensor(valid), t["mask"]),
             "offroad_lateral": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
             "offroad_l5kit": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
             "discomfort": (t["sim"][..., :2], t["mask"]),
@@ -74,7 +80,7 @@ class RolloutScorer:
             "l2": (t["sim"][..., :2], t["log"][..., :2], t["simulated"]),
         }
         if "offroad_drivable" in self.metrics:
-            args["offroad_drivable"] = (torch.as_tensor(self.corner_outside(rollout)), t["mask"])
+            args["offroad_drivable"] = (tensor(self.corner_outside(rollout)), t["mask"])
         return args
 
     def corner_outside(self, rollout: Rollout) -> np.ndarray:
@@ -89,9 +95,9 @@ class RolloutScorer:
         args = self.arguments(rollout, scenes)
         per_scene = {}
         for name, metric in self.metrics.items():
-            per_scene[name] = metric.per_scene(*args[name]).double().numpy()
+            per_scene[name] = metric.per_scene(*args[name]).double().cpu().numpy()
             metric.update(*args[name])
-        first = self.metrics["collision"].first_collision(*args["collision"]).numpy()
+        first = self.metrics["collision"].first_collision(*args["collision"]).cpu().numpy()
         per_scene["first_collision_s"] = np.where(
             first >= 0, rollout.time_s[np.arange(len(first)), np.maximum(first, 0)], np.nan)
         per_scene["offroad"] = per_scene[f"offroad_{self.offroad}"]

@@ -11,6 +11,7 @@ the simulated poses, from the log's state at the first simulated frame).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -81,8 +82,10 @@ class Simulator:
         steps = [build_step(s, t, self.features) for s, t in zip(scenes, frames, strict=True)]
         return {k: np.stack([step[k] for step in steps]) for k in steps[0]}
 
-    def run(self, scenes: list[EvalScene], policy, seed: int, keep_plans: bool = False) -> Rollout:
-        """Simulate every scene from its start to its end; ``keep_plans`` records each plan (for renders)."""
+    def run(self, scenes: list[EvalScene], policy, seed: int, keep_plans: bool = False,
+            on_step: Callable[[], None] | None = None) -> Rollout:
+        """Simulate every scene from its start to its end; ``keep_plans`` records each plan (for renders),
+        ``on_step`` is called after every frame (a progress bar)."""
         began = time.perf_counter()
         policy_s = 0.0
         frames = max(s.end for s in scenes)
@@ -95,6 +98,8 @@ class Simulator:
         for t in range(frames - 1):
             at = [min(t, s.end - 1) for s in scenes]
             inputs = self.inputs(live, at)
+            if on_step is not None:
+                on_step()
             tic = time.perf_counter()
             if t < start:
                 policy.observe(inputs, t)

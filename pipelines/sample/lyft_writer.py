@@ -10,8 +10,6 @@ there is no aerial image, so no ``ecef_to_aerial`` either.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -22,6 +20,7 @@ import numpy as np
 import zarr
 
 from pipelines import geo
+from pipelines.atomic import atomic_path, remove_path
 from pipelines.lyft import map_pb, schema
 from pipelines.sample.city import AgentKind, Crosswalk, Lane, RoadMap, Signal, SimulatedCity, TrafficLight
 from pipelines.sample.scenes import Span, cut_spans
@@ -83,38 +82,17 @@ def write_lyft(city: SimulatedCity, out_dir: Path, train_scenes: int, validate_s
     out_dir = Path(out_dir)
     (out_dir / "semantic_map").mkdir(parents=True, exist_ok=True)
     (out_dir / "scenes").mkdir(exist_ok=True)
-    with _atomic(out_dir / "semantic_map" / "semantic_map.pb") as tmp:
+    with atomic_path(out_dir / "semantic_map" / "semantic_map.pb") as tmp:
         tmp.write_bytes(_map_fragment(city.road_map, face_ids).SerializeToString(deterministic=True))
     for name, first, stop in (("train", 0, train_scenes), ("validate", train_scenes, len(spans))):
         if first == stop:
-            _remove(out_dir / "scenes" / f"{name}.zarr")
+            remove_path(out_dir / "scenes" / f"{name}.zarr")
             continue
         tables = _zarr_tables(city, spans[first:stop], first, face_ids)
-        with _atomic(out_dir / "scenes" / f"{name}.zarr") as tmp:
+        with atomic_path(out_dir / "scenes" / f"{name}.zarr") as tmp:
             _write_zarr(tmp, tables)
-    with _atomic(out_dir / "meta.json") as tmp:
+    with atomic_path(out_dir / "meta.json") as tmp:
         tmp.write_text(json.dumps({"world_to_ecef": WORLD_TO_ECEF.tolist()}, indent=2) + "\n")
-
-
-@contextmanager
-def _atomic(path: Path) -> Iterator[Path]:
-    """A temporary sibling of ``path`` moved into place only when the block completes, so a killed run
-    leaves nothing that looks finished."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    _remove(tmp)
-    try:
-        yield tmp
-        _remove(path)
-        os.replace(tmp, path)
-    finally:
-        _remove(tmp)
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    else:
-        path.unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------------------------------------- zarr

@@ -26,6 +26,7 @@ import pyogrio
 import pyogrio.raw
 import shapely
 
+from pipelines.atomic import write_text_atomic
 from pipelines.nuplan.schema import (
     CATEGORIES,
     LIDAR_CHANNEL,
@@ -376,7 +377,7 @@ def _write_maps(road_map: RoadMap, index: MapIndex, maps_dir: Path) -> None:
                 _write_layer(partial, layer, spec, np.array(MAP_ORIGINS[spec.name]), append=i > 0)
             os.replace(partial, path)
             catalogue[spec.name] = {"version": spec.version, "layers": _describe(map_layers)}
-    _write_text(maps_dir / MAPS_JSON, json.dumps(catalogue, indent=2, sort_keys=True) + "\n")
+    write_text_atomic(maps_dir / MAPS_JSON, json.dumps(catalogue, indent=2, sort_keys=True) + "\n")
 
 
 def _describe(layers: list[Layer]) -> dict[str, dict]:
@@ -388,12 +389,6 @@ def _describe(layers: list[Layer]) -> dict[str, dict]:
         }
         for layer in layers
     }
-
-
-def _write_text(path: Path, text: str) -> None:
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text)
-    os.replace(partial, path)
 
 
 # ------------------------------------------------------------------------------------------------ logs

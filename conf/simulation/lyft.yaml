@@ -1,0 +1,14 @@
+# Closed-loop simulation and metrics on Lyft (l5kit's closed loop; the paper's Table 1 definitions).
+history_s: 0.0            # the simulation starts at the scene's first frame (the log's pose)
+horizon_s: null           # simulate to the scene's end (~25 s)
+replan_every: 1           # frames between plans: 1 = replan at 10 Hz, executing the plan's first 0.1 s
+footprint:                # pipelines.closed_loop.scoring.EgoFootprint: the pose is the box centre
+  length: 4.87
+  width: 1.85
+  centre_offset: 0.0
+offroad: lateral          # the paper's (after UrbanDriver): lateral deviation from the logged path
+metrics:
+  lateral_m: 2.0          # off-road: lateral deviation from the logged ego path
+  l5kit_m: 4.0            # l5kit's validator: nearest logged ego position over the first 80 % of frames
+  drivable_m: 0.3         # nuPlan's drivable_area_compliance (unused without a drivable area)
+  discomfort_mps2: 3.0    # |acceleration| threshold per frame

@@ -1,0 +1,172 @@
+"""``python evaluate.py ckpt=PATH``: closed-loop evaluation of a checkpoint on the logged scenes of a dataset
+(Hydra; see conf/evaluate.yaml).
+
+Loads the scenes from the shards, drives them with the policy in the log-replay simulator for every seed,
+scores them with the closed-loop torchmetrics (scenes split over DDP ranks, metrics reduced), and writes
+report.json, report.md, per_scene.csv, rollouts/ (Parquet) and figures into the run folder, whose path is
+the last line printed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import hydra
+import pandas as pd
+import torch
+from lightning import Fabric
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from modules.batch import InputSpec
+from pipelines.closed_loop.drivable import DrivableArea
+from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.report import rollout_table, summarise, write_report, write_rollouts
+from pipelines.closed_loop.scenes import load_scenes
+from pipelines.closed_loop.scoring import EgoFootprint, RolloutScorer
+from pipelines.closed_loop.simulator import SimulationConfig, Simulator
+from pipelines.features import feature_config
+from pipelines.scene import frames_per_future_step
+from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
+
+POLICIES = ("physvarmix", "log_replay", "constant_velocity")
+
+
+def make_fabric(trainer: DictConfig) -> Fabric:
+    """A Fabric on the trainer config's devices: DDP (gloo on CPU) when there is more than one process."""
+    devices, nodes = trainer.get("devices", 1), trainer.get("num_nodes", 1)
+    accelerator = trainer.get("accelerator", "cpu")
+    world = (devices if isinstance(devices, int) else 1) * nodes
+    fabric = Fabric(accelerator=accelerator, devices=devices, num_nodes=nodes, strategy="ddp" if world > 1 else "auto")
+    fabric.launch()
+    return fabric
+
+
+def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: float):
+    """(policy, the model's input spec as a dict, number of parameters) for ``cfg.policy``."""
+    if cfg.policy not in POLICIES:
+        raise ValueError(f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
+    if cfg.policy == "log_replay":
+        return LogReplayPolicy(frame_s), dataclasses.asdict(InputSpec()), 0
+    if cfg.policy == "constant_velocity":
+        return ConstantVelocityPolicy(step_s), dataclasses.asdict(InputSpec()), 0
+    if cfg.ckpt is None:
+        raise ValueError("policy=physvarmix needs ckpt=PATH (a checkpoint written by train.py)")
+    path = Path(cfg.ckpt)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    from modules.lightning_module import PhysVarMixModule
+
+    try:
+        module = PhysVarMixModule.load_from_checkpoint(path, map_location=device, weights_only=False)
+    except Exception as err:  # a corrupt or foreign file: say which, not a traceback
+        raise ValueError(f"{path}: not a PhysVarMix checkpoint ({type(err).__name__}: {err})") from None
+    model = module.model.to(device)
+    inputs = dict(module.hparams["inputs"])
+    return PhysVarMixPolicy(model, step_s, device), inputs, sum(p.numel() for p in model.parameters())
+
+
+def evaluate(cfg: DictConfig) -> Path:
+    """Evaluate as configured; returns the run folder (``paths.run_dir``)."""
+    run_dir = Path(cfg.paths.run_dir)
+    fabric = make_fabric(cfg.trainer)
+    rank, world = fabric.global_rank, fabric.world_size
+    features = OmegaConf.to_container(cfg.features, resolve=True)
+    frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
+    policy, inputs, num_params = load_policy(cfg, fabric.device, step_s, frame_s)
+    sim_cfg = cfg.simulation
+    fc = feature_config(features, inputs, frames_per_future_step(features))
+    history = round(sim_cfg.history_s / frame_s)
+    horizon = None if sim_cfg.horizon_s is None else round(sim_cfg.horizon_s / frame_s)
+    split_dir = Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split
+    scenes = load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes)
+    if len(scenes) < world:
+        raise ValueError(f"{split_dir}: {len(scenes)} scenes cannot be split over {world} processes")
+    mine = scenes[rank::world]
+    drivable = None
+    if sim_cfg.offroad == "drivable":
+        drivable = {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in {s.map_id for s in mine}}
+    footprint = EgoFootprint(**sim_cfg.footprint)
+    simulator = Simulator(fc, SimulationConfig(frame_s, sim_cfg.replan_every))
+    batches = [mine[i: i + cfg.batch_scenes] for i in range(0, len(mine), cfg.batch_scenes)]
+    total = len(cfg.seeds) * sum(max(s.end for s in b) - 1 for b in batches)
+    bar = tqdm(total=total, desc=f"closed loop ({cfg.dataset.name})", unit="step", disable=rank != 0)
+    per_seed, rows, tables = [], [], []
+    kept, policy_s, wall_s, scene_steps = None, 0.0, 0.0, 0
+    for seed in cfg.seeds:
+        scorer = RolloutScorer(footprint, frame_s, sim_cfg.offroad, drivable, **sim_cfg.metrics).to(fabric.device)
+        for i, batch in enumerate(batches):
+            keep = kept is None and i == 0 and rank == 0
+            rollout = simulator.run(batch, policy, seed, keep_plans=keep, on_step=bar.update)
+            values = scorer.update(rollout, batch)
+            rows += [{"scene_id": sid, "seed": seed, **{k: float(v[b]) for k, v in values.items()}}
+                     for b, sid in enumerate(rollout.scene_ids)]
+            tables.append(rollout_table(rollout))
+            policy_s, wall_s = policy_s + rollout.policy_s, wall_s + rollout.total_s
+            scene_steps += int(rollout.mask.sum())
+            kept = (batch, rollout) if keep else kept
+        per_seed.append(scorer.compute())
+    bar.close()
+    write_rollouts(tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
+    gathered = [rows]
+    if world > 1:
+        gathered = [None] * world
+        torch.distributed.all_gather_object(gathered, rows)
+    if rank == 0:
+        meta = {"dataset": cfg.dataset.name, "split": cfg.split, "policy": cfg.policy, "ckpt": cfg.ckpt,
+                "seeds": list(cfg.seeds), "num_scenes": len(scenes), "num_params": num_params, "world_size": world,
+                "offroad": sim_cfg.offroad, "scene_steps_per_s": scene_steps / max(wall_s, 1e-9),
+                "simulator_share": 1.0 - policy_s / max(wall_s, 1e-9), "per_seed": per_seed}
+        per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])
+        figures = _render(run_dir, cfg, kept, footprint)
+        summary = summarise(per_seed)
+        write_report(run_dir, summary, meta, per_scene, figures)
+        OmegaConf.save(cfg, run_dir / "config_resolved.yaml", resolve=True)
+        if cfg.wandb.enabled:
+            _log_wandb(cfg, run_dir, summary, figures)
+    fabric.barrier()
+    return run_dir
+
+
+def _render(run_dir: Path, cfg: DictConfig, kept, footprint: EgoFootprint) -> list[str]:
+    """The overview figure and the GIFs of the first batch's first scenes (paths relative to run_dir)."""
+    if kept is None:
+        return []
+    batch, rollout = kept
+    figures = []
+    rows = list(range(min(cfg.render.figures, len(batch))))
+    if rows:
+        plot_rollout_overview(run_dir / "figures" / "overview.png", batch, rollout, rows, footprint)
+        figures.append("figures/overview.png")
+    for row in range(min(cfg.render.animations, len(batch))):
+        name = f"figures/rollout_{row}_{batch[row].scene_id.replace('/', '_')}.gif"
+        animate_rollout(run_dir / name, batch[row], rollout, row, footprint)
+        figures.append(name)
+    return figures
+
+
+def _log_wandb(cfg: DictConfig, run_dir: Path, summary: dict[str, float], figures: list[str]) -> None:
+    import wandb
+
+    run = wandb.init(project=cfg.wandb.project, entity=cfg.wandb.entity, mode=cfg.wandb.mode, dir=str(run_dir),
+                     job_type="evaluate", config=OmegaConf.to_container(cfg, resolve=True))
+    run.log({f"closed_loop/{k}": v for k, v in summary.items()})
+    run.log({f"figures/{Path(f).stem}": wandb.Image(str(run_dir / f)) if f.endswith(".png")
+             else wandb.Video(str(run_dir / f)) for f in figures})
+    run.finish()
+
+
+@hydra.main(config_path="conf", config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        run_dir = evaluate(cfg)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+    print(run_dir)
+
+
+if __name__ == "__main__":
+    main()

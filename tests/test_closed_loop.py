@@ -1,0 +1,167 @@
+"""Closed-loop evaluation end to end: the oracle scores zero, a straight-driving policy is flagged, batched and
+one-scene-at-a-time simulation agree, DDP gives the single-process report, bad input gets one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from hydra import compose, initialize_config_dir
+from train_helpers import CONF, train_config
+
+from evaluate import evaluate
+from modules.batch import SCENE_KEYS
+from modules.lightning_module import PhysVarMixModule
+from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.scenes import load_scenes
+from pipelines.closed_loop.scoring import EgoFootprint, RolloutScorer
+from pipelines.closed_loop.simulator import Simulator
+from pipelines.features import FeatureConfig, build_sample
+from train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def run_eval(shards: Path, run_dir: Path, dataset: str, *overrides: str) -> dict:
+    """evaluate() with the composed config on the small sample; returns report.json."""
+    if dataset == "nuplan":
+        overrides = (f"dataset.maps_root={shards.parent / 'sample' / 'nuplan' / 'maps'}", *overrides)
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="evaluate", overrides=[
+            f"dataset={dataset}", f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "wandb.enabled=false",
+            "render.figures=0", "render.animations=0", *overrides])
+    evaluate(cfg)
+    return json.loads((run_dir / "report.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def checkpoint(shards, tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("ckpt_run")
+    train(train_config(shards, run_dir, "trainer.max_steps=2", "trainer.val_check_interval=2", "logger=csv"))
+    return run_dir / "checkpoints" / "last.ckpt"
+
+
+@pytest.mark.parametrize("dataset, split", [("lyft", "train"), ("nuplan", "mini")])
+def test_the_log_replaying_oracle_scores_zero(shards, tmp_path, dataset, split):
+    report = run_eval(shards, tmp_path, dataset, "policy=log_replay", f"split={split}", "num_scenes=2")
+    assert report["num_scenes"] == 2
+    for key in ("collision_pct", "offroad_pct", "offroad_lateral_pct", "offroad_l5kit_pct"):
+        assert report[key] == 0.0, key
+    assert report["l2_m"] < 1e-9
+    if dataset == "nuplan":
+        assert report["offroad_drivable_pct"] == 0.0
+    rollouts = pq.read_table(tmp_path / "rollouts").to_pandas()
+    assert {"scene_id", "seed", "step", "time_s", "sim_x", "sim_y", "sim_yaw", "log_x", "log_y",
+            "log_yaw"} <= set(rollouts.columns)
+    assert np.abs(rollouts[["sim_x", "sim_y"]].to_numpy() - rollouts[["log_x", "log_y"]].to_numpy()).max() < 1e-9
+    assert len(pd.read_csv(tmp_path / "per_scene.csv")) == 2
+
+
+def test_a_policy_driving_straight_is_flagged_where_the_road_curves(shards):
+    scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None)
+    rollout = Simulator(FeatureConfig()).run(scenes, ConstantVelocityPolicy(0.2), seed=0)
+    scorer = RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral")
+    flagged = scorer.update(rollout, scenes)["offroad_lateral"]
+    turning = [np.ptp(np.unwrap(s.arrays.ego_yaw)) > 0.5 for s in scenes]
+    assert any(turning)
+    for turns, off in zip(turning, flagged, strict=True):
+        if turns:
+            assert off == 1.0
+    # Off the path means off the road's lane: the straight line leaves the logged path by metres.
+    assert np.abs(rollout.sim_pose[..., :2] - rollout.log_pose[..., :2])[rollout.mask].max() > 5.0
+
+
+def test_step_inputs_are_the_training_features_of_the_newest_frame(shards):
+    scene = load_scenes(shards / "nuplan" / "mini", 20, 13, 0, None, 1)[0].arrays
+    cfg = FeatureConfig()
+    simulator = Simulator(cfg)
+    for t in (0, 37, scene.num_frames - 5):
+        step = simulator.inputs([scene], [t])
+        window = build_sample(scene, t, cfg, 0.0, np.random.default_rng(0))
+        for key in SCENE_KEYS:
+            np.testing.assert_array_equal(step[key][0, 0], window[key][-1], err_msg=key)
+        np.testing.assert_allclose(step["ego_state0"][0], window["ego_state0"], atol=1e-6)
+
+
+def deterministic_policy(checkpoint: Path) -> PhysVarMixPolicy:
+    model = PhysVarMixModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=False).model
+    model.sampler = replace(model.sampler, enabled=False)  # mode means: no sampling noise to share out
+    return PhysVarMixPolicy(model, 0.2)
+
+
+def test_batched_and_one_scene_at_a_time_simulation_agree(shards, checkpoint):
+    scenes = [replace(s, end=s.start + 12) for s in load_scenes(shards / "nuplan" / "mini", 20, 13, 20, None, 3)]
+    simulator = Simulator(FeatureConfig())
+    policy = deterministic_policy(checkpoint)
+    batched = simulator.run(scenes, policy, seed=0)
+    for b, scene in enumerate(scenes):
+        single = simulator.run([scene], policy, seed=0)
+        np.testing.assert_allclose(batched.sim_pose[b, : scene.end], single.sim_pose[0], atol=1e-4)
+    assert np.abs(batched.sim_pose - batched.log_pose)[batched.simulated].max() > 1e-3  # the model drove
+
+
+def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(shards, checkpoint, tmp_path):
+    report = run_eval(shards, tmp_path, "lyft", f"ckpt={checkpoint}", "seeds=[0,1]", "simulation.horizon_s=2.0",
+                      "render.figures=1", "render.animations=1", "wandb.enabled=true")
+    module = PhysVarMixModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=False)
+    assert report["num_params"] == sum(p.numel() for p in module.parameters())
+    for key in ("collision_pct", "offroad_pct", "discomfort_pct", "l2_m"):
+        assert 0.0 <= report[key] and report[f"{key}_std"] >= 0.0
+    assert report["l2_m"] > 0.0 and report["seeds"] == [0, 1] and len(report["per_seed"]) == 2
+    md = (tmp_path / "report.md").read_text()
+    assert "| Method | #Params | Collision % | Off-road % | Discomfort % | L2 m |" in md
+    assert (tmp_path / "figures" / "overview.png").stat().st_size > 0
+    assert len(list((tmp_path / "figures").glob("*.gif"))) == 1
+    assert len(pd.read_csv(tmp_path / "per_scene.csv")) == 2  # one scene x two seeds
+    assert list((tmp_path / "wandb").glob("offline-run-*"))
+    assert (tmp_path / "config_resolved.yaml").is_file()
+
+
+@pytest.mark.timeout(600)
+def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path):
+    maps = shards.parent / "sample" / "nuplan" / "maps"
+    common = ["policy=constant_velocity", "dataset=nuplan", f"dataset.maps_root={maps}", "num_scenes=3",
+              "simulation.horizon_s=4.0", f"paths.shards_dir={shards}", "wandb.enabled=false", "render.figures=0",
+              "render.animations=0"]
+    reports = {}
+    for trainer in ("cpu", "ddp_cpu"):
+        out = tmp_path / trainer
+        proc = subprocess.run([sys.executable, "evaluate.py", *common, f"trainer={trainer}", f"hydra.run.dir={out}"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=540)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        reports[trainer] = json.loads((out / "report.json").read_text())
+    assert reports["ddp_cpu"]["world_size"] == 2
+    for key, value in reports["cpu"].items():
+        if key.endswith("_pct") or key == "l2_m":
+            assert reports["ddp_cpu"][key] == pytest.approx(value, abs=1e-9), key
+    assert len(pq.read_table(tmp_path / "ddp_cpu" / "rollouts").to_pandas().scene_id.unique()) == 3
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["ckpt=/nonexistent/last.ckpt"], "checkpoint not found: /nonexistent/last.ckpt"),
+    (["policy=log_replay", "paths.shards_dir=/nonexistent"], "no shards at /nonexistent/lyft/validate"),
+    (["policy=magic"], "policy must be one of"),
+    ([], "policy=physvarmix needs ckpt=PATH"),
+])
+def test_bad_input_gets_a_one_line_error(overrides, message, tmp_path):
+    proc = subprocess.run([sys.executable, "evaluate.py", *overrides, f"hydra.run.dir={tmp_path}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
+
+
+def test_a_corrupt_checkpoint_is_named(tmp_path):
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    proc = subprocess.run([sys.executable, "evaluate.py", f"ckpt={bad}", f"hydra.run.dir={tmp_path / 'run'}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stderr.startswith(f"error: {bad}: not a PhysVarMix checkpoint")
