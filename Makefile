@@ -41,11 +41,12 @@ train: $(STAMP) | $(SHARDS) ## train PhysVarMix on the Lyft sample shards on the
 latest_ckpt = $(shell ls -t outputs/train/$(1)/*/checkpoints/last.ckpt 2>/dev/null | head -1)
 CKPT ?= $(call latest_ckpt,lyft)
 CKPT_NUPLAN ?= $(or $(call latest_ckpt,nuplan),$(CKPT))
+EVAL_SCENES ?= 10         # scenes per dataset (the first by id); "null" evaluates them all
 
 evaluate: $(STAMP) ## closed-loop evaluation of the newest checkpoint on the Lyft and nuPlan samples (CKPT=..., ARGS="...")
 	@test -n "$(CKPT)" || { echo "error: no checkpoint under outputs/train/lyft: run make train first (or CKPT=...)" >&2; exit 1; }
-	$(PY) evaluate.py ckpt=$(CKPT) dataset=lyft $(ARGS)
-	$(PY) evaluate.py ckpt=$(CKPT_NUPLAN) dataset=nuplan $(ARGS)
+	$(PY) evaluate.py ckpt=$(CKPT) dataset=lyft num_scenes=$(EVAL_SCENES) $(ARGS)
+	$(PY) evaluate.py ckpt=$(CKPT_NUPLAN) dataset=nuplan num_scenes=$(EVAL_SCENES) $(ARGS)
 
 ABLATIONS := $(shell ls conf/experiment/ablation | sed 's/\.yaml$$//; s/^/ablation\//' | paste -sd, -)
 

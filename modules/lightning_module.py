@@ -1,4 +1,5 @@
-"""LightningModule: the PhysVarMix model, its loss and AdamW; logs every loss term per stage."""
+"""LightningModule: the PhysVarMix model, its loss and AdamW; logs every loss term per stage and the open-loop
+metrics (ADE, FDE, minADE, minFDE, miss rate, Brier-minFDE) of validation."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import torch
 
 from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
+from modules.metrics.open_loop import OpenLoopMetrics
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
 
 
@@ -27,22 +29,23 @@ class PhysVarMixModule(L.LightningModule):
         self.max_nonfinite_in_a_row = max_nonfinite_in_a_row
         self.nonfinite_total = 0
         self.nonfinite_in_a_row = 0
+        self.open_loop = OpenLoopMetrics()
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> PhysVarMixOutput:
         return self.model(batch, generator)
 
-    def _step(self, batch: PhysVarMixBatch, stage: str) -> torch.Tensor:
+    def _step(self, batch: PhysVarMixBatch, stage: str) -> tuple[torch.Tensor, PhysVarMixOutput]:
         output = self.model(batch)
         target, target_mask, _ = select_targets(batch, self.model.per_position)
         terms = self.criterion(output, target, target_mask)
         batch_size = batch["frame_mask"].shape[0]
         self.log_dict({f"{stage}/{name}": value for name, value in terms.items()}, batch_size=batch_size)
-        return terms["loss"]
+        return terms["loss"], output
 
     def training_step(self, batch: PhysVarMixBatch, batch_idx: int) -> torch.Tensor | None:
         """A non-finite loss skips the step (returning None: no backward, no optimiser step) and is counted;
         ``max_nonfinite_in_a_row`` of them in a row stop the run with a clear message."""
-        loss = self._step(batch, "train")
+        loss, _ = self._step(batch, "train")
         finite = bool(torch.isfinite(loss))
         if self._trainer is not None and self.trainer.world_size > 1:
             # Every rank must skip together: one rank without a backward pass would hang DDP's all-reduce.
@@ -56,7 +59,14 @@ class PhysVarMixModule(L.LightningModule):
         return loss if finite else None
 
     def validation_step(self, batch: PhysVarMixBatch, batch_idx: int) -> torch.Tensor:
-        return self._step(batch, "val")
+        loss, output = self._step(batch, "val")
+        self.open_loop.update(output.trajectories, output.probs, batch["target"], batch["target_mask"])
+        return loss
+
+    def on_validation_epoch_end(self) -> None:
+        """Open-loop metrics of the whole validation pass (reduced over DDP ranks by torchmetrics)."""
+        self.log_dict({f"val/{name}": value for name, value in self.open_loop.compute().items()})
+        self.open_loop.reset()
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         return torch.optim.AdamW(

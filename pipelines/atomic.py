@@ -21,10 +21,10 @@ def remove_path(path: Path) -> None:
 @contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """A temporary sibling of ``path`` to write (a file or a folder); moved into place when the block
-    completes, removed if it fails."""
+    completes, removed if it fails. It keeps the suffix: writers such as Pillow pick the format from it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     remove_path(tmp)
     try:
         yield tmp

@@ -122,7 +122,7 @@ def bench_training(work: Path) -> dict:
 
     def step() -> None:
         optimiser.zero_grad()
-        loss = module._step(batch, "bench")  # noqa: SLF001 - the LightningModule's own training computation
+        loss, _ = module._step(batch, "bench")  # noqa: SLF001 - the LightningModule's own training computation
         loss.backward()
         optimiser.step()
 
@@ -150,7 +150,45 @@ def bench_mpc(work: Path) -> dict:
     return run_benchmark()
 
 
-BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "training": bench_training, "mpc": bench_mpc}
+def bench_closed_loop(work: Path) -> dict:
+    """Closed-loop scene-steps/s on CPU with the full-size model (untrained: speed does not depend on the
+    weights), the share of a step spent outside the policy (features, bookkeeping, metrics), the simulator
+    alone (log-replay policy), and batched vs one-scene-at-a-time."""
+    import torch
+    from hydra.utils import instantiate
+
+    from modules.summary import compose_model_config
+    from pipelines.closed_loop.policies import LogReplayPolicy, PhysVarMixPolicy
+    from pipelines.closed_loop.scenes import load_scenes
+    from pipelines.closed_loop.scoring import EgoFootprint, RolloutScorer
+    from pipelines.closed_loop.simulator import Simulator
+    from pipelines.features import FeatureConfig
+
+    torch.manual_seed(0)
+    scenes = load_scenes(work / "shards" / "lyft" / "validate", 20, 13, 0, 50, 10)  # 10 scenes x 5 s
+    model = instantiate(compose_model_config([]), _convert_="all").model
+    simulator = Simulator(FeatureConfig())
+
+    def timed(policy, batch) -> tuple[float, float, int]:
+        rollout = simulator.run(batch, policy, seed=0)
+        tic = time.perf_counter()
+        RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral").update(rollout, batch)
+        score_s = time.perf_counter() - tic
+        return rollout.total_s + score_s, rollout.policy_s, int(rollout.mask.sum())
+
+    wall, policy_s, steps = timed(PhysVarMixPolicy(model, 0.2), scenes)
+    replay_wall, _, replay_steps = timed(LogReplayPolicy(0.1), scenes)
+    single = [timed(PhysVarMixPolicy(model, 0.2), [s]) for s in scenes[:2]]
+    single_rate = sum(x[2] for x in single) / sum(x[0] for x in single)
+    return {"threads": torch.get_num_threads(), "scenes": len(scenes), "scene_steps": steps,
+            "scene_steps_per_s": round(steps / wall, 2), "outside_policy_share": round(1 - policy_s / wall, 4),
+            "simulator_only_scene_steps_per_s": round(replay_steps / replay_wall, 1),
+            "one_scene_at_a_time_scene_steps_per_s": round(single_rate, 2),
+            "batched_speedup": round(steps / wall / single_rate, 2)}
+
+
+BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "training": bench_training, "mpc": bench_mpc,
+              "closed_loop": bench_closed_loop}
 
 
 def main() -> int:

@@ -1,0 +1,98 @@
+"""``python -m pipelines.visualise``: bird's-eye-view PNGs of chosen scenes of a converted split, one file per
+scene with one panel per chosen frame (see ``--help``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from pipelines.shard_reader import load_maps, part_names, read_part
+
+# The datasets' ego boxes (length, width, centre offset; conf/simulation): Lyft poses are the box centre,
+# nuPlan's the rear axle.
+FOOTPRINTS = {"lyft": (4.87, 1.85, 0.0), "nuplan": (5.176, 2.297, 1.461)}
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m pipelines.visualise", description=__doc__)
+    p.add_argument("--shards", type=Path, required=True, help="a converted split, e.g. data/shards/lyft/validate")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--scenes", type=int, default=1, help="render the first N scenes by scene id")
+    which.add_argument("--scene-ids", type=lambda s: s.split(","), help="comma-separated scene ids to render")
+    p.add_argument("--frames", type=lambda s: [int(f) for f in s.split(",")], default=[0],
+                   help="comma-separated frame indices, one panel each")
+    p.add_argument("--footprint", choices=sorted(FOOTPRINTS), help="the ego box (default: the shards' dataset)")
+    p.add_argument("--out", type=Path, default=Path("outputs/bev"), help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def chosen_scenes(split: Path, args: argparse.Namespace) -> list[str]:
+    """The scene ids to render, in order, checked (with the frames) against the split's scene table."""
+    table = pq.read_table(split / "scenes", columns=["scene_id", "num_frames"]).to_pydict()
+    frames = dict(sorted(zip(table["scene_id"], table["num_frames"], strict=True)))
+    if args.scene_ids is None:
+        if args.scenes < 1:
+            raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
+        wanted = list(frames)[: args.scenes]
+    else:
+        wanted = list(dict.fromkeys(args.scene_ids))
+        unknown = [s for s in wanted if s not in frames]
+        if unknown:
+            raise ValueError(f"unknown scene id {unknown[0]!r} in {split} (it has {len(frames)} scenes, "
+                             f"{next(iter(frames))} .. {next(reversed(frames))})")
+    for scene_id in wanted:
+        bad = [t for t in args.frames if not 0 <= t < frames[scene_id]]
+        if bad:
+            raise ValueError(f"frame {bad[0]} is out of range for scene {scene_id} in {split} "
+                             f"(it has {frames[scene_id]} frames)")
+    return wanted
+
+
+def render(args: argparse.Namespace) -> list[Path]:
+    """Render the chosen scenes, streaming the split part by part; the written paths in the chosen order."""
+    split = args.shards
+    manifest = split / "manifest.json"
+    if not (split / "scenes").is_dir() or not manifest.is_file():
+        raise FileNotFoundError(f"no shards at {split}: run `make preprocess` first")
+    info = json.loads(manifest.read_text())
+    wanted = chosen_scenes(split, args)
+    # Imported once the input is checked: torch and the metrics take seconds to load, a bad input none.
+    from pipelines.closed_loop.scoring import EgoFootprint
+    from pipelines.visualise.bev import render_scene_frames
+
+    footprint = EgoFootprint(*FOOTPRINTS[args.footprint or info["dataset"]])
+    maps = load_maps(split.parent, info["config"]["features"]["lane_points"],
+                     info["config"]["features"]["crosswalk_points"])
+    written = {}
+    with tqdm(total=len(wanted), desc="scenes", unit="scene", disable=args.quiet) as bar:
+        for name in part_names(split):
+            for scene_id, _, arrays in read_part(split, name, maps):
+                if scene_id in wanted:
+                    path = args.out / f"{scene_id.replace('/', '_')}.png"
+                    written[scene_id] = render_scene_frames(arrays, args.frames, footprint, path, title=scene_id)
+                    bar.update()
+            if len(written) == len(wanted):
+                break
+    return [written[s] for s in wanted]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    try:
+        paths = render(args)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    for path in paths:
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
