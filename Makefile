@@ -41,7 +41,8 @@ train: $(STAMP) | $(SHARDS) ## train PhysVarMix on the Lyft sample shards on the
 latest_ckpt = $(shell ls -t outputs/train/$(1)/*/checkpoints/last.ckpt 2>/dev/null | head -1)
 CKPT ?= $(call latest_ckpt,lyft)
 CKPT_NUPLAN ?= $(or $(call latest_ckpt,nuplan),$(CKPT))
-EVAL_SCENES ?= 10         # scenes per dataset (the first by id); "null" evaluates them all
+# Scenes per dataset for make evaluate and make ablations (the first by id); "null" evaluates them all.
+EVAL_SCENES ?= 10
 
 evaluate: $(STAMP) ## closed-loop evaluation of the newest checkpoint on the Lyft and nuPlan samples (CKPT=..., ARGS="...")
 	@test -n "$(CKPT)" || { echo "error: no checkpoint under outputs/train/lyft: run make train first (or CKPT=...)" >&2; exit 1; }
@@ -50,9 +51,13 @@ evaluate: $(STAMP) ## closed-loop evaluation of the newest checkpoint on the Lyf
 
 ABLATIONS := $(shell ls conf/experiment/ablation | sed 's/\.yaml$$//; s/^/ablation\//' | paste -sd, -)
 
-ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra multirun); then python -m pipelines.tables
+ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra multirun), evaluate each run closed-loop, print Table 2
 	$(PY) train.py -m experiment=$(ABLATIONS) seed=0,1,2 $(ARGS)
-	@echo "closed-loop evaluation of these runs lands with issue 6; then: $(PY) -m pipelines.tables outputs/ablation_multirun"
+	@sweep=$$(ls -td outputs/ablation_multirun/*/ | head -1); \
+	for ckpt in $$sweep*/checkpoints/last.ckpt; do run=$$(dirname $$(dirname $$ckpt)); \
+	  test -f $$run/closed_loop/report.json || $(PY) evaluate.py ckpt=$$ckpt num_scenes=$(EVAL_SCENES) \
+	    hydra.run.dir=$$run/closed_loop || exit 1; done; \
+	$(PY) -m pipelines.tables $$sweep
 
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
 	$(PY) -m pipelines.ring_road

@@ -68,6 +68,17 @@ def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: f
     return PhysVarMixPolicy(model, step_s, device), inputs, sum(p.numel() for p in model.parameters())
 
 
+def training_run(ckpt: str | None) -> dict:
+    """The checkpoint's training run (train.py saves its config two levels up): its folder, seed and Table 2 row,
+    so that ``python -m pipelines.tables`` can group evaluation reports by ablation row."""
+    config = Path(ckpt).parent.parent / "config_resolved.yaml" if ckpt else None
+    if config is None or not config.is_file():
+        return {}
+    train_cfg = OmegaConf.load(config)
+    return {"train_run": str(config.parent), "train_seed": train_cfg.get("seed"),
+            "ablation_row": train_cfg.get("ablation_row")}
+
+
 def evaluate(cfg: DictConfig) -> Path:
     """Evaluate as configured; returns the run folder (``paths.run_dir``)."""
     run_dir = Path(cfg.paths.run_dir)
@@ -118,7 +129,8 @@ def evaluate(cfg: DictConfig) -> Path:
         meta = {"dataset": cfg.dataset.name, "split": cfg.split, "policy": cfg.policy, "ckpt": cfg.ckpt,
                 "seeds": list(cfg.seeds), "num_scenes": len(scenes), "num_params": num_params, "world_size": world,
                 "offroad": sim_cfg.offroad, "scene_steps_per_s": scene_steps / max(wall_s, 1e-9),
-                "simulator_share": 1.0 - policy_s / max(wall_s, 1e-9), "per_seed": per_seed}
+                "simulator_share": 1.0 - policy_s / max(wall_s, 1e-9), "per_seed": per_seed,
+                **training_run(cfg.ckpt)}
         per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])
         figures = _render(run_dir, cfg, kept, footprint)
         summary = summarise(per_seed)

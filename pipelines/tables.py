@@ -1,9 +1,10 @@
 """``python -m pipelines.tables RUNS_DIR``: aggregate finished ablation runs into the paper's Table 2.
 
-A run folder holds ``config_resolved.yaml`` (written by train.py; ``ablation_row`` names its Table 2 row) and
-``report.json`` (written by the closed-loop evaluation: ``collision_pct``, ``offroad_pct``, ``discomfort_pct``,
-``l2_m``). Rows come out in the paper's order with mean +/- std over the runs (seeds) of each row, as Markdown
-and LaTeX; rows without finished runs are listed as missing rather than silently dropped.
+Every ``report.json`` under the folder (written by evaluate.py: ``collision_pct``, ``offroad_pct``,
+``discomfort_pct``, ``l2_m``, and ``ablation_row``, copied from the evaluated checkpoint's training config) is
+one run of its Table 2 row; reports of checkpoints outside the ablations have no row and are ignored. Rows come
+out in the paper's order with mean +/- std over the runs (seeds) of each row, as Markdown and LaTeX; rows
+without finished runs are listed as missing rather than silently dropped.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from omegaconf import OmegaConf
 
 # Table 2 of the paper, in its order: (row key, label, Data.Std column, Ego column).
 ROWS = (
@@ -37,14 +37,12 @@ METRICS = (("collision_pct", "Collision (%)"), ("offroad_pct", "Off-road (%)"),
 
 
 def collect(runs_dir: Path) -> dict[str, list[dict]]:
-    """Reports of every finished run under ``runs_dir``, grouped by Table 2 row."""
+    """Reports of every evaluated run under ``runs_dir``, grouped by Table 2 row."""
     grouped: dict[str, list[dict]] = {}
-    for config_path in sorted(Path(runs_dir).rglob("config_resolved.yaml")):
-        report_path = config_path.with_name("report.json")
-        row = OmegaConf.load(config_path).get("ablation_row")
-        if row is None or not report_path.is_file():
-            continue
-        grouped.setdefault(row, []).append(json.loads(report_path.read_text()))
+    for report_path in sorted(Path(runs_dir).rglob("report.json")):
+        report = json.loads(report_path.read_text())
+        if report.get("ablation_row") is not None:
+            grouped.setdefault(report["ablation_row"], []).append(report)
     return grouped
 
 

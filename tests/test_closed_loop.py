@@ -116,6 +116,7 @@ def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(shards, ch
     for key in ("collision_pct", "offroad_pct", "discomfort_pct", "l2_m"):
         assert 0.0 <= report[key] and report[f"{key}_std"] >= 0.0
     assert report["l2_m"] > 0.0 and report["seeds"] == [0, 1] and len(report["per_seed"]) == 2
+    assert report["train_run"] == str(checkpoint.parent.parent) and report["train_seed"] == 0
     md = (tmp_path / "report.md").read_text()
     assert "| Method | #Params | Collision % | Off-road % | Discomfort % | L2 m |" in md
     assert (tmp_path / "figures" / "overview.png").stat().st_size > 0

@@ -4,18 +4,17 @@ from __future__ import annotations
 
 import json
 
-from omegaconf import OmegaConf
-
 from pipelines.tables import main
 
 
-def prepare(root, row: str, seed: int, collision: float, l2: float, finished: bool = True) -> None:
+def prepare(root, row: str | None, seed: int, collision: float, l2: float, finished: bool = True) -> None:
+    """A training run folder with its evaluation in closed_loop/ (as make ablations lays them out)."""
     run = root / f"{row}_seed{seed}"
-    run.mkdir(parents=True)
-    OmegaConf.save(OmegaConf.create({"ablation_row": row, "seed": seed}), run / "config_resolved.yaml")
+    (run / "closed_loop").mkdir(parents=True)
     if finished:
-        (run / "report.json").write_text(json.dumps({"collision_pct": collision, "offroad_pct": 1.0,
-                                                     "discomfort_pct": 2.0, "l2_m": l2}))
+        (run / "closed_loop" / "report.json").write_text(json.dumps({
+            "collision_pct": collision, "offroad_pct": 1.0, "discomfort_pct": 2.0, "l2_m": l2, "ablation_row": row,
+            "train_seed": seed}))
 
 
 def test_rows_in_paper_order_with_mean_and_std(tmp_path, capsys):
@@ -23,6 +22,7 @@ def test_rows_in_paper_order_with_mean_and_std(tmp_path, capsys):
         prepare(tmp_path, "std_2", seed, c, l2)
     prepare(tmp_path, "wo_mpc", 0, 10.0, 1.5)
     prepare(tmp_path, "wo_mpc", 1, 12.0, 1.5, finished=False)  # a run without a report is not counted
+    prepare(tmp_path, None, 0, 99.0, 9.0)  # a checkpoint outside the ablations has no row
     assert main([str(tmp_path)]) == 0
     md = (tmp_path / "table2.md").read_text().splitlines()
     labels = [line.split(" | ")[0].lstrip("| ") for line in md[2:]]
