@@ -21,7 +21,7 @@ class ShardDataModule(L.LightningDataModule):
 
     def __init__(self, shards_dir: str, train_split: str, val_split: str, features: dict, inputs: dict,
                  global_batch_size: int = 32, num_workers: int = 0, seed: int = 0, sample_stride: int = 1,
-                 val_sample_stride: int = 5, pin_memory: bool = True):
+                 val_sample_stride: int = 5, pin_memory: bool = True, train_aggregation: str = "mean"):
         super().__init__()
         self.shards_dir = Path(shards_dir)
         self.train_split, self.val_split = train_split, val_split
@@ -32,6 +32,7 @@ class ShardDataModule(L.LightningDataModule):
         self.global_batch_size, self.num_workers, self.seed = global_batch_size, num_workers, seed
         self.sample_stride, self.val_sample_stride, self.pin_memory = sample_stride, val_sample_stride, pin_memory
         self.batch_size = global_batch_size
+        self.per_position = train_aggregation == "per_position"  # the model trains every window frame
 
     def setup(self, stage: str | None = None) -> None:
         world = self.trainer.world_size if self.trainer is not None else 1
@@ -44,13 +45,22 @@ class ShardDataModule(L.LightningDataModule):
         return ShardWindowDataset(
             str(self.shards_dir / split), self.feature_config, self.perturb_std if train else 0.0,
             self.lane_points, self.crosswalk_points, shuffle=train, seed=self.seed,
-            sample_stride=self.sample_stride if train else self.val_sample_stride)
+            sample_stride=self.sample_stride if train else self.val_sample_stride, per_position=self.per_position)
 
     def _loader(self, split: str, train: bool) -> EpochDataLoader:
-        start = self.trainer.current_epoch if (train and self.trainer is not None) else 0
-        return EpochDataLoader(self.window_dataset(split, train), batch_size=self.batch_size,
-                               num_workers=self.num_workers, collate_fn=default_collate, pin_memory=self.pin_memory,
-                               drop_last=train, start_epoch=start)
+        dataset = self.window_dataset(split, train)
+        start, skip = 0, 0
+        if train and self.trainer is not None:
+            # Resuming: global_step counts every training batch (skipped non-finite steps included), so the
+            # batches already consumed in the restored epoch are the steps beyond its earlier epochs.
+            start = self.trainer.current_epoch
+            dataset.set_epoch(start)
+            dataset.batch_size = self.batch_size
+            per_epoch = dataset.batches_per_epoch(self.num_workers)
+            skip = max(0, self.trainer.global_step - start * per_epoch) if per_epoch else 0
+        return EpochDataLoader(dataset, batch_size=self.batch_size, num_workers=self.num_workers,
+                               collate_fn=default_collate, pin_memory=self.pin_memory, drop_last=train,
+                               start_epoch=start, skip_batches=skip)
 
     def train_dataloader(self) -> EpochDataLoader:
         return self._loader(self.train_split, train=True)

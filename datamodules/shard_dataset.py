@@ -56,15 +56,17 @@ class ShardWindowDataset(IterableDataset):
     """Causal-window samples of one split as dicts of numpy arrays (collated by the DataLoader)."""
 
     def __init__(self, split_dir: str, features: FeatureConfig, perturb_std: float, lane_points: int,
-                 crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1):
+                 crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1, per_position: bool = False):
         self.split_dir = Path(split_dir)
         self.features = features
         self.perturb_std = perturb_std
         self.lane_points, self.crosswalk_points = lane_points, crosswalk_points
         self.shuffle, self.seed = shuffle, seed
         self.sample_stride = sample_stride
+        self.per_position = per_position  # every window frame's own targets (causal.train_aggregation)
         self.index = SampleIndex.scan(self.split_dir)
         self.epoch = 0
+        self.skip_batches, self.batch_size = 0, 1  # set by EpochDataLoader when a run resumes mid-epoch
         self._maps: dict[str, MapArrays] | None = None
 
     def set_epoch(self, epoch: int) -> None:
@@ -87,15 +89,29 @@ class ShardWindowDataset(IterableDataset):
         """Samples one rank yields per epoch (all its workers together)."""
         return len(self.epoch_samples()) // distributed_slot()[1]
 
-    def my_samples(self) -> list[tuple[int, int, int]]:
-        """This rank's and worker's contiguous slice of the epoch (worker slices differ by at most one)."""
+    def worker_slices(self, workers: int) -> list[list[tuple[int, int, int]]]:
+        """This rank's contiguous slice of the epoch cut into one slice per worker (lengths differ by at most
+        one)."""
         rank, world = distributed_slot()
-        info = get_worker_info()
-        workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
         samples = self.epoch_samples()
         per_rank = len(samples) // world
         base = rank * per_rank
-        return samples[base + per_rank * worker // workers: base + per_rank * (worker + 1) // workers]
+        return [samples[base + per_rank * w // workers: base + per_rank * (w + 1) // workers] for w in range(workers)]
+
+    def batches_per_epoch(self, workers: int) -> int:
+        """Full batches this rank yields per epoch (the DataLoader drops each worker's incomplete last batch)."""
+        return sum(len(s) // self.batch_size for s in self.worker_slices(max(workers, 1)))
+
+    def my_samples(self) -> list[tuple[int, int, int]]:
+        """This worker's samples. When resuming after ``skip_batches`` batches, the DataLoader again asks
+        worker 0 first: worker w takes over the slice of worker (w + skip) % W and drops the batches that
+        slice already gave, so the batch sequence continues exactly where it stopped."""
+        info = get_worker_info()
+        workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
+        n = self.skip_batches
+        original = (worker + n) % workers
+        done = max(0, (n - original + workers - 1) // workers)  # batches k < n with k % W == original
+        return self.worker_slices(workers)[original][done * self.batch_size:]
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         if self._maps is None:
@@ -106,7 +122,7 @@ class ShardWindowDataset(IterableDataset):
                 scenes = [s for _, _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
                 loaded_part = part
             rng = np.random.default_rng([self.seed, self.epoch, part, scene, t])
-            sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng)
+            sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng, self.per_position)
             sample["sample_id"] = f"{self.index.scene_ids[part][scene]}@{t}"  # for checks and debugging
             yield sample
 
@@ -118,11 +134,14 @@ class EpochDataLoader(DataLoader):
     setting the epoch here reaches every worker's copy of the dataset.
     """
 
-    def __init__(self, *args, start_epoch: int = 0, **kwargs):
+    def __init__(self, *args, start_epoch: int = 0, skip_batches: int = 0, **kwargs):
         super().__init__(*args, **kwargs)
         self._next_epoch = start_epoch
+        self._skip_batches = skip_batches  # the first epoch's batches already trained on (mid-epoch resume)
 
     def __iter__(self):
         self.dataset.set_epoch(self._next_epoch)
+        self.dataset.skip_batches, self.dataset.batch_size = self._skip_batches, self.batch_size
         self._next_epoch += 1
+        self._skip_batches = 0
         return super().__iter__()

@@ -163,8 +163,10 @@ def frame_features(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, h
 
 
 def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: float,
-                 rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """All arrays of the causal window ending at frame ``t`` (frames before the scene start are masked)."""
+                 rng: np.random.Generator, per_position: bool = False) -> dict[str, np.ndarray]:
+    """All arrays of the causal window ending at frame ``t`` (frames before the scene start are masked).
+    ``per_position`` adds every window frame's own future in its own frame (``frame_target``,
+    ``frame_target_mask``, ``frame_ego_state0``: CCIL-style per-position training; padded frames are zeros)."""
     window = t - cfg.causal_interval * np.arange(cfg.causal_len - 1, -1, -1)
     valid = window >= 0
     frames = np.maximum(window, 0)
@@ -174,6 +176,12 @@ def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: fl
     out.update(_targets(scene, t, origin[-1], heading[-1], cfg))
     for key in ("agents_mask", "lanes_mask", "crosswalks_mask"):
         out[key] &= valid[:, None]
+    if per_position:
+        frames_out = [_targets(scene, f, o, h, cfg) for f, o, h in zip(frames, origin, heading, strict=True)]
+        for key, name in (("target", "frame_target"), ("target_mask", "frame_target_mask"),
+                          ("ego_state0", "frame_ego_state0")):
+            stacked = np.stack([f[key] for f in frames_out])
+            out[name] = np.where(valid.reshape((-1,) + (1,) * (stacked.ndim - 1)), stacked, 0).astype(stacked.dtype)
     return out
 
 

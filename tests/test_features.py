@@ -113,3 +113,18 @@ def test_lane_lights_and_radius(scene):
     none = build_sample(scene, 40, FeatureConfig(lane_radius_m=0.01), 0.0, np.random.default_rng(0))
     assert none["lanes_mask"].sum() < 15
     assert out["crosswalks_mask"].sum() == 0
+
+
+def test_per_position_targets_are_each_frames_own_future(scene):
+    """Frame i of the window gets the target a window ending at its own frame would have (no perturbation)."""
+    cfg = FeatureConfig(causal_len=5, causal_interval=2)
+    t = 6  # window frames -2, 0, 2, 4, 6: the first is before the scene start
+    sample = build_sample(scene, t, cfg, 0.0, np.random.default_rng(0), per_position=True)
+    assert sample["frame_target"].shape == (5, cfg.future_steps, 3) and sample["frame_ego_state0"].shape == (5, 9)
+    np.testing.assert_array_equal(sample["frame_target"][-1], sample["target"])
+    for i, frame in enumerate((0, 2, 4, 6), start=1):
+        own = build_sample(scene, frame, cfg, 0.0, np.random.default_rng(0))
+        np.testing.assert_allclose(sample["frame_target"][i], own["target"], atol=1e-6)
+        np.testing.assert_array_equal(sample["frame_target_mask"][i], own["target_mask"])
+        np.testing.assert_allclose(sample["frame_ego_state0"][i], own["ego_state0"], atol=1e-6)
+    assert not sample["frame_target_mask"][0].any() and not sample["frame_target"][0].any()

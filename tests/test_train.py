@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import lightning as L
 import pytest
 import torch
 from hydra.utils import instantiate
@@ -20,6 +21,12 @@ def test_fast_dev_run(shards, tmp_path, dataset):
     cfg = train_config(shards, tmp_path, f"dataset={dataset}", "logger=csv", "+trainer.fast_dev_run=true")
     assert train(cfg) == tmp_path
     assert (tmp_path / "config_resolved.yaml").is_file()
+
+
+def test_per_position_training_gets_every_frames_targets(shards, tmp_path):
+    cfg = train_config(shards, tmp_path, "logger=csv", "+trainer.fast_dev_run=true",
+                       "model.causal.train_aggregation=per_position")
+    assert train(cfg) == tmp_path
 
 
 def test_wandb_offline_run_holds_the_metrics_and_checkpoints(shards, tmp_path):
@@ -46,10 +53,43 @@ def test_resume_continues_the_step_count(shards, tmp_path):
     assert torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 4
 
 
+class SampleRecorder(L.Callback):
+    """Appends "global_step sample_id,sample_id" per training batch to a file (survives the process)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = Path(path)
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        with self.path.open("a") as f:
+            f.write(f"{trainer.global_step} {','.join(batch['sample_id'])}\n")
+
+
+def recorded(path: Path) -> dict[int, str]:
+    return dict(line.split(" ", 1) for line in path.read_text().splitlines())
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_mid_epoch_continues_the_data_order(shards, tmp_path, workers):
+    """6 batches per epoch here: a run stopped after 3 steps and resumed to 8 sees the batches of a straight run."""
+    common = ["logger=csv", "trainer.val_check_interval=3", f"datamodule.num_workers={workers}",
+              "+callbacks.recorder._target_=test_train.SampleRecorder"]
+    train(train_config(shards, tmp_path / "straight", *common, "trainer.max_steps=8",
+                       f"+callbacks.recorder.path={tmp_path / 'straight.txt'}"))
+    train(train_config(shards, tmp_path / "a", *common, "trainer.max_steps=3",
+                       f"+callbacks.recorder.path={tmp_path / 'resumed.txt'}"))
+    ckpt = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    assert torch.load(ckpt, weights_only=False)["global_step"] == 3
+    train(train_config(shards, tmp_path / "b", *common, "trainer.max_steps=8", f"ckpt_path={ckpt}",
+                       f"+callbacks.recorder.path={tmp_path / 'resumed.txt'}"))
+    straight, resumed = recorded(tmp_path / "straight.txt"), recorded(tmp_path / "resumed.txt")
+    assert sorted(straight) == [str(i) for i in range(8)]
+    assert resumed == straight
+
+
 def test_non_finite_losses_are_skipped_then_stop_the_run(monkeypatch):
     overrides = [o.removeprefix("model.") for o in TINY_MODEL] + ["max_nonfinite_in_a_row=3"]
     module = instantiate(compose_model_config(overrides), _convert_="all")
-    monkeypatch.setattr(module, "_step", lambda batch, stage: torch.tensor(float("nan")))
+    monkeypatch.setattr(module, "_step", lambda batch, stage: (torch.tensor(float("nan")), None))
     monkeypatch.setattr(module, "log", lambda *args, **kwargs: None)
     batch = {"frame_mask": torch.ones(2, 3, dtype=torch.bool)}
     assert module.training_step(batch, 0) is None and module.training_step(batch, 1) is None

@@ -5,6 +5,7 @@ train_split: ${dataset.train_split}
 val_split: ${dataset.val_split}
 features: ${features}
 inputs: ${model.inputs}   # causal window, ego mode and perturbation std come from the model's input spec
+train_aggregation: ${model.causal.train_aggregation}   # per_position: samples carry every frame's own targets
 global_batch_size: 8      # over all devices; the per-device batch is this / world size
 num_workers: 0
 seed: ${seed}
