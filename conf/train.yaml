@@ -2,6 +2,7 @@
 defaults:
   - dataset: lyft
   - features: default
+  - simulation: ${dataset}   # the dataset's ego footprint (validation BEV figures)
   - model: physvarmix
   - datamodule: shards
   - trainer: cpu

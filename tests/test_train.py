@@ -37,8 +37,10 @@ def test_wandb_offline_run_holds_the_metrics_and_checkpoints(shards, tmp_path):
     assert len(runs) == 1
     (records,) = runs[0].glob("*.wandb")  # the offline run's record log (protobuf): metric keys appear verbatim
     data = records.read_bytes()
-    for key in (b"train/loss", b"train/kl", b"val/loss", b"val/min_ade", b"val/miss_rate", b"val/brier_min_fde"):
+    for key in (b"train/loss", b"train/kl", b"val/loss", b"val/min_ade", b"val/miss_rate", b"val/brier_min_fde",
+                b"val/bev"):
         assert key in data, key
+    assert (tmp_path / "figures" / "val_step2.png").stat().st_size > 10_000  # the validation BEV figure
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
 
 

@@ -11,3 +11,8 @@ lr_monitor:
 progress:
   _target_: lightning.pytorch.callbacks.TQDMProgressBar
   refresh_rate: 5
+bev:  # predictions on a few validation scenes after every validation: <run>/figures/ and wandb
+  _target_: pipelines.visualise.callback.ValidationBEV
+  footprint: ${simulation.footprint}
+  num_scenes: 4
+  step_s: ${features.future_step_s}

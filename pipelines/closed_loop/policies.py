@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from modules.batch import SCENE_KEYS
-from modules.physvarmix import PhysVarMix
+from modules.physvarmix import PhysVarMix, PhysVarMixOutput
 from pipelines.closed_loop.scenes import EvalScene
 
 
@@ -67,14 +67,19 @@ class PhysVarMixPolicy:
     @torch.no_grad()
     def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
         out = self.model.step(self._frame(inputs), self.cache, self.generator)
-        origin, heading = inputs["origin"], inputs["heading"]
-        trajectories = out.trajectories.float().cpu().numpy()
-        steps = trajectories.shape[2]
-        extras = {"modes": to_world(out.mixture.mu[..., :2].float().cpu().numpy(), origin, heading),
-                  "mode_probs": out.mixture.pi.float().cpu().numpy(),
-                  "samples": to_world(out.references[..., :2].float().cpu().numpy(), origin, heading),
-                  "sample_probs": out.probs.float().cpu().numpy()}
-        return Plan(self.step_s * np.arange(1, steps + 1), to_world(trajectories[:, 0], origin, heading), extras)
+        return plan_from_output(out, inputs["origin"], inputs["heading"], self.step_s)
+
+
+def plan_from_output(out: PhysVarMixOutput, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
+    """The model's output (sample frames with origins [B, 2], headings [B]) as a world-frame Plan: the most
+    probable trajectory (index 0, MPC-smoothed when the MPC is on), the mode means and the NMS samples."""
+    trajectories = out.trajectories.float().cpu().numpy()
+    extras = {"modes": to_world(out.mixture.mu[..., :2].float().cpu().numpy(), origin, heading),
+              "mode_probs": out.mixture.pi.float().cpu().numpy(),
+              "samples": to_world(out.references[..., :2].float().cpu().numpy(), origin, heading),
+              "sample_probs": out.probs.float().cpu().numpy()}
+    times = step_s * np.arange(1, trajectories.shape[2] + 1)
+    return Plan(times, to_world(trajectories[:, 0], origin, heading), extras)
 
 
 class LogReplayPolicy:
