@@ -243,12 +243,21 @@ def _agent_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray
     return {"agents": feats, "agents_mask": mask}
 
 
-def _nearest(polylines_in_frame: np.ndarray, radius: float, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (n, count) of the polylines nearest the frame origins within ``radius``, and their validity."""
-    n = polylines_in_frame.shape[0]
-    if polylines_in_frame.shape[1] == 0:
-        return np.zeros((n, 0), int), np.zeros((n, 0), bool)
-    dist = np.linalg.norm(polylines_in_frame, axis=-1).min(axis=-1)  # (n, N)
+def _min_distances(polylines: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """(n, N) distance from each frame origin (n, 2) to the nearest point of each polyline (N, P, 2).
+
+    |p - o|^2 = |p|^2 - 2 p.o + |o|^2 as one matrix product (no (n, N, P, 2) temporary), around a local
+    reference point so that UTM-sized coordinates keep their precision."""
+    ref = origin.mean(axis=0)
+    pts = (polylines - ref).reshape(-1, 2)
+    o = origin - ref
+    d2 = (pts * pts).sum(axis=1)[:, None] - 2.0 * pts @ o.T + (o * o).sum(axis=1)[None]
+    return np.sqrt(np.maximum(d2.reshape(polylines.shape[0], polylines.shape[1], -1).min(axis=1), 0.0)).T
+
+
+def _nearest(dist: np.ndarray, radius: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (n, count) of the polylines nearest each frame origin within ``radius`` (distances (n, N)), and
+    their validity."""
     dist = np.where(dist <= radius, dist, np.inf)
     order = np.argsort(dist, axis=1, kind="stable")[:, :count]
     return order, np.isfinite(np.take_along_axis(dist, order, axis=1))
@@ -261,13 +270,14 @@ def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]
     if len(scene.lanes) == 0:
         return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.zeros(feats.shape[:3], bool)}
     centre = scene.lanes[:, :, 0:2]
-    order, ok = _nearest(_to_frame(centre[None], origin, heading), cfg.lane_radius_m, cfg.max_lanes)
+    order, ok = _nearest(_min_distances(centre, origin), cfg.lane_radius_m, cfg.max_lanes)
     k = order.shape[1]
     chosen = scene.lanes[order].reshape(n, k, p, 3, 2)  # only the selected lanes are transformed
     picked = _to_frame(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
     lights = np.take_along_axis(scene.light_onehot[frames], order[:, :, None], axis=1)  # (n, k, 4)
-    f = np.concatenate([picked, np.broadcast_to(lights[:, :, None], (n, k, p, 4))], axis=-1)
-    feats[:, :k] = np.where(ok[:, :, None, None], f, 0.0)
+    feats[:, :k, :, :6] = picked
+    feats[:, :k, :, 6:] = lights[:, :, None]
+    feats[:, :k][~ok] = 0.0
     mask[:, :k] = ok
     return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.repeat(mask[:, :, None], p, axis=2)}
 
@@ -278,7 +288,7 @@ def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:
     mask = np.zeros((n, cfg.max_crosswalks), bool)
     if len(scene.crosswalks):
         pts = _to_frame(scene.crosswalks[None], origin, heading)  # (n, M, Q, 2)
-        order, ok = _nearest(pts, cfg.crosswalk_radius_m, cfg.max_crosswalks)
+        order, ok = _nearest(_min_distances(scene.crosswalks, origin), cfg.crosswalk_radius_m, cfg.max_crosswalks)
         k = order.shape[1]
         picked = np.take_along_axis(pts, order[:, :, None, None], axis=1)
         step = np.diff(picked, axis=2, append=picked[:, :, :1])
