@@ -28,7 +28,6 @@ YAW = 0.6  # the ego's heading: not axis-aligned, so a swapped sine or cosine sh
 START = np.array([1000.0, 2000.0])
 HEADING = np.array([np.cos(YAW), np.sin(YAW)])
 NUPLAN = EgoFootprint(5.176, 2.297, 1.461)  # a centre offset, so the box is not centred on the pose
-LYFT_SHARDS = Path("data/shards/lyft/validate")
 # track id -> (offset from the ego's first position, frames it is observed in)
 TRACKS = {1: ((15.0, 5.0), range(F)), 2: ((-20.0, -10.0), range(20)), 3: ((500.0, 0.0), range(F)),
           4: ((30.0, -20.0), range(F))}
@@ -212,11 +211,9 @@ def test_the_overview_and_scene_frames_are_written_atomically(scene, tmp_path):
     assert not (tmp_path / "bad.png").exists()
 
 
-def test_the_command_renders_a_png_per_scene(tmp_path, capsys):
-    if not (LYFT_SHARDS / "manifest.json").is_file():
-        pytest.skip(f"no shards at {LYFT_SHARDS}: run `make preprocess`")
-    assert main(["--shards", str(LYFT_SHARDS), "--scenes", "1", "--frames", "0,50", "--out", str(tmp_path),
-                 "--quiet"]) == 0
+def test_the_command_renders_a_png_per_scene(shards, tmp_path, capsys):
+    assert main(["--shards", str(shards / "lyft" / "validate"), "--scenes", "1", "--frames", "0,50",
+                 "--out", str(tmp_path), "--quiet"]) == 0
     (printed,) = capsys.readouterr().out.split()
     assert Path(printed) == tmp_path / "validate_000000.png"
     with Image.open(printed) as png:
@@ -233,13 +230,13 @@ def test_missing_shards_are_a_one_line_error_without_traceback(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--scene-ids", "validate/000000,validate/999999"], f"unknown scene id 'validate/999999' in {LYFT_SHARDS}"),
-    (["--frames", "0,5000"], f"frame 5000 is out of range for scene validate/000000 in {LYFT_SHARDS}"),
+    (["--scene-ids", "validate/000000,validate/999999"], "unknown scene id 'validate/999999' in {split}"),
+    (["--frames", "0,5000"], "frame 5000 is out of range for scene validate/000000 in {split}"),
 ])
-def test_bad_scene_or_frame_is_a_one_line_error(args, message, tmp_path, capsys):
-    if not (LYFT_SHARDS / "manifest.json").is_file():
-        pytest.skip(f"no shards at {LYFT_SHARDS}: run `make preprocess`")
-    assert main(["--shards", str(LYFT_SHARDS), *args, "--out", str(tmp_path), "--quiet"]) == 1
+def test_bad_scene_or_frame_is_a_one_line_error(shards, args, message, tmp_path, capsys):
+    split = shards / "lyft" / "validate"
+    message = message.format(split=split)
+    assert main(["--shards", str(split), *args, "--out", str(tmp_path), "--quiet"]) == 1
     (err,) = capsys.readouterr().err.strip().splitlines()
     assert err.startswith("error: ") and message in err
     assert not any(tmp_path.iterdir())
