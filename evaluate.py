@@ -16,11 +16,14 @@ from pathlib import Path
 import hydra
 import pandas as pd
 import torch
+import wandb
 from lightning import Fabric
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from modules.batch import InputSpec
+from modules.lightning_module import PhysVarMixModule
+from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
 from pipelines.closed_loop.report import rollout_table, summarise, write_report, write_rollouts
@@ -57,8 +60,6 @@ def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: f
     path = Path(cfg.ckpt)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    from modules.lightning_module import PhysVarMixModule
-
     try:
         module = PhysVarMixModule.load_from_checkpoint(path, map_location=device, weights_only=False)
     except Exception as err:  # a corrupt or foreign file: say which, not a traceback
@@ -100,26 +101,10 @@ def evaluate(cfg: DictConfig) -> Path:
     if sim_cfg.offroad == "drivable":
         drivable = {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in {s.map_id for s in mine}}
     footprint = EgoFootprint(**sim_cfg.footprint)
-    simulator = Simulator(fc, SimulationConfig(frame_s, sim_cfg.replan_every))
-    batches = [mine[i: i + cfg.batch_scenes] for i in range(0, len(mine), cfg.batch_scenes)]
-    total = len(cfg.seeds) * sum(max(s.end for s in b) - 1 for b in batches)
-    bar = tqdm(total=total, desc=f"closed loop ({cfg.dataset.name})", unit="step", disable=rank != 0)
-    per_seed, rows, tables = [], [], []
-    kept, policy_s, wall_s, scene_steps = None, 0.0, 0.0, 0
-    for seed in cfg.seeds:
-        scorer = RolloutScorer(footprint, frame_s, sim_cfg.offroad, drivable, **sim_cfg.metrics).to(fabric.device)
-        for i, batch in enumerate(batches):
-            keep = kept is None and i == 0 and rank == 0
-            rollout = simulator.run(batch, policy, seed, keep_plans=keep, on_step=bar.update)
-            values = scorer.update(rollout, batch)
-            rows += [{"scene_id": sid, "seed": seed, **{k: float(v[b]) for k, v in values.items()}}
-                     for b, sid in enumerate(rollout.scene_ids)]
-            tables.append(rollout_table(rollout))
-            policy_s, wall_s = policy_s + rollout.policy_s, wall_s + rollout.total_s
-            scene_steps += int(rollout.mask.sum())
-            kept = (batch, rollout) if keep else kept
-        per_seed.append(scorer.compute())
-    bar.close()
+    scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
+    run = _simulate(cfg, Simulator(fc, SimulationConfig(frame_s, sim_cfg.replan_every)), policy, mine, scorer_args,
+                    fabric.device, keep_first=rank == 0)
+    per_seed, rows, tables, kept, policy_s, wall_s, scene_steps = run
     write_rollouts(tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
     gathered = [rows]
     if world > 1:
@@ -135,11 +120,38 @@ def evaluate(cfg: DictConfig) -> Path:
         figures = _render(run_dir, cfg, kept, footprint)
         summary = summarise(per_seed)
         write_report(run_dir, summary, meta, per_scene, figures)
-        OmegaConf.save(cfg, run_dir / "config_resolved.yaml", resolve=True)
+        write_text_atomic(run_dir / "config_resolved.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         if cfg.wandb.enabled:
             _log_wandb(cfg, run_dir, summary, figures)
     fabric.barrier()
     return run_dir
+
+
+def _simulate(cfg: DictConfig, simulator: Simulator, policy, scenes: list, scorer_args: tuple,
+              device: torch.device, keep_first: bool):
+    """Every seed over this rank's scenes, in batches: (per-seed reduced metrics, per-scene rows, rollout
+    tables, the first batch and its rollout with plans for the figures, policy seconds, wall seconds,
+    evaluated scene-steps)."""
+    batches = [scenes[i: i + cfg.batch_scenes] for i in range(0, len(scenes), cfg.batch_scenes)]
+    total = len(cfg.seeds) * sum(max(s.end for s in b) - 1 for b in batches)
+    bar = tqdm(total=total, desc=f"closed loop ({cfg.dataset.name})", unit="step", disable=not keep_first)
+    per_seed, rows, tables = [], [], []
+    kept, policy_s, wall_s, scene_steps = None, 0.0, 0.0, 0
+    for seed in cfg.seeds:
+        scorer = RolloutScorer(*scorer_args, **cfg.simulation.metrics).to(device)
+        for i, batch in enumerate(batches):
+            keep = keep_first and kept is None and i == 0
+            rollout = simulator.run(batch, policy, seed, keep_plans=keep, on_step=bar.update)
+            values = scorer.update(rollout, batch)
+            rows += [{"scene_id": sid, "seed": seed, **{k: float(v[b]) for k, v in values.items()}}
+                     for b, sid in enumerate(rollout.scene_ids)]
+            tables.append(rollout_table(rollout))
+            policy_s, wall_s = policy_s + rollout.policy_s, wall_s + rollout.total_s
+            scene_steps += int(rollout.mask.sum())
+            kept = (batch, rollout) if keep else kept
+        per_seed.append(scorer.compute())  # a collective: every rank calls it once per seed
+    bar.close()
+    return per_seed, rows, tables, kept, policy_s, wall_s, scene_steps
 
 
 def _render(run_dir: Path, cfg: DictConfig, kept, footprint: EgoFootprint) -> list[str]:
@@ -160,8 +172,6 @@ def _render(run_dir: Path, cfg: DictConfig, kept, footprint: EgoFootprint) -> li
 
 
 def _log_wandb(cfg: DictConfig, run_dir: Path, summary: dict[str, float], figures: list[str]) -> None:
-    import wandb
-
     run = wandb.init(project=cfg.wandb.project, entity=cfg.wandb.entity, mode=cfg.wandb.mode, dir=str(run_dir),
                      job_type="evaluate", config=OmegaConf.to_container(cfg, resolve=True))
     run.log({f"closed_loop/{k}": v for k, v in summary.items()})

@@ -16,6 +16,21 @@ from lightning.pytorch.loggers import WandbLogger
 from omegaconf import DictConfig, OmegaConf
 
 
+def resume_from(cfg: DictConfig, run_dir: Path) -> str | None:
+    """The checkpoint to resume from: ``ckpt_path`` if given, else (``auto_resume``) the run folder's own
+    last.ckpt, so a requeued job rerun into the same folder (SLURM: hydra.run.dir fixed) picks up where it
+    stopped. Nothing else is ever loaded."""
+    if cfg.ckpt_path is not None:
+        if not Path(cfg.ckpt_path).is_file():
+            raise FileNotFoundError(f"checkpoint not found: {cfg.ckpt_path}")
+        return str(cfg.ckpt_path)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if cfg.get("auto_resume", True) and last.is_file():
+        print(f"resuming from {last}", file=sys.stderr)
+        return str(last)
+    return None
+
+
 def train(cfg: DictConfig) -> Path:
     """Train as configured; returns the run folder (``paths.run_dir``)."""
     run_dir = Path(cfg.paths.run_dir)
@@ -31,7 +46,7 @@ def train(cfg: DictConfig) -> Path:
     if trainer.is_global_zero:
         run_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, run_dir / "config_resolved.yaml", resolve=True)
-    trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.ckpt_path)
+    trainer.fit(model, datamodule=datamodule, ckpt_path=resume_from(cfg, run_dir))
     if isinstance(logger, WandbLogger) and trainer.is_global_zero:
         logger.experiment.finish()  # flushes the offline run folder (summary, history) before we return
     return run_dir

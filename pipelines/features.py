@@ -229,16 +229,21 @@ def _agent_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray
     chosen_ok = np.isfinite(np.take_along_axis(dist, order, axis=1))
     k = order.shape[1]
     hist_frames = frames[:, None] - np.arange(h - 1, -1, -1)[None, :]  # (n, h), oldest first
-    rows = scene.slot[np.maximum(hist_frames, 0)[:, :, None], order[:, None, :]]  # (n, h, k)
-    seen = (rows >= 0) & (hist_frames >= 0)[:, :, None] & chosen_ok[:, None, :]
+    rows = scene.slot[np.maximum(hist_frames, 0)[:, None, :], order[:, :, None]]  # (n, k, h)
+    seen = (rows >= 0) & (hist_frames >= 0)[:, None, :] & chosen_ok[:, :, None]
     rows = np.where(seen, rows, 0)
-    xy = _to_frame(scene.agent_xy[rows], origin, heading)
+    c, s = np.cos(heading)[:, None, None], np.sin(heading)[:, None, None]
+    d = scene.agent_xy[rows] - origin[:, None, None]
+    vel = scene.agent_velocity[rows].astype(np.float64)
     yaw = scene.agent_yaw[rows] - heading[:, None, None]
-    vel = _rotate(scene.agent_velocity[rows].astype(np.float64), heading)
-    cat = scene.agent_category[rows].astype(np.float64) + 1.0
-    f = np.stack([xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw), vel[..., 0], vel[..., 1], cat], -1)
-    f = np.where(seen[..., None], f, 0.0)
-    feats[:, :k] = f.transpose(0, 2, 1, 3)
+    out = feats[:, :k]  # written in place: x, y, cos yaw, sin yaw, vx, vy, category + 1 (the frame's axes)
+    out[..., 0] = c * d[..., 0] + s * d[..., 1]
+    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+    out[..., 2], out[..., 3] = np.cos(yaw), np.sin(yaw)
+    out[..., 4] = c * vel[..., 0] + s * vel[..., 1]
+    out[..., 5] = -s * vel[..., 0] + c * vel[..., 1]
+    out[..., 6] = scene.agent_category[rows] + 1.0
+    out[~seen] = 0.0
     mask[:, :k] = chosen_ok
     return {"agents": feats, "agents_mask": mask}
 

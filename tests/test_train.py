@@ -70,6 +70,15 @@ def recorded(path: Path) -> dict[int, str]:
     return dict(line.split(" ", 1) for line in path.read_text().splitlines())
 
 
+def test_a_rerun_into_the_same_folder_resumes_from_its_last_checkpoint(shards, tmp_path):
+    common = ["logger=csv", "trainer.val_check_interval=2"]
+    train(train_config(shards, tmp_path, *common, "trainer.max_steps=2"))
+    train(train_config(shards, tmp_path, *common, "trainer.max_steps=4"))  # e.g. a requeued SLURM job
+    assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 4
+    with pytest.raises(FileNotFoundError, match="checkpoint not found: /nonexistent.ckpt"):
+        train(train_config(shards, tmp_path / "other", *common, "ckpt_path=/nonexistent.ckpt"))
+
+
 @pytest.mark.parametrize("workers", [0, 2])
 def test_resume_mid_epoch_continues_the_data_order(shards, tmp_path, workers):
     """6 batches per epoch here: a run stopped after 3 steps and resumed to 8 sees the batches of a straight run."""
