@@ -25,10 +25,12 @@ from modules.batch import InputSpec
 from modules.lightning_module import PhysVarMixModule
 from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
+from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.reactive import IDMConfig
 from pipelines.closed_loop.report import rollout_table, summarise, write_report, write_rollouts
 from pipelines.closed_loop.scenes import load_scenes
-from pipelines.closed_loop.scoring import EgoFootprint, RolloutScorer
+from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.features import feature_config
 from pipelines.scene import frames_per_future_step
@@ -102,8 +104,9 @@ def evaluate(cfg: DictConfig) -> Path:
         drivable = {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in {s.map_id for s in mine}}
     footprint = EgoFootprint(**sim_cfg.footprint)
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
-    run = _simulate(cfg, Simulator(fc, SimulationConfig(frame_s, sim_cfg.replan_every)), policy, mine, scorer_args,
-                    fabric.device, keep_first=rank == 0)
+    simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
+                                  footprint)
+    run = _simulate(cfg, Simulator(fc, simulation), policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
     per_seed, rows, tables, kept, policy_s, wall_s, scene_steps = run
     write_rollouts(tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
     gathered = [rows]
@@ -113,7 +116,8 @@ def evaluate(cfg: DictConfig) -> Path:
     if rank == 0:
         meta = {"dataset": cfg.dataset.name, "split": cfg.split, "policy": cfg.policy, "ckpt": cfg.ckpt,
                 "seeds": list(cfg.seeds), "num_scenes": len(scenes), "num_params": num_params, "world_size": world,
-                "offroad": sim_cfg.offroad, "scene_steps_per_s": scene_steps / max(wall_s, 1e-9),
+                "offroad": sim_cfg.offroad, "reactive_agents": sim_cfg.reactive_agents,
+                "scene_steps_per_s": scene_steps / max(wall_s, 1e-9),
                 "simulator_share": 1.0 - policy_s / max(wall_s, 1e-9), "per_seed": per_seed,
                 **training_run(cfg.ckpt)}
         per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])
@@ -142,7 +146,7 @@ def _simulate(cfg: DictConfig, simulator: Simulator, policy, scenes: list, score
         for i, batch in enumerate(batches):
             keep = keep_first and kept is None and i == 0
             rollout = simulator.run(batch, policy, seed, keep_plans=keep, on_step=bar.update)
-            values = scorer.update(rollout, batch)
+            values = scorer.update(rollout)
             rows += [{"scene_id": sid, "seed": seed, **{k: float(v[b]) for k, v in values.items()}}
                      for b, sid in enumerate(rollout.scene_ids)]
             tables.append(rollout_table(rollout))

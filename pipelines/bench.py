@@ -158,9 +158,10 @@ def bench_closed_loop(work: Path) -> dict:
     from hydra.utils import instantiate
 
     from modules.summary import compose_model_config
+    from pipelines.closed_loop.footprint import EgoFootprint
     from pipelines.closed_loop.policies import LogReplayPolicy, PhysVarMixPolicy
     from pipelines.closed_loop.scenes import load_scenes
-    from pipelines.closed_loop.scoring import EgoFootprint, RolloutScorer
+    from pipelines.closed_loop.scoring import RolloutScorer
     from pipelines.closed_loop.simulator import Simulator
     from pipelines.features import FeatureConfig
 
@@ -172,7 +173,7 @@ def bench_closed_loop(work: Path) -> dict:
     def timed(policy, batch) -> tuple[float, float, int]:
         rollout = simulator.run(batch, policy, seed=0)
         tic = time.perf_counter()
-        RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral").update(rollout, batch)
+        RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral").update(rollout)
         score_s = time.perf_counter() - tic
         return rollout.total_s + score_s, rollout.policy_s, int(rollout.mask.sum())
 

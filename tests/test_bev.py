@@ -15,10 +15,10 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 from modules.metrics.boxes import box_corners, footprint_boxes
+from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import Plan
 from pipelines.closed_loop.scenes import EvalScene
-from pipelines.closed_loop.scoring import EgoFootprint
-from pipelines.closed_loop.simulator import Rollout
+from pipelines.closed_loop.simulator import Rollout, agent_boxes
 from pipelines.features import index_scene
 from pipelines.visualise.__main__ import main
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview, render_frame, render_scene_frames
@@ -177,8 +177,9 @@ def fake_rollout(scene, start: int, plans: dict[int, Plan]) -> tuple[EvalScene, 
     index = np.arange(F)[None]
     mask = index >= start
     eval_scene = EvalScene("s/0", "m", scene, start, F)
+    boxes, valid = agent_boxes([scene], F)
     return eval_scene, Rollout(["s/0"], ["m"], 0, scene.timestamp_s[None], log + drift, log, np.ones((1, F), bool),
-                               mask, mask & (index > start), plans)
+                               mask, mask & (index > start), boxes, valid, plans)
 
 
 def gif_frames(path: Path) -> list[np.ndarray]:

@@ -19,9 +19,10 @@ from train_helpers import CONF, train_config
 from evaluate import evaluate
 from modules.batch import SCENE_KEYS
 from modules.lightning_module import PhysVarMixModule
+from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
 from pipelines.closed_loop.scenes import load_scenes
-from pipelines.closed_loop.scoring import EgoFootprint, RolloutScorer
+from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Simulator
 from pipelines.features import FeatureConfig, build_sample
 from train import train
@@ -65,11 +66,17 @@ def test_the_log_replaying_oracle_scores_zero(shards, tmp_path, dataset, split):
     assert len(pd.read_csv(tmp_path / "per_scene.csv")) == 2
 
 
+def test_reactive_agents_keep_clear_of_the_replayed_ego(shards, tmp_path):
+    report = run_eval(shards, tmp_path, "nuplan", "policy=log_replay", "num_scenes=3",
+                      "simulation.reactive_agents=true")
+    assert report["reactive_agents"] is True and report["collision_pct"] == 0.0 and report["l2_m"] < 1e-9
+
+
 def test_a_policy_driving_straight_is_flagged_where_the_road_curves(shards):
     scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None)
     rollout = Simulator(FeatureConfig()).run(scenes, ConstantVelocityPolicy(0.2), seed=0)
     scorer = RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral")
-    flagged = scorer.update(rollout, scenes)["offroad_lateral"]
+    flagged = scorer.update(rollout)["offroad_lateral"]
     turning = [np.ptp(np.unwrap(s.arrays.ego_yaw)) > 0.5 for s in scenes]
     assert any(turning)
     for turns, off in zip(turning, flagged, strict=True):

@@ -2,7 +2,17 @@
 history_s: 0.0            # the simulation starts at the scene's first frame (the log's pose)
 horizon_s: null           # simulate to the scene's end (~25 s)
 replan_every: 1           # frames between plans: 1 = replan at 10 Hz, executing the plan's first 0.1 s
-footprint:                # pipelines.closed_loop.scoring.EgoFootprint: the pose is the box centre
+reactive_agents: false    # true: logged vehicles follow their paths with IDM, never ahead of the log
+idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit's IDM agent defaults)
+  accel_max: 1.0
+  decel_comfort: 2.0
+  headway_s: 1.5
+  min_gap_m: 1.0
+  exponent: 4.0
+  lookahead_m: 60.0
+  corridor_m: 0.5
+  min_travel_m: 1.0
+footprint:                # pipelines.closed_loop.footprint.EgoFootprint: the pose is the box centre
   length: 4.87
   width: 1.85
   centre_offset: 0.0

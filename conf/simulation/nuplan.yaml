@@ -1,7 +1,17 @@
 # Closed-loop simulation and metrics on nuPlan (the devkit's closed-loop conventions).
 history_s: 2.0            # 2 s of logged history the policy observes before it drives
 horizon_s: 15.0           # 15 s scenarios at 10 Hz
-replan_every: 1
+replan_every: 1           # frames between plans: 1 = replan at 10 Hz, executing the plan's first 0.1 s
+reactive_agents: false    # true: logged vehicles follow their paths with IDM, never ahead of the log
+idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit's IDM agent defaults)
+  accel_max: 1.0
+  decel_comfort: 2.0
+  headway_s: 1.5
+  min_gap_m: 1.0
+  exponent: 4.0
+  lookahead_m: 60.0
+  corridor_m: 0.5
+  min_travel_m: 1.0
 footprint:                # the Pacifica: poses are the rear axle, the box centre is 1.461 m ahead
   length: 5.176
   width: 2.297

@@ -3,8 +3,6 @@ ranks in ``compute``), and the per-scene values for the per-scene table."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
@@ -19,16 +17,8 @@ from modules.metrics.closed_loop import (
     LateralDeviationRate,
 )
 from pipelines.closed_loop.drivable import DrivableArea
-from pipelines.closed_loop.simulator import Rollout, agent_boxes
-
-
-@dataclass(frozen=True)
-class EgoFootprint:
-    """The ego's box: Lyft poses are the box centre, nuPlan's the rear axle (centre_offset m behind it)."""
-
-    length: float
-    width: float
-    centre_offset: float = 0.0
+from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.simulator import Rollout
 
 
 class RolloutScorer:
@@ -62,7 +52,7 @@ class RolloutScorer:
             m.to(self.device)
         return self
 
-    def arguments(self, rollout: Rollout, scenes) -> dict[str, tuple[torch.Tensor, ...]]:
+    def arguments(self, rollout: Rollout) -> dict[str, tuple[torch.Tensor, ...]]:
         """Each metric's update arguments for a rollout (tensors, float64)."""
         def tensor(array: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(array, device=self.device)
@@ -70,9 +60,8 @@ class RolloutScorer:
         t = {k: tensor(v) for k, v in (("sim", rollout.sim_pose), ("log", rollout.log_pose),
                                                 ("log_valid", rollout.log_valid), ("mask", rollout.mask),
                                                 ("simulated", rollout.simulated))}
-        boxes, valid = agent_boxes(scenes, rollout.sim_pose.shape[1])
         args = {
-            "collision": (t["sim"], tensor(boxes), tensor(valid), t["mask"]),
+            "collision": (t["sim"], tensor(rollout.agent_boxes), tensor(rollout.agent_valid), t["mask"]),
             "offroad_lateral": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
             "offroad_l5kit": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
             "discomfort": (t["sim"][..., :2], t["mask"]),
@@ -90,9 +79,9 @@ class RolloutScorer:
                                               f.centre_offset)).numpy()
         return np.stack([self.drivable[m].outside_m(c) for m, c in zip(rollout.map_ids, corners, strict=True)])
 
-    def update(self, rollout: Rollout, scenes) -> dict[str, np.ndarray]:
+    def update(self, rollout: Rollout) -> dict[str, np.ndarray]:
         """Add a rollout to the metrics; returns its per-scene values (rates as 0/1, means as values)."""
-        args = self.arguments(rollout, scenes)
+        args = self.arguments(rollout)
         per_scene = {}
         for name, metric in self.metrics.items():
             per_scene[name] = metric.per_scene(*args[name]).double().cpu().numpy()

@@ -1,4 +1,5 @@
-"""Log-replay closed-loop simulation: the ego follows the policy, every other agent replays the log.
+"""Log-replay closed-loop simulation: the ego follows the policy; other agents replay the log, or
+(``reactive_agents``) logged vehicles follow their paths with IDM (``pipelines.closed_loop.reactive``).
 
 All scenes of a batch step together. Each frame, every scene's simulated state goes through the same
 feature builder as the shards (``pipelines.features.build_step`` on the scene with its ego replaced by the
@@ -16,15 +17,20 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import Plan
+from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
-from pipelines.features import FeatureConfig, build_step
+from pipelines.features import FeatureConfig, SceneArrays, build_step
 
 
 @dataclass(frozen=True)
 class SimulationConfig:
     frame_s: float = 0.1  # the shards' frame interval (10 Hz)
     replan_every: int = 1  # frames between two plans (1: replan every frame, as l5kit's closed loop)
+    reactive_agents: bool = False  # logged vehicles follow their paths with IDM (pipelines/closed_loop/reactive.py)
+    idm: IDMConfig = IDMConfig()
+    footprint: EgoFootprint = EgoFootprint(4.87, 1.85)  # the ego box reactive agents keep their distance to
 
 
 @dataclass
@@ -40,18 +46,20 @@ class Rollout:
     log_valid: np.ndarray  # bool [B, T]: frames the scene has
     mask: np.ndarray  # bool [B, T]: evaluated frames, start .. end - 1
     simulated: np.ndarray  # bool [B, T]: frames the policy produced, start + 1 .. end - 1
+    agent_boxes: np.ndarray  # [B, T, A, 5] the other agents as simulated (logged, or reactive)
+    agent_valid: np.ndarray  # bool [B, T, A]
     plans: dict[int, Plan] = field(default_factory=dict)  # planning frame -> plan of every scene
     policy_s: float = 0.0  # wall time inside the policy
     total_s: float = 0.0  # wall time of the whole rollout
 
 
-def agent_boxes(scenes: list[EvalScene], frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """Logged agent boxes [B, T, A, 5] (x, y, yaw, length, width) and validity [B, T, A] on T frames."""
-    width = max((s.arrays.slot.shape[1] for s in scenes), default=0)
+def agent_boxes(scenes: list[SceneArrays], frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Agent boxes [B, T, A, 5] (x, y, yaw, length, width) and validity [B, T, A] of scenes on T frames."""
+    width = max((s.slot.shape[1] for s in scenes), default=0)
     boxes = np.zeros((len(scenes), frames, width, 5))
     valid = np.zeros((len(scenes), frames, width), bool)
-    for b, s in enumerate(scenes):
-        a, n = s.arrays, min(frames, s.arrays.num_frames)
+    for b, a in enumerate(scenes):
+        n = min(frames, a.num_frames)
         rows = a.slot[:n]
         ok = rows >= 0
         r = np.where(ok, rows, 0)
@@ -89,8 +97,9 @@ class Simulator:
         began = time.perf_counter()
         policy_s = 0.0
         frames = max(s.end for s in scenes)
-        live = [replace(s.arrays, ego_xy=s.arrays.ego_xy.copy(), ego_yaw=s.arrays.ego_yaw.copy(),
-                        ego_kinematics=s.arrays.ego_kinematics.copy()) for s in scenes]
+        live = [self._live(s.arrays) for s in scenes]
+        reactive = [ReactiveAgents(a, s.start, self.cfg.frame_s, self.cfg.idm) if self.cfg.reactive_agents else None
+                    for a, s in zip(live, scenes, strict=True)]
         log_pose, log_valid, time_s = self._log(scenes, frames)
         policy.reset(scenes, seed)
         plan, planned_at, plans = None, 0, {}
@@ -116,6 +125,8 @@ class Simulator:
             nxt = _interpolate(plan, current, (t + 1 - planned_at) * self.cfg.frame_s)
             for b, s in enumerate(scenes):
                 if t + 1 < s.end:
+                    if reactive[b] is not None:
+                        self._move_agents(reactive[b], live[b], t)
                     self._advance(live[b], t + 1, nxt[b])
         sim_pose = np.zeros_like(log_pose)
         for b, a in enumerate(live):
@@ -125,8 +136,24 @@ class Simulator:
         starts = np.array([[s.start] for s in scenes])
         ends = np.array([[s.end] for s in scenes])
         mask = (index >= starts) & (index < ends)
+        boxes, valid = agent_boxes(live, frames)
         return Rollout([s.scene_id for s in scenes], [s.map_id for s in scenes], seed, time_s, sim_pose, log_pose,
-                       log_valid, mask, mask & (index > starts), plans, policy_s, time.perf_counter() - began)
+                       log_valid, mask, mask & (index > starts), boxes, valid, plans, policy_s,
+                       time.perf_counter() - began)
+
+    def _live(self, scene: SceneArrays) -> SceneArrays:
+        """The scene with its own copies of what the simulation changes (the ego; agents when reactive)."""
+        copies = {k: getattr(scene, k).copy() for k in ("ego_xy", "ego_yaw", "ego_kinematics")}
+        if self.cfg.reactive_agents:
+            copies.update({k: getattr(scene, k).copy() for k in ("agent_xy", "agent_yaw", "agent_velocity")})
+        return replace(scene, **copies)
+
+    def _move_agents(self, agents: ReactiveAgents, scene: SceneArrays, t: int) -> None:
+        """Reactive agents from frame t to t + 1, keeping their distance to the ego box at t."""
+        f = self.cfg.footprint
+        yaw = scene.ego_yaw[t]
+        centre = scene.ego_xy[t] + f.centre_offset * np.array([np.cos(yaw), np.sin(yaw)])
+        agents.step(t, centre, (f.length, f.width), float(np.linalg.norm(scene.ego_kinematics[t, 0:2])))
 
     def _advance(self, scene, t: int, pose: np.ndarray) -> None:
         """Put the ego at ``pose`` in frame t; its velocities and accelerations by backward differences."""

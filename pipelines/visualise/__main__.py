@@ -63,7 +63,7 @@ def render(args: argparse.Namespace) -> list[Path]:
     info = json.loads(manifest.read_text())
     wanted = chosen_scenes(split, args)
     # Imported once the input is checked: torch and the metrics take seconds to load, a bad input none.
-    from pipelines.closed_loop.scoring import EgoFootprint
+    from pipelines.closed_loop.footprint import EgoFootprint
     from pipelines.visualise.bev import render_scene_frames
 
     footprint = EgoFootprint(*FOOTPRINTS[args.footprint or info["dataset"]])

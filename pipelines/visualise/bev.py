@@ -25,9 +25,9 @@ from modules.metrics.boxes import box_corners, footprint_boxes
 from pipelines.atomic import atomic_path
 
 if TYPE_CHECKING:  # annotations only: importing the policies and the metrics would load the model and scipy
+    from pipelines.closed_loop.footprint import EgoFootprint
     from pipelines.closed_loop.policies import Plan
     from pipelines.closed_loop.scenes import EvalScene
-    from pipelines.closed_loop.scoring import EgoFootprint
     from pipelines.closed_loop.simulator import Rollout
     from pipelines.features import SceneArrays
 
@@ -37,7 +37,7 @@ PANEL_IN = 4.8  # inches per panel
 
 def render_frame(ax: Axes, scene: SceneArrays, t: int, ego_pose: np.ndarray, footprint: EgoFootprint,
                  plan_index: int | None = None, plan: Plan | None = None, future: np.ndarray | None = None,
-                 extent_m: float = 100.0, title: str | None = None) -> Axes:
+                 extent_m: float = 100.0, title: str | None = None, agents: np.ndarray | None = None) -> Axes:
     """Draw frame ``t`` of a scene with the ego at ``ego_pose`` (x, y, yaw world) on ``ax``, an ``extent_m``
     square window around the ego; ``future`` [T, 2] is the ground truth, ``plan`` row ``plan_index`` the plan."""
     pose = np.asarray(ego_pose, np.float64)
@@ -47,8 +47,10 @@ def render_frame(ax: Axes, scene: SceneArrays, t: int, ego_pose: np.ndarray, foo
               linewidth=0.4, zorder=1)
     _polygons(ax, _inside(scene.crosswalks, lo, hi), "crosswalks", facecolor="orange", edgecolor="darkorange",
               alpha=0.6, linewidth=0.4, zorder=2)
-    rows = scene.slot[t][scene.slot[t] >= 0]
-    boxes = np.column_stack([scene.agent_xy[rows], scene.agent_yaw[rows], scene.agent_extent[rows]])
+    if agents is None:  # the logged agents of frame t; a rollout passes its own (reactive agents move)
+        rows = scene.slot[t][scene.slot[t] >= 0]
+        agents = np.column_stack([scene.agent_xy[rows], scene.agent_yaw[rows], scene.agent_extent[rows]])
+    boxes = agents
     _polygons(ax, _inside(_corners(boxes), lo, hi), "agents", facecolor="tab:blue", edgecolor="navy", alpha=0.5,
               linewidth=0.5, zorder=3)
     if future is not None and len(future):
@@ -116,7 +118,8 @@ def animate_rollout(path: Path, scene: EvalScene, rollout: Rollout, row: int, fo
             plan = rollout.plans[int(planned[latest])] if latest >= 0 else None
             render_frame(ax, scene.arrays, t, rollout.sim_pose[row, t], footprint, plan_index=row, plan=plan,
                          future=_log_future(rollout, row, t),
-                         title=f"{scene.scene_id}  frame {t} ({rollout.time_s[row, t]:.1f} s)")
+                         title=f"{scene.scene_id}  frame {t} ({rollout.time_s[row, t]:.1f} s)",
+                         agents=_agents(rollout, row, t))
             _log_outline(ax, rollout.log_pose[row, t], footprint)
             trail = rollout.sim_pose[row, scene.start: t + 1, :2]
             ax.plot(trail[:, 0], trail[:, 1], color="red", linewidth=1.2, alpha=0.8, zorder=5, gid="trail")
@@ -140,6 +143,7 @@ def plot_rollout_overview(path: Path, scenes: list[EvalScene], rollout: Rollout,
         log = rollout.log_pose[b, rollout.log_valid[b], :2]
         reach = np.abs(np.concatenate([sim, log]) - pose[:2]).max()
         render_frame(ax, scene.arrays, t, pose, footprint, extent_m=max(100.0, 2 * reach + 10.0),
+                     agents=_agents(rollout, b, t),
                      title=f"{scene.scene_id}  final frame {t}")
         _log_outline(ax, rollout.log_pose[b, t], footprint)
         ax.plot(log[:, 0], log[:, 1], linestyle="--", color="green", linewidth=1.2, zorder=4, gid="log")
@@ -163,6 +167,11 @@ def _plan(ax: Axes, plan: Plan, b: int) -> None:
 def _log_outline(ax: Axes, pose: np.ndarray, footprint: EgoFootprint) -> None:
     _polygons(ax, ego_corners(pose, footprint)[None], "log_ego", facecolor="none", edgecolor="red", alpha=0.4,
               linewidth=1.0, linestyle="--", zorder=6)
+
+
+def _agents(rollout: Rollout, row: int, t: int) -> np.ndarray:
+    """The agents of a rollout's frame as simulated (the log's, or reactive ones)."""
+    return rollout.agent_boxes[row, t][rollout.agent_valid[row, t]]
 
 
 def _log_future(rollout: Rollout, row: int, t: int) -> np.ndarray:

@@ -13,8 +13,8 @@ from matplotlib.figure import Figure
 from torch.utils.data.dataloader import default_collate
 
 from pipelines.atomic import atomic_path
+from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import plan_from_output
-from pipelines.closed_loop.scoring import EgoFootprint
 from pipelines.features import build_sample, goal_frame
 from pipelines.shard_reader import load_maps, part_names, read_part
 from pipelines.visualise.bev import FUTURE_STEPS, PANEL_IN, render_frame
