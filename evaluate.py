@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
@@ -107,22 +108,21 @@ def evaluate(cfg: DictConfig) -> Path:
     simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
                                   footprint)
     run = _simulate(cfg, Simulator(fc, simulation), policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
-    per_seed, rows, tables, kept, policy_s, wall_s, scene_steps = run
-    write_rollouts(tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
-    gathered = [rows]
+    write_rollouts(run.tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
+    gathered = [run.rows]
     if world > 1:
         gathered = [None] * world
-        torch.distributed.all_gather_object(gathered, rows)
+        torch.distributed.all_gather_object(gathered, run.rows)
     if rank == 0:
         meta = {"dataset": cfg.dataset.name, "split": cfg.split, "policy": cfg.policy, "ckpt": cfg.ckpt,
                 "seeds": list(cfg.seeds), "num_scenes": len(scenes), "num_params": num_params, "world_size": world,
                 "offroad": sim_cfg.offroad, "reactive_agents": sim_cfg.reactive_agents,
-                "scene_steps_per_s": scene_steps / max(wall_s, 1e-9),
-                "simulator_share": 1.0 - policy_s / max(wall_s, 1e-9), "per_seed": per_seed,
+                "scene_steps_per_s": run.scene_steps / max(run.wall_s, 1e-9),
+                "simulator_share": 1.0 - run.policy_s / max(run.wall_s, 1e-9), "per_seed": run.per_seed,
                 **training_run(cfg.ckpt)}
         per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])
-        figures = _render(run_dir, cfg, kept, footprint)
-        summary = summarise(per_seed)
+        figures = _render(run_dir, cfg, run.kept, footprint)
+        summary = summarise(run.per_seed)
         write_report(run_dir, summary, meta, per_scene, figures)
         write_text_atomic(run_dir / "config_resolved.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         if cfg.wandb.enabled:
@@ -131,31 +131,43 @@ def evaluate(cfg: DictConfig) -> Path:
     return run_dir
 
 
+@dataclass
+class RankRun:
+    """What one rank's simulation produced: reduced metrics per seed, per-scene rows, rollout tables, the first
+    batch with its rollout (plans kept, for the figures), and timing."""
+
+    per_seed: list[dict[str, float]] = field(default_factory=list)
+    rows: list[dict] = field(default_factory=list)
+    tables: list = field(default_factory=list)
+    kept: tuple | None = None
+    policy_s: float = 0.0
+    wall_s: float = 0.0
+    scene_steps: int = 0
+
+
 def _simulate(cfg: DictConfig, simulator: Simulator, policy, scenes: list, scorer_args: tuple,
-              device: torch.device, keep_first: bool):
-    """Every seed over this rank's scenes, in batches: (per-seed reduced metrics, per-scene rows, rollout
-    tables, the first batch and its rollout with plans for the figures, policy seconds, wall seconds,
-    evaluated scene-steps)."""
+              device: torch.device, keep_first: bool) -> RankRun:
+    """Every seed over this rank's scenes, in batches of ``batch_scenes``."""
     batches = [scenes[i: i + cfg.batch_scenes] for i in range(0, len(scenes), cfg.batch_scenes)]
     total = len(cfg.seeds) * sum(max(s.end for s in b) - 1 for b in batches)
     bar = tqdm(total=total, desc=f"closed loop ({cfg.dataset.name})", unit="step", disable=not keep_first)
-    per_seed, rows, tables = [], [], []
-    kept, policy_s, wall_s, scene_steps = None, 0.0, 0.0, 0
+    run = RankRun()
     for seed in cfg.seeds:
         scorer = RolloutScorer(*scorer_args, **cfg.simulation.metrics).to(device)
         for i, batch in enumerate(batches):
-            keep = keep_first and kept is None and i == 0
+            keep = keep_first and run.kept is None and i == 0
             rollout = simulator.run(batch, policy, seed, keep_plans=keep, on_step=bar.update)
             values = scorer.update(rollout)
-            rows += [{"scene_id": sid, "seed": seed, **{k: float(v[b]) for k, v in values.items()}}
-                     for b, sid in enumerate(rollout.scene_ids)]
-            tables.append(rollout_table(rollout))
-            policy_s, wall_s = policy_s + rollout.policy_s, wall_s + rollout.total_s
-            scene_steps += int(rollout.mask.sum())
-            kept = (batch, rollout) if keep else kept
-        per_seed.append(scorer.compute())  # a collective: every rank calls it once per seed
+            run.rows += [{"scene_id": sid, "seed": seed, **{k: float(v[b]) for k, v in values.items()}}
+                         for b, sid in enumerate(rollout.scene_ids)]
+            run.tables.append(rollout_table(rollout))
+            run.policy_s += rollout.policy_s
+            run.wall_s += rollout.total_s
+            run.scene_steps += int(rollout.mask.sum())
+            run.kept = (batch, rollout) if keep else run.kept
+        run.per_seed.append(scorer.compute())  # a collective: every rank calls it once per seed
     bar.close()
-    return per_seed, rows, tables, kept, policy_s, wall_s, scene_steps
+    return run
 
 
 def _render(run_dir: Path, cfg: DictConfig, kept, footprint: EgoFootprint) -> list[str]:
