@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from modules.batch import InputSpec
-from modules.lightning_module import PhysVarMixModule
+from modules.lightning_module import load_checkpoint
 from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
@@ -60,13 +60,7 @@ def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: f
         return ConstantVelocityPolicy(step_s), dataclasses.asdict(InputSpec()), 0
     if cfg.ckpt is None:
         raise ValueError("policy=physvarmix needs ckpt=PATH (a checkpoint written by train.py)")
-    path = Path(cfg.ckpt)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        module = PhysVarMixModule.load_from_checkpoint(path, map_location=device, weights_only=False)
-    except Exception as err:  # a corrupt or foreign file: say which, not a traceback
-        raise ValueError(f"{path}: not a PhysVarMix checkpoint ({type(err).__name__}: {err})") from None
+    module = load_checkpoint(cfg.ckpt, device)
     model = module.model.to(device)
     inputs = dict(module.hparams["inputs"])
     return PhysVarMixPolicy(model, step_s, device), inputs, sum(p.numel() for p in model.parameters())

@@ -4,6 +4,7 @@ metrics (ADE, FDE, minADE, minFDE, miss rate, Brier-minFDE) of validation."""
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import lightning as L
@@ -72,3 +73,14 @@ class PhysVarMixModule(L.LightningModule):
         return torch.optim.AdamW(
             self.parameters(), lr=self.optim["lr"], weight_decay=self.optim["weight_decay"]
         )
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> PhysVarMixModule:
+    """A train.py checkpoint the user points to; a missing or foreign file is a one-line error naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        return PhysVarMixModule.load_from_checkpoint(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # a corrupt or foreign file: say which, not a traceback
+        raise ValueError(f"{path}: not a PhysVarMix checkpoint ({type(err).__name__}: {err})") from None

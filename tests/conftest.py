@@ -1,4 +1,5 @@
-"""Session fixtures: the default sample city, simulated once, and the sample written from it."""
+"""Session fixtures: the default sample city (simulated once) and its files; a small sample converted to shards;
+a tiny checkpoint trained on it."""
 
 from __future__ import annotations
 
@@ -7,10 +8,12 @@ from dataclasses import replace
 import pytest
 import torch
 from preprocess_helpers import preprocess_config
+from train_helpers import train_config
 
 from pipelines.preprocess import run
 from pipelines.sample.generate import SampleOptions, generate, write_sample
 from pipelines.sample.simulate import simulate
+from train import train
 
 
 @pytest.fixture(scope="session")
@@ -53,3 +56,11 @@ def shards(tmp_path_factory):
             cfg.dataset.maps_root = str(root / "sample" / name / "maps")
         assert run(cfg) == 0
     return root / "shards"
+
+
+@pytest.fixture(scope="session")
+def checkpoint(shards, tmp_path_factory):
+    """A tiny model trained for 2 steps on the small sample: its last.ckpt (beside its run's resolved config)."""
+    run_dir = tmp_path_factory.mktemp("ckpt_run")
+    train(train_config(shards, run_dir, "trainer.max_steps=2", "trainer.val_check_interval=2", "logger=csv"))
+    return run_dir / "checkpoints" / "last.ckpt"

@@ -221,6 +221,15 @@ def test_the_command_renders_a_png_per_scene(shards, tmp_path, capsys):
         assert png.format == "PNG" and png.width > png.height  # two panels side by side
 
 
+def test_the_command_draws_a_checkpoints_predictions(shards, checkpoint, tmp_path, capsys):
+    split = shards / "lyft" / "validate"
+    assert main(["--shards", str(split), "--frames", "40", "--ckpt", str(checkpoint), "--out", str(tmp_path),
+                 "--quiet"]) == 0
+    assert Path(capsys.readouterr().out.split()[0]).is_file()
+    assert main(["--shards", str(split), "--ckpt", str(tmp_path / "none.ckpt"), "--out", str(tmp_path)]) == 1
+    assert capsys.readouterr().err.strip() == f"error: checkpoint not found: {tmp_path / 'none.ckpt'}"
+
+
 def test_missing_shards_are_a_one_line_error_without_traceback(tmp_path):
     run = subprocess.run([sys.executable, "-m", "pipelines.visualise", "--shards", "no/such/split", "--out",
                           str(tmp_path)], capture_output=True, text=True, timeout=60)

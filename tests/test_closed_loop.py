@@ -14,18 +14,17 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from hydra import compose, initialize_config_dir
-from train_helpers import CONF, train_config
+from train_helpers import CONF
 
 from evaluate import evaluate
 from modules.batch import SCENE_KEYS
-from modules.lightning_module import PhysVarMixModule
+from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Simulator
 from pipelines.features import FeatureConfig, build_sample
-from train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -41,13 +40,6 @@ def run_eval(shards: Path, run_dir: Path, dataset: str, *overrides: str) -> dict
             "render.figures=0", "render.animations=0", *overrides])
     evaluate(cfg)
     return json.loads((run_dir / "report.json").read_text())
-
-
-@pytest.fixture(scope="module")
-def checkpoint(shards, tmp_path_factory) -> Path:
-    run_dir = tmp_path_factory.mktemp("ckpt_run")
-    train(train_config(shards, run_dir, "trainer.max_steps=2", "trainer.val_check_interval=2", "logger=csv"))
-    return run_dir / "checkpoints" / "last.ckpt"
 
 
 @pytest.mark.parametrize("dataset, split", [("lyft", "train"), ("nuplan", "mini")])
@@ -99,7 +91,7 @@ def test_step_inputs_are_the_training_features_of_the_newest_frame(shards):
 
 
 def deterministic_policy(checkpoint: Path) -> PhysVarMixPolicy:
-    model = PhysVarMixModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=False).model
+    model = load_checkpoint(checkpoint).model
     model.sampler = replace(model.sampler, enabled=False)  # mode means: no sampling noise to share out
     return PhysVarMixPolicy(model, 0.2)
 
@@ -118,7 +110,7 @@ def test_batched_and_one_scene_at_a_time_simulation_agree(shards, checkpoint):
 def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(shards, checkpoint, tmp_path):
     report = run_eval(shards, tmp_path, "lyft", f"ckpt={checkpoint}", "seeds=[0,1]", "simulation.horizon_s=2.0",
                       "render.figures=1", "render.animations=1", "wandb.enabled=true")
-    module = PhysVarMixModule.load_from_checkpoint(checkpoint, map_location="cpu", weights_only=False)
+    module = load_checkpoint(checkpoint)
     assert report["num_params"] == sum(p.numel() for p in module.parameters())
     for key in ("collision_pct", "offroad_pct", "discomfort_pct", "l2_m"):
         assert 0.0 <= report[key] and report[f"{key}_std"] >= 0.0

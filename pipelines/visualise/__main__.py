@@ -1,5 +1,5 @@
 """``python -m pipelines.visualise``: bird's-eye-view PNGs of chosen scenes of a converted split, one file per
-scene with one panel per chosen frame (see ``--help``)."""
+scene with one panel per chosen frame, with a checkpoint's predictions (``--ckpt``) if given (see ``--help``)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,8 @@ from tqdm import tqdm
 
 from pipelines.shard_reader import load_maps, part_names, read_part
 
-# The datasets' ego boxes (length, width, centre offset; conf/simulation): Lyft poses are the box centre,
-# nuPlan's the rear axle.
-FOOTPRINTS = {"lyft": (4.87, 1.85, 0.0), "nuplan": (5.176, 2.297, 1.461)}
+SIMULATION_CONF = Path(__file__).resolve().parents[2] / "conf" / "simulation"  # each dataset's ego footprint
+FOOTPRINTS = sorted(p.stem for p in SIMULATION_CONF.glob("*.yaml"))
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -26,7 +25,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     which.add_argument("--scene-ids", type=lambda s: s.split(","), help="comma-separated scene ids to render")
     p.add_argument("--frames", type=lambda s: [int(f) for f in s.split(",")], default=[0],
                    help="comma-separated frame indices, one panel each")
-    p.add_argument("--footprint", choices=sorted(FOOTPRINTS), help="the ego box (default: the shards' dataset)")
+    p.add_argument("--footprint", choices=FOOTPRINTS, help="the ego box (default: the shards' dataset)")
+    p.add_argument("--ckpt", type=Path, help="a train.py checkpoint: draw its modes, NMS samples and MPC plan")
     p.add_argument("--out", type=Path, default=Path("outputs/bev"), help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p.parse_args(argv)
@@ -63,23 +63,40 @@ def render(args: argparse.Namespace) -> list[Path]:
     info = json.loads(manifest.read_text())
     wanted = chosen_scenes(split, args)
     # Imported once the input is checked: torch and the metrics take seconds to load, a bad input none.
+    from omegaconf import OmegaConf
+
     from pipelines.closed_loop.footprint import EgoFootprint
     from pipelines.visualise.bev import render_scene_frames
 
-    footprint = EgoFootprint(*FOOTPRINTS[args.footprint or info["dataset"]])
-    maps = load_maps(split.parent, info["config"]["features"]["lane_points"],
-                     info["config"]["features"]["crosswalk_points"])
+    footprint = EgoFootprint(**OmegaConf.load(SIMULATION_CONF / f"{args.footprint or info['dataset']}.yaml").footprint)
+    features = info["config"]["features"]
+    predict = _predictor(args.ckpt, features) if args.ckpt is not None else None
+    maps = load_maps(split.parent, features["lane_points"], features["crosswalk_points"])
     written = {}
     with tqdm(total=len(wanted), desc="scenes", unit="scene", disable=args.quiet) as bar:
         for name in part_names(split):
             for scene_id, _, arrays in read_part(split, name, maps):
                 if scene_id in wanted:
                     path = args.out / f"{scene_id.replace('/', '_')}.png"
-                    written[scene_id] = render_scene_frames(arrays, args.frames, footprint, path, title=scene_id)
+                    plan = predict([(arrays, t) for t in args.frames]) if predict else None
+                    written[scene_id] = render_scene_frames(arrays, args.frames, footprint, path, title=scene_id,
+                                                            plan=plan)
                     bar.update()
             if len(written) == len(wanted):
                 break
     return [written[s] for s in wanted]
+
+
+def _predictor(ckpt: Path, features: dict):
+    """items -> Plan with the checkpoint's model on the shards' feature settings."""
+    from modules.lightning_module import load_checkpoint
+    from pipelines.features import feature_config
+    from pipelines.scene import frames_per_future_step
+    from pipelines.visualise.predict import predicted_plan
+
+    module = load_checkpoint(ckpt)
+    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    return lambda items: predicted_plan(module.model, items, fc, features["future_step_s"])
 
 
 def main(argv: list[str] | None = None) -> int:

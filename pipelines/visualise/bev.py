@@ -81,8 +81,9 @@ def ego_corners(pose: np.ndarray, footprint: EgoFootprint) -> np.ndarray:
 
 
 def render_scene_frames(scene: SceneArrays, frames: list[int], footprint: EgoFootprint, path: Path,
-                        future_steps: int = FUTURE_STEPS, title: str | None = None) -> Path:
-    """A PNG with one panel per frame of a logged scene: the logged ego and its next ``future_steps`` poses."""
+                        future_steps: int = FUTURE_STEPS, title: str | None = None, plan: Plan | None = None) -> Path:
+    """A PNG with one panel per frame of a logged scene: the logged ego and its next ``future_steps`` poses,
+    and the model's prediction at each frame if given (``plan`` row i for ``frames[i]``)."""
     n = scene.num_frames
     if not frames:
         raise ValueError("no frames to render")
@@ -90,9 +91,10 @@ def render_scene_frames(scene: SceneArrays, frames: list[int], footprint: EgoFoo
     if outside:
         raise ValueError(f"frame {outside[0]} is out of range: the scene has {n} frames (0..{n - 1})")
     fig, axes = _panels(len(frames))
-    for ax, t in zip(axes, frames, strict=True):
+    for i, (ax, t) in enumerate(zip(axes, frames, strict=True)):
         seconds = scene.timestamp_s[t] - scene.timestamp_s[0]
         render_frame(ax, scene, t, np.append(scene.ego_xy[t], scene.ego_yaw[t]), footprint,
+                     plan_index=None if plan is None else i, plan=plan,
                      future=scene.ego_xy[t + 1: t + 1 + future_steps], title=f"frame {t} ({seconds:.1f} s)")
     if title is not None:
         fig.suptitle(title, fontsize=9)

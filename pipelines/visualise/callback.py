@@ -7,17 +7,14 @@ from pathlib import Path
 
 import lightning as L
 import numpy as np
-import torch
 from lightning.pytorch.loggers import WandbLogger
 from matplotlib.figure import Figure
-from torch.utils.data.dataloader import default_collate
 
 from pipelines.atomic import atomic_path
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.policies import plan_from_output
-from pipelines.features import build_sample, goal_frame
 from pipelines.shard_reader import load_maps, part_names, read_part
 from pipelines.visualise.bev import FUTURE_STEPS, PANEL_IN, render_frame
+from pipelines.visualise.predict import predicted_plan
 
 
 class ValidationBEV(L.Callback):
@@ -40,14 +37,7 @@ class ValidationBEV(L.Callback):
         if self._scenes is None:
             self._scenes = self._load(trainer.datamodule)
         scenes, features = self._scenes
-        rng = np.random.default_rng(0)
-        batch = default_collate([build_sample(s, t, features, 0.0, rng) for _, s, t in scenes])
-        batch = {k: v.to(pl_module.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        with torch.no_grad():
-            out = pl_module.model(batch)
-        origin = np.stack([s.ego_xy[t] for _, s, t in scenes])
-        plan = plan_from_output(out, origin, np.concatenate([goal_frame(s, s.ego_xy[t][None]) for _, s, t in scenes]),
-                                self.step_s)
+        plan = predicted_plan(pl_module.model, [(s, t) for _, s, t in scenes], features, self.step_s)
         fig = Figure(figsize=(PANEL_IN * len(scenes), PANEL_IN + 0.3), dpi=100, layout="constrained")
         for b, (ax, (sid, s, t)) in enumerate(zip(fig.subplots(1, len(scenes), squeeze=False)[0], scenes,
                                                   strict=True)):

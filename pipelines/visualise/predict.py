@@ -1,0 +1,28 @@
+"""The model's predictions on chosen (scene, frame) pairs as a world-frame Plan, for the renders: the same
+samples validation builds (no perturbation), one forward pass."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data.dataloader import default_collate
+
+from modules.physvarmix import PhysVarMix
+from pipelines.closed_loop.policies import Plan, plan_from_output
+from pipelines.features import FeatureConfig, SceneArrays, build_sample, goal_frame
+
+
+@torch.no_grad()
+def predicted_plan(model: PhysVarMix, items: list[tuple[SceneArrays, int]], features: FeatureConfig,
+                   step_s: float) -> Plan:
+    """Row i of the Plan is the prediction at frame t of scene s for items[i] = (s, t)."""
+    was_training = model.training
+    model.eval()
+    rng = np.random.default_rng(0)
+    batch = default_collate([build_sample(s, t, features, 0.0, rng) for s, t in items])
+    device = next(model.parameters()).device
+    out = model({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()})
+    model.train(was_training)
+    origin = np.stack([s.ego_xy[t] for s, t in items])
+    heading = np.concatenate([goal_frame(s, s.ego_xy[t][None]) for s, t in items])
+    return plan_from_output(out, origin, heading, step_s)
