@@ -57,9 +57,8 @@ class RolloutScorer:
         def tensor(array: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(array, device=self.device)
 
-        t = {k: tensor(v) for k, v in (("sim", rollout.sim_pose), ("log", rollout.log_pose),
-                                                ("log_valid", rollout.log_valid), ("mask", rollout.mask),
-                                                ("simulated", rollout.simulated))}
+        t = {"sim": tensor(rollout.sim_pose), "log": tensor(rollout.log_pose), "log_valid": tensor(rollout.log_valid),
+             "mask": tensor(rollout.mask), "simulated": tensor(rollout.simulated)}
         args = {
             "collision": (t["sim"], tensor(rollout.agent_boxes), tensor(rollout.agent_valid), t["mask"]),
             "offroad_lateral": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
