@@ -125,6 +125,17 @@ def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(shards, ch
     assert (tmp_path / "config_resolved.yaml").is_file()
 
 
+def test_the_same_seed_drives_the_same_and_another_seed_samples_differently(shards, checkpoint):
+    scenes = [replace(s, end=12) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)]
+    policy = PhysVarMixPolicy(load_checkpoint(checkpoint).model, 0.2)
+    simulator = Simulator(FeatureConfig())
+    first, again, other = (simulator.run(scenes, policy, seed, keep_plans=True) for seed in (0, 0, 1))
+    np.testing.assert_array_equal(first.sim_pose, again.sim_pose)
+    for t, plan in first.plans.items():
+        np.testing.assert_array_equal(plan.extras["samples"], again.plans[t].extras["samples"])
+    assert not np.array_equal(first.plans[0].extras["samples"], other.plans[0].extras["samples"])  # NMS noise
+
+
 @pytest.mark.timeout(600)
 def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path):
     maps = shards.parent / "sample" / "nuplan" / "maps"
