@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from train_helpers import CONF
 
@@ -20,7 +21,7 @@ from evaluate import evaluate
 from modules.batch import SCENE_KEYS
 from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy, Plan, to_world
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Simulator
@@ -105,6 +106,51 @@ def test_batched_and_one_scene_at_a_time_simulation_agree(shards, checkpoint):
         single = simulator.run([scene], policy, seed=0)
         np.testing.assert_allclose(batched.sim_pose[b, : scene.end], single.sim_pose[0], atol=1e-4)
     assert np.abs(batched.sim_pose - batched.log_pose)[batched.simulated].max() > 1e-3  # the model drove
+
+
+def test_the_model_drives_through_its_mpc_accelerations(shards, checkpoint):
+    """Closed-loop motion must depend on the model: with the paper's dynamics the MPC's controls reach the
+    position only steps later (through the accelerations), so executing plan poses alone would make every
+    model drive at constant velocity. Two models with different head weights must drive differently."""
+    scenes = [replace(s, end=25) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)]
+    simulator = Simulator(FeatureConfig())
+    model = load_checkpoint(checkpoint).model
+    first = simulator.run(scenes, PhysVarMixPolicy(model, 0.2), seed=0)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.add_(0.5 * torch.randn(p.shape, generator=generator))
+    second = simulator.run(scenes, PhysVarMixPolicy(model, 0.2), seed=0)
+    assert np.abs(first.sim_pose - second.sim_pose)[first.simulated].max() > 0.05
+
+
+def test_an_mpc_plans_kinematics_become_the_egos_state(shards):
+    """A plan whose kinematics say 2 m/s^2 along the heading: the ego state the policy sees next (ego_state0, in
+    the body frame) carries that acceleration, reached by interpolation within a few frames."""
+    scenes = [replace(s, end=21) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 1)]
+    seen = []
+    times = 0.2 * np.arange(1, 16)
+
+    class Accelerating:
+        def reset(self, scenes, seed):
+            pass
+
+        def plan(self, inputs, t):
+            x0 = inputs["ego_state0"].astype(np.float64)  # x, y, psi, v_x, v_y, psi_dot, a_x, a_y, psi_ddot
+            seen.append(x0[0])
+            along = x0[:, 3:4] * times  # poses at the current speed, as the paper's Euler MPC's first steps
+            local = np.stack([x0[:, 0:1] + along * np.cos(x0[:, 2:3]), x0[:, 1:2] + along * np.sin(x0[:, 2:3]),
+                              np.repeat(x0[:, 2:3], len(times), 1)], -1)
+            poses = to_world(local, inputs["origin"], inputs["heading"])
+            c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
+            v = x0[:, 3:4] + 2.0 * times
+            kinematics = np.stack([v * c, v * s, 2 * c, 2 * s, 0 * v, 0 * v], -1)
+            return Plan(times, poses, {}, kinematics)
+
+    Simulator(FeatureConfig()).run(scenes, Accelerating(), seed=0)
+    accel = np.array([x[6] for x in seen])
+    assert accel[12:] == pytest.approx(2.0, abs=1e-3)  # halfway to the plan's value every 0.1 s frame
+    assert seen[-1][3] > seen[0][3] + 2.0  # and the speed follows
 
 
 def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(shards, checkpoint, tmp_path):

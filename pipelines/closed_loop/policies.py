@@ -20,12 +20,15 @@ from pipelines.closed_loop.scenes import EvalScene
 
 @dataclass
 class Plan:
-    """Poses [B, P, 3] (x, y, yaw, world) at ``times`` [P] seconds after the planning frame, and what the
-    renderer draws (world frame): mode means, their weights, NMS samples and their weights."""
+    """Poses [B, P, 3] (x, y, yaw, world) at ``times`` [P] seconds after the planning frame; for an MPC plan
+    also its kinematics [B, P, 6] (world vx, vy, ax, ay, yaw rate, yaw acceleration), which the simulator
+    executes (the MPC's controls act on the accelerations first and reach the positions steps later); and what
+    the renderer draws (world frame): mode means, their weights, NMS samples and their weights."""
 
     times: np.ndarray
     poses: np.ndarray
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    kinematics: np.ndarray | None = None
 
 
 def to_world(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -79,7 +82,19 @@ def plan_from_output(out: PhysVarMixOutput, origin: np.ndarray, heading: np.ndar
               "samples": to_world(out.references[..., :2].float().cpu().numpy(), origin, heading),
               "sample_probs": out.probs.float().cpu().numpy()}
     times = step_s * np.arange(1, trajectories.shape[2] + 1)
-    return Plan(times, to_world(trajectories[:, 0], origin, heading), extras)
+    poses = to_world(trajectories[:, 0], origin, heading)
+    kinematics = None
+    if out.states is not None:
+        state = out.states[:, 0].double().cpu().numpy()  # x, y, psi, v_x, v_y, psi_dot, a_x, a_y, psi_ddot
+        kinematics = np.concatenate([_body_to_world(state[..., 3:5], poses[..., 2]),
+                                     _body_to_world(state[..., 6:8], poses[..., 2]), state[..., [5, 8]]], axis=-1)
+    return Plan(times, poses, extras, kinematics)
+
+
+def _body_to_world(vectors: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Body-frame (along, across the heading) vectors [..., 2] at world yaws [...] -> world vectors."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * vectors[..., 0] - s * vectors[..., 1], s * vectors[..., 0] + c * vectors[..., 1]], -1)
 
 
 class LogReplayPolicy:

@@ -5,8 +5,9 @@ All scenes of a batch step together. Each frame, every scene's simulated state g
 feature builder as the shards (``pipelines.features.build_step`` on the scene with its ego replaced by the
 simulated one), the policy plans (or only observes, between replanning frames), and the ego moves to the
 plan's pose one frame later (linear interpolation on the plan's time grid: the plan's first step is
-executed). The ego's history, velocities and accelerations are the simulated ones (backward differences of
-the simulated poses, from the log's state at the first simulated frame).
+executed). The ego's history, velocities and accelerations are the simulated ones: an MPC plan's own
+(interpolated like the poses: its controls act on the accelerations, which reach the positions later), or
+backward differences of the simulated poses for plans of poses only; from the log's state at the start.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from pipelines.closed_loop.policies import Plan
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.features import FeatureConfig, SceneArrays, build_step
+
+# Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
+KINEMATICS = [0, 1, 2, 3, 5, 6]
 
 
 @dataclass(frozen=True)
@@ -69,8 +73,10 @@ def agent_boxes(scenes: list[SceneArrays], frames: int) -> tuple[np.ndarray, np.
     return boxes, valid
 
 
-def _interpolate(plan: Plan, current: np.ndarray, elapsed_s: float) -> np.ndarray:
-    """Poses [B, 3] at ``elapsed_s`` along the plans (time 0 = the current poses [B, 3]); held at the end."""
+def _interpolate(plan: Plan, current: np.ndarray, current_kinematics: np.ndarray,
+                 elapsed_s: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Poses [B, 3] and, for plans that carry them, kinematics [B, 6] at ``elapsed_s`` along the plans (time
+    0 = the current state), linearly between the plan's steps; held at the end."""
     times = np.concatenate([[0.0], plan.times])
     poses = np.concatenate([current[:, None], plan.poses], axis=1)
     poses[..., 2] = current[:, None, 2] + np.unwrap(poses[..., 2] - current[:, None, 2], axis=1)
@@ -78,7 +84,10 @@ def _interpolate(plan: Plan, current: np.ndarray, elapsed_s: float) -> np.ndarra
     w = np.clip((elapsed_s - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
     out = (1 - w) * poses[:, k] + w * poses[:, k + 1]
     out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    return out
+    if plan.kinematics is None:
+        return out, None
+    kin = np.concatenate([current_kinematics[:, None], plan.kinematics], axis=1)
+    return out, (1 - w) * kin[:, k] + w * kin[:, k + 1]
 
 
 class Simulator:
@@ -122,12 +131,13 @@ class Simulator:
                 policy.observe(inputs, t)
             policy_s += time.perf_counter() - tic
             current = np.stack([np.append(a.ego_xy[f], a.ego_yaw[f]) for a, f in zip(live, at, strict=True)])
-            nxt = _interpolate(plan, current, (t + 1 - planned_at) * self.cfg.frame_s)
+            kinematics = np.stack([a.ego_kinematics[f, KINEMATICS] for a, f in zip(live, at, strict=True)])
+            nxt, nxt_kin = _interpolate(plan, current, kinematics, (t + 1 - planned_at) * self.cfg.frame_s)
             for b, s in enumerate(scenes):
                 if t + 1 < s.end:
                     if reactive[b] is not None:
                         self._move_agents(reactive[b], live[b], t)
-                    self._advance(live[b], t + 1, nxt[b])
+                    self._advance(live[b], t + 1, nxt[b], None if nxt_kin is None else nxt_kin[b])
         sim_pose = np.zeros_like(log_pose)
         for b, a in enumerate(live):
             n = min(frames, a.num_frames)
@@ -155,13 +165,17 @@ class Simulator:
         centre = scene.ego_xy[t] + f.centre_offset * np.array([np.cos(yaw), np.sin(yaw)])
         agents.step(t, centre, (f.length, f.width), float(np.linalg.norm(scene.ego_kinematics[t, 0:2])))
 
-    def _advance(self, scene, t: int, pose: np.ndarray) -> None:
-        """Put the ego at ``pose`` in frame t; its velocities and accelerations by backward differences."""
+    def _advance(self, scene, t: int, pose: np.ndarray, kinematics: np.ndarray | None) -> None:
+        """Put the ego at ``pose`` in frame t, with the plan's velocities and accelerations when it has them
+        (an MPC plan), else those of backward differences of the simulated poses."""
         dt = self.cfg.frame_s
         scene.ego_xy[t], scene.ego_yaw[t] = pose[:2], pose[2]
         prev = scene.ego_kinematics[t - 1]
-        v = (pose[:2] - scene.ego_xy[t - 1]) / dt
         yaw = prev[4] + (pose[2] - prev[4] + np.pi) % (2 * np.pi) - np.pi
+        if kinematics is not None:
+            scene.ego_kinematics[t] = [*kinematics[:4], yaw, *kinematics[4:]]
+            return
+        v = (pose[:2] - scene.ego_xy[t - 1]) / dt
         rate = (yaw - prev[4]) / dt
         scene.ego_kinematics[t] = [v[0], v[1], (v[0] - prev[0]) / dt, (v[1] - prev[1]) / dt, yaw, rate,
                                    (rate - prev[5]) / dt]
