@@ -29,10 +29,19 @@ class _SceneRate(Metric):
     def per_scene(self, *args: Tensor) -> Tensor:
         raise NotImplementedError
 
-    def update(self, *args: Tensor) -> None:
-        failed = self.per_scene(*args)
+    def add(self, failed: Tensor) -> None:
+        """Count per-scene failures [B] computed already (e.g. from ``CollisionRate.first_collision``)."""
         self.failed += failed.sum()
         self.scenes += failed.numel()
+
+    def update_per_scene(self, *args: Tensor) -> Tensor:
+        """Update and return the per-scene values [B], computed once."""
+        failed = self.per_scene(*args)
+        self.add(failed)
+        return failed
+
+    def update(self, *args: Tensor) -> None:
+        self.update_per_scene(*args)
 
     def compute(self) -> Tensor:
         return 100.0 * self.failed / self.scenes.clamp_min(1.0)
@@ -140,10 +149,16 @@ class _StepMean(Metric):
         value, valid = self.per_step(*args)
         return torch.where(valid, value, 0.0).sum(1) / valid.sum(1)
 
-    def update(self, *args: Tensor) -> None:
+    def update_per_scene(self, *args: Tensor) -> Tensor:
+        """Update and return each scene's mean [B], the per-frame values computed once."""
         value, valid = self.per_step(*args)
-        self.total += torch.where(valid, value, 0.0).sum()
+        sums = torch.where(valid, value, 0.0).sum(1)
+        self.total += sums.sum()
         self.count += valid.sum()
+        return sums / valid.sum(1)
+
+    def update(self, *args: Tensor) -> None:
+        self.update_per_scene(*args)
 
     def compute(self) -> Tensor:
         return self.total / self.count.clamp_min(1.0)

@@ -106,8 +106,8 @@ class ReactiveAgents:
             return
         positions = np.array([self._pose(i, s)[0] for i, s in enumerate(self.s)])
         present = self.scene.slot[t]
-        others = [k for k in np.flatnonzero(present >= 0) if k not in set(self.tracks)]
-        rows = present[others]
+        others = np.flatnonzero(present >= 0)
+        rows = present[others[~np.isin(others, self.tracks)]]
         obstacles = np.concatenate([
             np.column_stack([positions, self.size]),
             np.column_stack([self.scene.agent_xy[rows], self.scene.agent_extent[rows]]),

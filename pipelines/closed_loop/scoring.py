@@ -81,11 +81,14 @@ class RolloutScorer:
     def update(self, rollout: Rollout) -> dict[str, np.ndarray]:
         """Add a rollout to the metrics; returns its per-scene values (rates as 0/1, means as values)."""
         args = self.arguments(rollout)
-        per_scene = {}
+        collision = self.metrics["collision"]
+        first = collision.first_collision(*args["collision"])  # the costliest metric: computed once
+        collision.add(first >= 0)
+        per_scene = {"collision": (first >= 0).double().cpu().numpy()}
         for name, metric in self.metrics.items():
-            per_scene[name] = metric.per_scene(*args[name]).double().cpu().numpy()
-            metric.update(*args[name])
-        first = self.metrics["collision"].first_collision(*args["collision"]).cpu().numpy()
+            if name != "collision":
+                per_scene[name] = metric.update_per_scene(*args[name]).double().cpu().numpy()
+        first = first.cpu().numpy()
         per_scene["first_collision_s"] = np.where(
             first >= 0, rollout.time_s[np.arange(len(first)), np.maximum(first, 0)], np.nan)
         per_scene["offroad"] = per_scene[f"offroad_{self.offroad}"]
