@@ -1,10 +1,12 @@
 """``python evaluate.py ckpt=PATH``: closed-loop evaluation of a checkpoint on the logged scenes of a dataset
-(Hydra; see conf/evaluate.yaml).
+(Hydra; see conf/evaluate.yaml); ``mode=open_loop`` scores the validation windows instead.
 
-Loads the scenes from the shards, drives them with the policy in the log-replay simulator for every seed,
-scores them with the closed-loop torchmetrics (scenes split over DDP ranks, metrics reduced), and writes
-report.json, report.md, per_scene.csv, rollouts/ (Parquet) and figures into the run folder, whose path is
-the last line printed.
+Closed loop: loads the scenes from the shards, drives them with the policy in the log-replay simulator for every
+seed, scores them with the closed-loop torchmetrics (scenes split over DDP ranks, metrics reduced), drives the
+same scenes with the reference policies (constant velocity, log replay), and writes report.json, report.md,
+per_scene.csv, rollouts/ (Parquet) and figures into the run folder, whose path is the last line printed.
+Open loop: the policy's and constant velocity's ADE / FDE / minADE / minFDE / miss rate over the unperturbed
+validation windows, into report.json and report.md.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ import torch
 import wandb
 from lightning import Fabric
 from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader, default_collate
 from tqdm import tqdm
 
+from datamodules.shard_dataset import ShardWindowDataset
 from modules.batch import InputSpec
 from modules.lightning_module import load_checkpoint
 from pipelines.atomic import write_text_atomic
@@ -34,10 +38,13 @@ from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.features import feature_config
+from pipelines.open_loop import constant_velocity_predictor, log_replay_predictor, model_predictor, score_open_loop
 from pipelines.scene import frames_per_future_step
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 
 POLICIES = ("physvarmix", "log_replay", "constant_velocity")
+MODES = ("closed_loop", "open_loop")
+REFERENCES = ("constant_velocity", "log_replay")  # driven on the same scenes and seeds beside every model
 
 
 def make_fabric(trainer: DictConfig) -> Fabric:
@@ -50,20 +57,38 @@ def make_fabric(trainer: DictConfig) -> Fabric:
     return fabric
 
 
-def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: float):
-    """(policy, the model's input spec as a dict, number of parameters) for ``cfg.policy``."""
+def load_model(cfg: DictConfig, device: torch.device):
+    """(the checkpoint's model or None for the reference policies, its input spec as a dict, its number of
+    parameters) for ``cfg.policy``."""
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
-    if cfg.policy == "log_replay":
-        return LogReplayPolicy(frame_s), dataclasses.asdict(InputSpec()), 0
-    if cfg.policy == "constant_velocity":
-        return ConstantVelocityPolicy(step_s), dataclasses.asdict(InputSpec()), 0
+    if cfg.policy != "physvarmix":
+        return None, dataclasses.asdict(InputSpec()), 0
     if cfg.ckpt is None:
         raise ValueError("policy=physvarmix needs ckpt=PATH (a checkpoint written by train.py)")
     module = load_checkpoint(cfg.ckpt, device)
     model = module.model.to(device)
-    inputs = dict(module.hparams["inputs"])
-    return PhysVarMixPolicy(model, step_s, device), inputs, sum(p.numel() for p in model.parameters())
+    return model, dict(module.hparams["inputs"]), sum(p.numel() for p in model.parameters())
+
+
+def make_policy(name: str, model, device: torch.device, step_s: float, frame_s: float):
+    """The closed-loop policy of that name (``physvarmix`` drives ``model``)."""
+    if name == "log_replay":
+        return LogReplayPolicy(frame_s)
+    if name == "constant_velocity":
+        return ConstantVelocityPolicy(step_s)
+    return PhysVarMixPolicy(model, step_s, device)
+
+
+def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch_size: int,
+                  logs: list[str] | None) -> DataLoader:
+    """Every ``sample_stride``-th window of the split in order, unperturbed (each rank of the process group
+    takes its own contiguous share, as in training validation)."""
+    dataset = ShardWindowDataset(str(split_dir), fc, 0.0, features["lane_points"], features["crosswalk_points"],
+                                 shuffle=False, seed=0, sample_stride=sample_stride, logs=logs)
+    if len(dataset) == 0:
+        raise ValueError(f"{split_dir}: no window to evaluate (sample_stride {sample_stride})")
+    return DataLoader(dataset, batch_size=batch_size, collate_fn=default_collate)
 
 
 def training_run(ckpt: str | None) -> dict:
@@ -78,19 +103,55 @@ def training_run(ckpt: str | None) -> dict:
 
 
 def evaluate(cfg: DictConfig) -> Path:
-    """Evaluate as configured; returns the run folder (``paths.run_dir``)."""
+    """Evaluate as configured (``mode``); returns the run folder (``paths.run_dir``)."""
+    if cfg.mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
     run_dir = Path(cfg.paths.run_dir)
     fabric = make_fabric(cfg.trainer)
-    rank, world = fabric.global_rank, fabric.world_size
     features = OmegaConf.to_container(cfg.features, resolve=True)
-    frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
-    policy, inputs, num_params = load_policy(cfg, fabric.device, step_s, frame_s)
-    sim_cfg = cfg.simulation
+    model, inputs, num_params = load_model(cfg, fabric.device)
     fc = feature_config(features, inputs, frames_per_future_step(features))
+    split_dir = Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split
+    meta = {"mode": cfg.mode, "dataset": cfg.dataset.name, "split": cfg.split, "logs": cfg.logs,
+            "policy": cfg.policy, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": num_params,
+            "world_size": fabric.world_size, **training_run(cfg.ckpt)}
+    if cfg.mode == "open_loop":
+        _evaluate_open_loop(cfg, fabric, model, fc, features, split_dir, meta)
+    else:
+        _evaluate_closed_loop(cfg, fabric, model, fc, features, split_dir, meta)
+    if fabric.global_rank == 0:
+        write_text_atomic(run_dir / "config_resolved.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    fabric.barrier()
+    return run_dir
+
+
+def _evaluate_open_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: dict, split_dir: Path,
+                        meta: dict) -> None:
+    """The policy and constant velocity on the same unperturbed validation windows."""
+    loader = window_loader(split_dir, fc, features, cfg.open_loop.sample_stride, cfg.open_loop.batch_size, cfg.logs)
+    step_s = features["future_step_s"]
+    predictors = {"constant_velocity": constant_velocity_predictor(step_s)}
+    predictors[cfg.policy] = {"physvarmix": lambda: model_predictor(model),
+                              "constant_velocity": lambda: predictors["constant_velocity"],
+                              "log_replay": log_replay_predictor}[cfg.policy]()
+    per_seed = score_open_loop(predictors, loader, cfg.seeds, fabric.device, fabric.global_rank == 0)
+    if fabric.global_rank == 0:
+        meta = {**meta, "num_windows": len(loader.dataset) * fabric.world_size,
+                "sample_stride": cfg.open_loop.sample_stride, "per_seed": per_seed[cfg.policy]}
+        references = {name: summarise(rows) for name, rows in per_seed.items() if name != cfg.policy}
+        write_report(Path(cfg.paths.run_dir), summarise(per_seed[cfg.policy]), meta, None, [], references)
+
+
+def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: dict, split_dir: Path,
+                          meta: dict) -> None:
+    run_dir = Path(cfg.paths.run_dir)
+    rank, world = fabric.global_rank, fabric.world_size
+    frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
+    sim_cfg = cfg.simulation
     history = round(sim_cfg.history_s / frame_s)
     horizon = None if sim_cfg.horizon_s is None else round(sim_cfg.horizon_s / frame_s)
-    split_dir = Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split
-    scenes = load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes)
+    scenes = load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes,
+                         cfg.logs)
     if len(scenes) < world:
         raise ValueError(f"{split_dir}: {len(scenes)} scenes cannot be split over {world} processes")
     mine = scenes[rank::world]
@@ -101,28 +162,28 @@ def evaluate(cfg: DictConfig) -> Path:
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
     simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
                                   footprint)
-    run = _simulate(cfg, Simulator(fc, simulation), policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
+    simulator = Simulator(fc, simulation)
+    policy = make_policy(cfg.policy, model, fabric.device, step_s, frame_s)
+    run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
+    references = {name: summarise(_simulate(cfg, simulator, make_policy(name, None, fabric.device, step_s, frame_s),
+                                            mine, scorer_args, fabric.device, keep_first=False).per_seed)
+                  for name in REFERENCES if name != cfg.policy}
     write_rollouts(run.tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
     gathered = [run.rows]
     if world > 1:
         gathered = [None] * world
         torch.distributed.all_gather_object(gathered, run.rows)
     if rank == 0:
-        meta = {"dataset": cfg.dataset.name, "split": cfg.split, "policy": cfg.policy, "ckpt": cfg.ckpt,
-                "seeds": list(cfg.seeds), "num_scenes": len(scenes), "num_params": num_params, "world_size": world,
-                "offroad": sim_cfg.offroad, "reactive_agents": sim_cfg.reactive_agents,
+        meta = {**meta, "num_scenes": len(scenes), "offroad": sim_cfg.offroad,
+                "reactive_agents": sim_cfg.reactive_agents,
                 "scene_steps_per_s": run.scene_steps / max(run.wall_s, 1e-9),
-                "simulator_share": 1.0 - run.policy_s / max(run.wall_s, 1e-9), "per_seed": run.per_seed,
-                **training_run(cfg.ckpt)}
+                "simulator_share": 1.0 - run.policy_s / max(run.wall_s, 1e-9), "per_seed": run.per_seed}
         per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])
         figures = _render(run_dir, cfg, run.kept, footprint)
         summary = summarise(run.per_seed)
-        write_report(run_dir, summary, meta, per_scene, figures)
-        write_text_atomic(run_dir / "config_resolved.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        write_report(run_dir, summary, meta, per_scene, figures, references)
         if cfg.wandb.enabled:
             _log_wandb(cfg, run_dir, summary, figures)
-    fabric.barrier()
-    return run_dir
 
 
 @dataclass

@@ -1,5 +1,5 @@
-# python evaluate.py ckpt=PATH [dataset=lyft|nuplan] [split=...] [num_scenes=N] [seeds=[0,1,2]]
-#                    [policy=physvarmix|log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu]
+# python evaluate.py ckpt=PATH [mode=closed_loop|open_loop] [dataset=lyft|nuplan] [split=...] [num_scenes=N]
+#                    [seeds=[0,1,2]] [policy=physvarmix|log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu]
 defaults:
   - dataset: lyft
   - features: default
@@ -9,12 +9,17 @@ defaults:
   - _self_
 
 task_name: evaluate
+mode: closed_loop            # closed_loop (the simulator) | open_loop (the validation windows vs the logged future)
 ckpt: null                   # a checkpoint of train.py (needed by policy=physvarmix)
 policy: physvarmix           # physvarmix | log_replay (the oracle) | constant_velocity (a baseline)
 split: ${dataset.val_split}
+logs: ${dataset.log_splits.val}   # only the scenes of these logs (nuPlan's held-out logs); null: every scene
 num_scenes: null             # the first N scenes by id (null: all)
 seeds: [0]                   # the policy's sampling seeds; the report gives mean ± std over them
 batch_scenes: 16             # scenes simulated together
+open_loop:                   # mode=open_loop
+  sample_stride: 10          # every 10th frame ends a window (1 s apart)
+  batch_size: 16
 render:
   figures: 3                 # BEV overview panels in report.md (scenes of the first batch)
   animations: 2              # GIFs of closed-loop rollouts

@@ -12,7 +12,7 @@ samples are identical whatever the number of workers; only their grouping into b
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +22,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from pipelines.features import FeatureConfig, build_sample
-from pipelines.shard_reader import MapArrays, load_maps, part_names, read_part
+from pipelines.shard_reader import MapArrays, in_logs, load_maps, part_names, read_part
 
 
 @dataclass(frozen=True)
@@ -34,16 +34,25 @@ class SampleIndex:
     frames: tuple[tuple[int, ...], ...]  # frames per scene, aligned with scene_ids
 
     @classmethod
-    def scan(cls, split_dir: Path) -> SampleIndex:
+    def scan(cls, split_dir: Path, logs: Sequence[str] | None = None) -> SampleIndex:
+        """``logs``: keep only the scenes of these logs (the devkit's log splits; None keeps every scene);
+        the others get 0 frames, so they yield no sample and the scene positions in each part stay valid."""
         parts = tuple(part_names(split_dir))
         ids, frames = [], []
         for name in parts:
             table = pq.read_table(split_dir / "scenes" / name, columns=["scene_id", "num_frames"])
-            ids.append(tuple(table.column("scene_id").to_pylist()))
-            frames.append(tuple(table.column("num_frames").to_pylist()))
+            part_ids = table.column("scene_id").to_pylist()
+            counts = table.column("num_frames").to_pylist()
+            if logs is not None:
+                counts = [n if in_logs(i, logs) else 0 for i, n in zip(part_ids, counts, strict=True)]
+            ids.append(tuple(part_ids))
+            frames.append(tuple(counts))
         if not parts:
             raise ValueError(f"{split_dir}: no shards (run `make preprocess` first)")
+        if not any(n for part in frames for n in part):
+            raise ValueError(f"{split_dir}: no scene of the logs {list(logs or [])} in these shards")
         return cls(parts, tuple(ids), tuple(frames))
+
 
 
 def distributed_slot() -> tuple[int, int]:
@@ -56,7 +65,8 @@ class ShardWindowDataset(IterableDataset):
     """Causal-window samples of one split as dicts of numpy arrays (collated by the DataLoader)."""
 
     def __init__(self, split_dir: str, features: FeatureConfig, perturb_std: float, lane_points: int,
-                 crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1, per_position: bool = False):
+                 crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1, per_position: bool = False,
+                 logs: Sequence[str] | None = None):
         self.split_dir = Path(split_dir)
         self.features = features
         self.perturb_std = perturb_std
@@ -64,7 +74,7 @@ class ShardWindowDataset(IterableDataset):
         self.shuffle, self.seed = shuffle, seed
         self.sample_stride = sample_stride
         self.per_position = per_position  # every window frame's own targets (causal.train_aggregation)
-        self.index = SampleIndex.scan(self.split_dir)
+        self.index = SampleIndex.scan(self.split_dir, logs)
         self.epoch = 0
         self.skip_batches, self.batch_size = 0, 1  # set by EpochDataLoader when a run resumes mid-epoch
         self._maps: dict[str, MapArrays] | None = None

@@ -3,7 +3,8 @@ metrics (ADE, FDE, minADE, minFDE, miss rate, Brier-minFDE) of validation."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -69,10 +70,36 @@ class PhysVarMixModule(L.LightningModule):
         self.log_dict({f"val/{name}": value for name, value in self.open_loop.compute().items()})
         self.open_loop.reset()
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.AdamW(
+    def configure_optimizers(self) -> dict[str, Any]:
+        """AdamW with a per-step learning-rate factor: linear warm-up over ``warmup_steps``, then constant or a
+        cosine decay to ``min_lr_ratio`` x lr at the run's last step (``schedule``)."""
+        optimizer = torch.optim.AdamW(
             self.parameters(), lr=self.optim["lr"], weight_decay=self.optim["weight_decay"]
         )
+        total = self.trainer.estimated_stepping_batches if self._trainer is not None else 1
+        factor = lr_factor(self.optim.get("schedule", "constant"), int(self.optim.get("warmup_steps", 0)),
+                           int(total), float(self.optim.get("min_lr_ratio", 0.0)))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+SCHEDULES = ("constant", "cosine")
+
+
+def lr_factor(schedule: str, warmup_steps: int, total_steps: int, min_ratio: float) -> Callable[[int], float]:
+    """The learning-rate multiplier of optimiser step ``step`` (0-based)."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"model.optim.schedule must be one of {SCHEDULES}, got {schedule!r}")
+
+    def factor(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        if schedule == "constant" or total_steps <= warmup_steps:
+            return 1.0
+        progress = min(1.0, (step - warmup_steps) / (total_steps - warmup_steps))
+        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> PhysVarMixModule:

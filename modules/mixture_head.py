@@ -1,6 +1,7 @@
 """Variational mixture head: K Gaussian trajectory modes with weights, plus a latent v propagated over the
 horizon by an LSTM whose per-step read-out shifts the mode means (how v enters is our choice:
-docs/paper-notes.md)."""
+docs/paper-notes.md). The linear read-outs are in scaled units around an anchor trajectory (the paper's
+absolute metres are ``anchor: none`` with unit scales; why: docs/learning.md)."""
 
 from __future__ import annotations
 
@@ -54,6 +55,21 @@ class LatentTrajectory(nn.Module):
         return self.readout(sequence)
 
 
+ANCHORS = ("none", "pose", "constant_velocity")
+
+
+def anchor_trajectory(x0: Tensor, steps: int, step_s: float, kind: str) -> Tensor:
+    """The trajectory [N, T, 3] (x, y, yaw) the modes are predicted around, from the current MPC state x0
+    [N, 9] (x, y, psi, v_x along the heading, ...): ``pose`` stays at the current pose, ``constant_velocity``
+    drives on at the current speed and heading (the closed loop's constant-velocity reference)."""
+    speed = x0[:, 3:4] if kind == "constant_velocity" else torch.zeros_like(x0[:, 3:4])
+    distance = speed * step_s * torch.arange(1, steps + 1, device=x0.device, dtype=x0.dtype)
+    psi = x0[:, 2:3]
+    x = x0[:, 0:1] + torch.cos(psi) * distance
+    y = x0[:, 1:2] + torch.sin(psi) * distance
+    return torch.stack([x, y, psi.expand_as(x)], dim=-1)
+
+
 class VariationalMixtureHead(nn.Module):
     def __init__(
         self,
@@ -64,8 +80,21 @@ class VariationalMixtureHead(nn.Module):
         latent_dim: int = 16,
         latent: bool = True,
         log_var_max: float = 10.0,
+        anchor: str = "none",
+        output_scale: tuple[float, ...] | None = None,
+        step_s: float = 0.2,
     ) -> None:
+        """``output_scale`` (one per action dimension, default 1) multiplies the mean read-out and shifts the
+        log-variance read-out by 2 log(scale), so unit-sized network outputs mean scale-sized offsets;
+        with an anchor other than ``none`` the offsets are along / across the current heading around it."""
         super().__init__()
+        if anchor not in ANCHORS:
+            raise ValueError(f"head.anchor must be one of {ANCHORS}, got {anchor!r}")
+        scale = torch.ones(act_dim) if output_scale is None else torch.tensor(output_scale, dtype=torch.float32)
+        if scale.shape != (act_dim,) or bool((scale <= 0).any()):
+            raise ValueError(f"head.output_scale needs {act_dim} positive values, got {output_scale}")
+        self.register_buffer("scale", scale, persistent=False)
+        self.anchor, self.step_s = anchor, step_s
         self.shape = (num_modes, future_steps, act_dim)
         self.log_var_max = log_var_max
         size = num_modes * future_steps * act_dim
@@ -78,12 +107,27 @@ class VariationalMixtureHead(nn.Module):
             else None
         )
 
-    def forward(self, h: Tensor, generator: torch.Generator | None = None) -> MixtureOutput:
-        """h [N, d] -> mixture parameters."""
+    def forward(
+        self, h: Tensor, generator: torch.Generator | None = None, x0: Tensor | None = None
+    ) -> MixtureOutput:
+        """h [N, d] (and the current MPC state x0 [N, 9] when anchored) -> mixture parameters."""
         modes, steps, act = self.shape
         mu = self.mu(h).view(-1, *self.shape)
         if self.latent is not None:
             offsets = self.latent(h, generator).view(-1, steps, modes, act).transpose(1, 2)
             mu = mu + offsets
-        log_var = self.log_var(h).view(-1, *self.shape).clamp(max=self.log_var_max)
+        mu = mu * self.scale
+        log_var = (self.log_var(h).view(-1, *self.shape) + 2 * torch.log(self.scale)).clamp(max=self.log_var_max)
+        if self.anchor != "none":
+            if x0 is None:
+                raise ValueError(f"head.anchor={self.anchor} needs the current state x0")
+            mu = self._around_anchor(mu, x0)
         return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(self.pi(h), dim=-1))
+
+    def _around_anchor(self, offsets: Tensor, x0: Tensor) -> Tensor:
+        """Offsets [N, K, T, D] along / across the current heading -> means in the sample frame."""
+        anchor = anchor_trajectory(x0, self.shape[1], self.step_s, self.anchor)[:, None]
+        c, s = torch.cos(x0[:, 2])[:, None, None], torch.sin(x0[:, 2])[:, None, None]
+        along, across = offsets[..., 0], offsets[..., 1]
+        xy = torch.stack([c * along - s * across, s * along + c * across], dim=-1)
+        return torch.cat([anchor[..., :2] + xy, anchor[..., 2:3] + offsets[..., 2:3], offsets[..., 3:]], dim=-1)

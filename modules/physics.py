@@ -65,15 +65,20 @@ def nms_sampling(
     threshold: float,
     samples_per_mode: int,
     generator: torch.Generator | None = None,
+    mean_first: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """Draw samples_per_mode reparameterised trajectories per mode, sort them by their mode's weight, keep
     them greedily while their endpoint (x, y) is farther than threshold from every kept one, and pad with
-    the most probable one. mu, sigma (standard deviations) [B, K, T, D], pi [B, K]
+    the most probable one. ``mean_first``: each mode's first candidate is its mean, so the most probable
+    trajectory (the one a planner executes) is the top mode's mean, not a random draw around it.
+    mu, sigma (standard deviations) [B, K, T, D], pi [B, K]
     -> (trajectories [B, num_samples, T, D], probs [B, num_samples]), probs inherited from the modes."""
     batch, modes, steps, dim = mu.shape
     noise = torch.randn(
         (batch, modes, samples_per_mode, steps, dim), generator=generator, device=mu.device, dtype=mu.dtype
     )
+    if mean_first:
+        noise[:, :, 0] = 0.0
     candidates = (mu[:, :, None] + sigma.clamp_min(SIGMA_FLOOR)[:, :, None] * noise).flatten(1, 2)
     candidate_pi = pi[:, :, None].expand(batch, modes, samples_per_mode).flatten(1)
     order = torch.argsort(candidate_pi.detach(), dim=1, descending=True, stable=True)
@@ -128,13 +133,14 @@ class TrajectorySampler:
     num_samples: int = 6
     threshold: float = 1.4
     samples_per_mode: int = 4
+    mean_first: bool = False
 
     def __call__(
         self, mu: Tensor, sigma: Tensor, pi: Tensor, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:
         if self.enabled:
             return nms_sampling(
-                mu, sigma, pi, self.num_samples, self.threshold, self.samples_per_mode, generator
+                mu, sigma, pi, self.num_samples, self.threshold, self.samples_per_mode, generator, self.mean_first
             )
         probs, order = pi.sort(dim=1, descending=True)
         return mu.gather(1, order[:, :, None, None].expand_as(mu)), probs

@@ -66,7 +66,7 @@ class PhysVarMix(nn.Module):
             if causal["enabled"]
             else None
         )
-        self.head = VariationalMixtureHead(self.transformer.d_model, spec.future_steps, **head)
+        self.head = VariationalMixtureHead(self.transformer.d_model, spec.future_steps, step_s=mpc["dt"], **head)
         self.sampler = TrajectorySampler(**nms)
         self.sector = SectorConstraint(**sector)
         mpc = dict(mpc)
@@ -109,7 +109,7 @@ class PhysVarMix(nn.Module):
         self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None
     ) -> PhysVarMixOutput:
         """Context h [N, d], current states x0 [N, 9] -> mixture, sampled references, smoothed states."""
-        mixture = self.head(h, generator)
+        mixture = self.head(h, generator, x0)
         references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
         references = self.sector(references, x0)
         states = None

@@ -6,7 +6,7 @@ Parquet files and split into scenes by their (sorted) scene ids: memory stays bo
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,3 +92,7 @@ def _scene_bounds(scene_ids: np.ndarray) -> dict[str, tuple[int, int]]:
 def _slice(columns: dict[str, np.ndarray], bounds: tuple[int, int] | None) -> dict[str, np.ndarray]:
     s, e = bounds if bounds is not None else (0, 0)
     return {c: v[s:e] for c, v in columns.items()}
+
+def in_logs(scene_id: str, logs: Sequence[str]) -> bool:
+    """Whether a scene (id ``<log name>/<scene>``, docs/shards.md) belongs to one of the logs."""
+    return scene_id.split("/", 1)[0] in logs

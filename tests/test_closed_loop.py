@@ -33,8 +33,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def run_eval(shards: Path, run_dir: Path, dataset: str, *overrides: str) -> dict:
     """evaluate() with the composed config on the small sample; returns report.json."""
-    if dataset == "nuplan":
-        overrides = (f"dataset.maps_root={shards.parent / 'sample' / 'nuplan' / 'maps'}", *overrides)
+    if dataset == "nuplan":  # the small sample's one log is in no log split: every scene
+        overrides = (f"dataset.maps_root={shards.parent / 'sample' / 'nuplan' / 'maps'}", "logs=null", *overrides)
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(config_name="evaluate", overrides=[
             f"dataset={dataset}", f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "wandb.enabled=false",
@@ -185,7 +185,7 @@ def test_the_same_seed_drives_the_same_and_another_seed_samples_differently(shar
 @pytest.mark.timeout(600)
 def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path):
     maps = shards.parent / "sample" / "nuplan" / "maps"
-    common = ["policy=constant_velocity", "dataset=nuplan", f"dataset.maps_root={maps}", "num_scenes=3",
+    common = ["policy=constant_velocity", "dataset=nuplan", f"dataset.maps_root={maps}", "logs=null", "num_scenes=3",
               "simulation.horizon_s=4.0", f"paths.shards_dir={shards}", "wandb.enabled=false", "render.figures=0",
               "render.animations=0"]
     reports = {}

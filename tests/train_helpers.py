@@ -18,4 +18,6 @@ def train_config(shards: Path, run_dir: Path, *overrides: str):
         return compose(config_name="train", overrides=[
             f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "datamodule.global_batch_size=2",
             "datamodule.sample_stride=40", "trainer.limit_val_batches=1",
+            # the small sample's one nuPlan log is in no log split: train and validate on every scene
+            "dataset.log_splits.train=null", "dataset.log_splits.val=null",
             *TINY_MODEL, *overrides])

@@ -3,6 +3,8 @@ _target_: datamodules.shard_datamodule.ShardDataModule
 shards_dir: ${paths.shards_dir}/${dataset.name}
 train_split: ${dataset.train_split}
 val_split: ${dataset.val_split}
+train_logs: ${dataset.log_splits.train}   # null: every scene of the split (nuPlan: the devkit-style log lists)
+val_logs: ${dataset.log_splits.val}
 features: ${features}
 inputs: ${model.inputs}   # causal window, ego mode and perturbation std come from the model's input spec
 train_aggregation: ${model.causal.train_aggregation}   # per_position: samples carry every frame's own targets

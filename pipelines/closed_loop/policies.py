@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from modules.batch import SCENE_KEYS
+from modules.mixture_head import anchor_trajectory
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
 from pipelines.closed_loop.scenes import EvalScene
 
@@ -129,10 +130,7 @@ class ConstantVelocityPolicy:
         pass
 
     def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
-        x0 = inputs["ego_state0"].astype(np.float64)  # x, y, psi, v_x (along the heading), ...
+        x0 = torch.from_numpy(inputs["ego_state0"].astype(np.float64))  # x, y, psi, v_x (along the heading), ...
+        local = anchor_trajectory(x0, self.steps, self.step_s, "constant_velocity").numpy()
         times = self.step_s * np.arange(1, self.steps + 1)
-        local = np.zeros((len(x0), self.steps, 3))
-        local[..., 0] = x0[:, None, 0] + np.cos(x0[:, None, 2]) * x0[:, None, 3] * times
-        local[..., 1] = x0[:, None, 1] + np.sin(x0[:, None, 2]) * x0[:, None, 3] * times
-        local[..., 2] = x0[:, None, 2]
         return Plan(times, to_world(local, inputs["origin"], inputs["heading"]))

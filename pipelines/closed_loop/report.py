@@ -1,5 +1,7 @@
-"""What an evaluation writes: report.json (means and std over seeds), report.md (a row in Table 1's
-columns, the secondary metrics, figures), per_scene.csv, and the rollouts as a Parquet table."""
+"""What an evaluation writes: report.json (means and std over seeds, and the reference policies' on the same
+scenes and seeds), report.md (rows in Table 1's columns, the model's beside the references, the secondary
+metrics, figures), per_scene.csv, and the rollouts as a Parquet table. Open-loop reports have the open-loop
+columns instead."""
 
 from __future__ import annotations
 
@@ -16,6 +18,8 @@ from pipelines.closed_loop.simulator import Rollout
 
 TABLE1 = (("collision_pct", "Collision %"), ("offroad_pct", "Off-road %"), ("discomfort_pct", "Discomfort %"),
           ("l2_m", "L2 m"))
+OPEN_LOOP = (("ade_m", "ADE m"), ("fde_m", "FDE m"), ("min_ade_m", "minADE m"), ("min_fde_m", "minFDE m"),
+             ("miss_rate", "Miss rate"))
 SECONDARY = (("offroad_lateral_pct", "Off-road, 2 m lateral %"), ("offroad_l5kit_pct", "Off-road, l5kit 4 m %"),
              ("offroad_drivable_pct", "Off-road, drivable area 0.3 m %"),
              ("comfort_violation_pct", "Not ego_is_comfortable (nuPlan) %"))
@@ -55,15 +59,31 @@ def _cell(summary: dict[str, float], name: str) -> str:
     return f"{summary[name]:.2f} ± {summary[name + '_std']:.2f}" if name in summary else "–"
 
 
-def markdown(summary: dict[str, float], meta: dict, figures: list[str]) -> str:
-    """Table 1's columns for this run, the secondary metrics, the timing and the figures."""
+def _rows(summary: dict[str, float], meta: dict, references: dict[str, dict[str, float]],
+          columns: tuple[tuple[str, str], ...]) -> list[str]:
+    """The table of the run's row and, below it, the reference policies' rows (same scenes and seeds)."""
     params = f"{meta['num_params'] / 1e6:.2f}M" if meta["num_params"] else "–"
+    lines = ["| Method | #Params | " + " | ".join(label for _, label in columns) + " |",
+             "|---|---|" + "---|" * len(columns),
+             f"| **{meta['policy']}** | {params} | " + " | ".join(_cell(summary, k) for k, _ in columns) + " |"]
+    lines += [f"| {name} (reference) | – | " + " | ".join(_cell(ref, k) for k, _ in columns) + " |"
+              for name, ref in references.items()]
+    return lines
+
+
+def markdown(summary: dict[str, float], meta: dict, figures: list[str],
+             references: dict[str, dict[str, float]]) -> str:
+    """Table 1's columns for this run beside the references, the secondary metrics, the timing and the figures;
+    an open-loop run gets the open-loop columns."""
+    seeds = f"{len(meta['seeds'])} seeds ({', '.join(map(str, meta['seeds']))}); mean ± std over seeds"
+    if meta.get("mode") == "open_loop":
+        lines = [f"# Open-loop evaluation: {meta['policy']} on {meta['dataset']} / {meta['split']}", "",
+                 f"{meta['num_windows']} unperturbed windows (every {meta['sample_stride']}th frame) x {seeds}. "
+                 f"Checkpoint: `{meta['ckpt']}`.", "", *_rows(summary, meta, references, OPEN_LOOP)]
+        return "\n".join(lines) + "\n"
     lines = [f"# Closed-loop evaluation: {meta['policy']} on {meta['dataset']} / {meta['split']}", "",
-             f"{meta['num_scenes']} scenes x {len(meta['seeds'])} seeds ({', '.join(map(str, meta['seeds']))}); "
-             f"mean ± std over seeds. Checkpoint: `{meta['ckpt']}`.", "",
-             "| Method | #Params | " + " | ".join(label for _, label in TABLE1) + " |",
-             "|---|---|" + "---|" * len(TABLE1),
-             f"| {meta['policy']} | {params} | " + " | ".join(_cell(summary, k) for k, _ in TABLE1) + " |", "",
+             f"{meta['num_scenes']} scenes x {seeds}. Checkpoint: `{meta['ckpt']}`.", "",
+             *_rows(summary, meta, references, TABLE1), "",
              "| " + " | ".join(label for k, label in SECONDARY if k in summary) + " |",
              "|" + "---|" * sum(k in summary for k, _ in SECONDARY),
              "| " + " | ".join(_cell(summary, k) for k, _ in SECONDARY if k in summary) + " |", "",
@@ -73,9 +93,13 @@ def markdown(summary: dict[str, float], meta: dict, figures: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(run_dir: Path, summary: dict[str, float], meta: dict, per_scene: pd.DataFrame,
-                 figures: list[str]) -> None:
-    write_text_atomic(run_dir / "report.json", json.dumps({**summary, **meta}, indent=1, sort_keys=True) + "\n")
-    write_text_atomic(run_dir / "report.md", markdown(summary, meta, figures))
-    with atomic_path(run_dir / "per_scene.csv") as tmp:
-        per_scene.to_csv(tmp, index=False, float_format="%.4f")
+def write_report(run_dir: Path, summary: dict[str, float], meta: dict, per_scene: pd.DataFrame | None,
+                 figures: list[str], references: dict[str, dict[str, float]] | None = None) -> None:
+    """report.json holds the reference policies' summaries under ``references``."""
+    references = references or {}
+    report = {**summary, **meta, "references": references}
+    write_text_atomic(run_dir / "report.json", json.dumps(report, indent=1, sort_keys=True) + "\n")
+    write_text_atomic(run_dir / "report.md", markdown(summary, meta, figures, references))
+    if per_scene is not None:
+        with atomic_path(run_dir / "per_scene.csv") as tmp:
+            per_scene.to_csv(tmp, index=False, float_format="%.4f")

@@ -3,11 +3,12 @@ frames to replay as history and the frames to simulate."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipelines.features import SceneArrays
-from pipelines.shard_reader import load_maps, part_names, read_part
+from pipelines.shard_reader import in_logs, load_maps, part_names, read_part
 
 
 @dataclass
@@ -23,16 +24,18 @@ class EvalScene:
 
 
 def load_scenes(split_dir: Path, lane_points: int, crosswalk_points: int, history_frames: int,
-                horizon_frames: int | None, num_scenes: int | None = None) -> list[EvalScene]:
+                horizon_frames: int | None, num_scenes: int | None = None,
+                logs: Sequence[str] | None = None) -> list[EvalScene]:
     """The first ``num_scenes`` scenes of a split by scene id (all if None) long enough to simulate at least
-    one step after ``history_frames`` of history; each simulated for ``horizon_frames`` (None: to its end)."""
+    one step after ``history_frames`` of history; each simulated for ``horizon_frames`` (None: to its end).
+    ``logs``: only the scenes of these logs (a log split), None: every scene."""
     if not (split_dir / "scenes").is_dir():
         raise FileNotFoundError(f"no shards at {split_dir}: run `make preprocess` first")
     maps = load_maps(split_dir.parent, lane_points, crosswalk_points)
     scenes = []
     for name in part_names(split_dir):
         for scene_id, map_id, arrays in read_part(split_dir, name, maps):
-            if arrays.num_frames < history_frames + 2:
+            if arrays.num_frames < history_frames + 2 or (logs is not None and not in_logs(scene_id, logs)):
                 continue
             end = arrays.num_frames if horizon_frames is None else min(arrays.num_frames,
                                                                        history_frames + horizon_frames + 1)

@@ -1,0 +1,71 @@
+"""Open-loop evaluation (``python evaluate.py mode=open_loop``): validation windows of a split (the caller's
+loader: unperturbed, in order) scored against the logged future. ADE / FDE of the most probable trajectory,
+minADE / minFDE and the miss rate over the kept (NMS) samples, by the same torchmetrics the training validation
+logs, so the two agree; constant velocity is scored on the same windows as the reference row."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from modules.metrics.open_loop import OpenLoopMetrics
+from modules.mixture_head import anchor_trajectory
+from modules.physvarmix import PhysVarMix
+
+# report.json keys of the open-loop metrics (OpenLoopMetrics names -> report names)
+REPORT_KEYS = {"ade": "ade_m", "fde": "fde_m", "min_ade": "min_ade_m", "min_fde": "min_fde_m",
+               "miss_rate": "miss_rate"}
+
+# (batch, generator) -> (trajectories [B, S, T, >=2], probabilities [B, S])
+Predictor = Callable[[dict[str, Tensor], torch.Generator], tuple[Tensor, Tensor]]
+
+
+def model_predictor(model: PhysVarMix) -> Predictor:
+    """The model in eval mode: its final trajectories (MPC-smoothed when on) and their probabilities."""
+    model.eval()
+
+    def predict(batch: dict[str, Tensor], generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        out = model(batch, generator)
+        return out.trajectories, out.probs
+
+    return predict
+
+
+def constant_velocity_predictor(step_s: float) -> Predictor:
+    """Straight on at the current speed and heading: one trajectory with probability 1."""
+
+    def predict(batch: dict[str, Tensor], generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        x0 = batch["ego_state0"]
+        trajectory = anchor_trajectory(x0, batch["target"].shape[1], step_s, "constant_velocity")
+        return trajectory[:, None], x0.new_ones(len(x0), 1)
+
+    return predict
+
+
+def log_replay_predictor() -> Predictor:
+    """The oracle: the logged future itself (0 everywhere by construction; a check of the pipeline)."""
+
+    def predict(batch: dict[str, Tensor], generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        return batch["target"][:, None], batch["target"].new_ones(len(batch["target"]), 1)
+
+    return predict
+
+
+@torch.no_grad()
+def score_open_loop(predictors: dict[str, Predictor], loader: DataLoader, seeds: Sequence[int],
+                    device: torch.device, show_progress: bool) -> dict[str, list[dict[str, float]]]:
+    """Per predictor, the open-loop metrics of every seed (reduced over the process group): name -> [per seed]."""
+    metrics = {name: [OpenLoopMetrics().to(device) for _ in seeds] for name in predictors}
+    generators = [torch.Generator(device).manual_seed(seed) for seed in seeds]
+    for batch in tqdm(loader, desc="open loop", unit="batch", disable=not show_progress):
+        batch = {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
+        for name, predict in predictors.items():
+            for metric, generator in zip(metrics[name], generators, strict=True):
+                trajectories, probs = predict(batch, generator)
+                metric.update(trajectories.float(), probs.float(), batch["target"], batch["target_mask"])
+    return {name: [{REPORT_KEYS[k]: float(v) for k, v in m.compute().items() if k in REPORT_KEYS}
+                   for m in per_seed] for name, per_seed in metrics.items()}
