@@ -59,9 +59,9 @@ ANCHORS = ("none", "pose", "constant_velocity")
 
 
 def anchor_trajectory(x0: Tensor, steps: int, step_s: float, kind: str) -> Tensor:
-    """The trajectory [N, T, 3] (x, y, yaw) the modes are predicted around, from the current MPC state x0
-    [N, 9] (x, y, psi, v_x along the heading, ...): ``pose`` stays at the current pose, ``constant_velocity``
-    drives on at the current speed and heading (the closed loop's constant-velocity reference)."""
+    """The trajectory [N, T, 3] (x, y, yaw) from the MPC state x0 [N, 9] (x, y, psi, v_x along the heading,
+    ...): ``pose`` stays at the current pose, ``constant_velocity`` drives on at the current speed and heading
+    (the closed loop's constant-velocity reference)."""
     speed = x0[:, 3:4] if kind == "constant_velocity" else torch.zeros_like(x0[:, 3:4])
     distance = speed * step_s * torch.arange(1, steps + 1, device=x0.device, dtype=x0.dtype)
     psi = x0[:, 2:3]
@@ -125,8 +125,12 @@ class VariationalMixtureHead(nn.Module):
         return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(self.pi(h), dim=-1))
 
     def _around_anchor(self, offsets: Tensor, x0: Tensor) -> Tensor:
-        """Offsets [N, K, T, D] along / across the current heading -> means in the sample frame."""
-        anchor = anchor_trajectory(x0, self.shape[1], self.step_s, self.anchor)[:, None]
+        """Offsets [N, K, T, D] along / across the current heading -> means in the sample frame. The anchor
+        starts at the frame's origin, not at the ego: in training the origin is the perturbed ego position
+        the network sees everything relative to, so the offsets must bring the ego back to its logged path
+        (the perturbation's recovery lesson); in closed loop the origin is the ego (no perturbation)."""
+        at_origin = torch.cat([torch.zeros_like(x0[:, :2]), x0[:, 2:]], dim=-1)
+        anchor = anchor_trajectory(at_origin, self.shape[1], self.step_s, self.anchor)[:, None]
         c, s = torch.cos(x0[:, 2])[:, None, None], torch.sin(x0[:, 2])[:, None, None]
         along, across = offsets[..., 0], offsets[..., 1]
         xy = torch.stack([c * along - s * across, s * along + c * across], dim=-1)

@@ -1,5 +1,6 @@
 """The training recipe's parts against independent transcriptions: the anchored, scaled mixture head, the
-mean-first NMS candidate, the warm-up + cosine learning-rate factor, and the log split filter."""
+mean-first NMS candidate, the warm-up + cosine learning-rate factor, the log split filter, and a last.ckpt
+that is the last."""
 
 from __future__ import annotations
 
@@ -8,11 +9,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from train_helpers import train_config
 
 from modules.lightning_module import lr_factor
 from modules.mixture_head import VariationalMixtureHead, anchor_trajectory
 from modules.physics import nms_sampling
 from pipelines.shard_reader import in_logs
+from train import train
 
 
 def test_constant_velocity_anchor_is_the_straight_line_at_the_current_speed():
@@ -34,6 +37,7 @@ def test_anchored_head_means_are_the_anchor_plus_scaled_offsets_along_the_headin
     anchored.load_state_dict(plain.state_dict())
     h = torch.randn(3, 16)
     x0 = torch.zeros(3, 9)
+    x0[:, 0], x0[:, 1] = 5.0, -3.0  # the ego away from the origin (a perturbed frame): the anchor starts at the origin
     x0[:, 2], x0[:, 3] = torch.tensor([0.0, 1.0, -2.0]), torch.tensor([0.0, 4.0, 8.0])
     raw, out = plain(h), anchored(h, x0=x0)
     psi = x0[:, 2, None, None]
@@ -80,3 +84,12 @@ def test_learning_rate_factor_warms_up_linearly_then_decays_by_a_cosine():
 def test_log_splits_select_scenes_by_their_log_name():
     assert in_logs("2021.07.01.12.23.57_veh-37_00000_00100/scene-0003", ["2021.07.01.12.23.57_veh-37_00000_00100"])
     assert not in_logs("2021.07.01.08.27.54_veh-35_00000_00100/scene-0003", ["2021.07.01.12.23.57_veh-37_00000_00100"])
+
+
+def test_last_checkpoint_holds_the_final_step_whatever_the_best_checkpoint_does(shards, tmp_path):
+    # A best-checkpoint callback that saves at the first validation only (a constant monitor never improves):
+    # last.ckpt must still be the run's final weights, not those of the best step.
+    run_dir = train(train_config(shards, tmp_path, "trainer.max_steps=4", "trainer.val_check_interval=2",
+                                 "logger=csv", "~callbacks.bev", "callbacks.checkpoint.monitor=train/nonfinite_steps"))
+    last = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert last["global_step"] == 4

@@ -1,10 +1,16 @@
-checkpoint:
+checkpoint:  # the best weights by val/loss
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.run_dir}/checkpoints
   monitor: val/loss
   mode: min
-  save_last: true
   save_top_k: 1
+latest:  # the newest weights after every validation, and checkpoints/last.ckpt with them (Lightning writes last.ckpt
+  # only when its own callback saved in that step: a best-only callback leaves last.ckpt at the best step)
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.run_dir}/checkpoints
+  filename: latest
+  save_top_k: 1
+  save_last: true
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
