@@ -11,6 +11,7 @@ defaults:
   - paths: default
   - _self_
   - optional experiment: null
+  - optional recipe: null   # recipe=paper: the paper's training as written (conf/recipe/paper.yaml)
 
 task_name: train
 seed: 0

@@ -48,10 +48,17 @@ class SceneArrays:
         return len(self.ego_xy)
 
 
+# The frame's goal lies this far beyond the scene's stored goal along the logged final heading: near the end of a
+# scene (a queue, a stop) the stored goal is within centimetres of the ego and the direction to it, the frame's
+# x-axis, would be noise or flip by pi once passed (docs/paper-notes.md, "Goal-oriented frame").
+GOAL_LOOKAHEAD_M = 20.0
+
+
 def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, agent_xy, agent_yaw,
                 agent_velocity, agent_category, agent_extent, light_frame, light_lane_index, light_state,
                 lane_geometry, lane_has_light, crosswalks, margin_m: float) -> SceneArrays:
-    """Index a scene: a dense (frame, track) table, and only the map elements within reach of its ego path."""
+    """Index a scene: a dense (frame, track) table, and only the map elements within reach of its ego path;
+    the goal moved ``GOAL_LOOKAHEAD_M`` on along the logged final heading."""
     tracks, track_index = np.unique(agent_track, return_inverse=True)
     slot = np.full((len(ego_xy), len(tracks)), -1, np.int32)
     slot[agent_frame, track_index] = np.arange(len(agent_frame), dtype=np.int32)
@@ -70,7 +77,9 @@ def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, a
         light[f[s == state], n[s == state], column] = 1.0
     cw_near = _boxes_overlap(crosswalks, lo, hi)
     ts = timestamp_ns * 1e-9
-    return SceneArrays(ego_xy, ego_yaw, ts, np.asarray(goal, np.float64), slot, agent_xy, agent_yaw,
+    final = ego_yaw[-1] if len(ego_yaw) else 0.0
+    goal = np.asarray(goal, np.float64) + GOAL_LOOKAHEAD_M * np.array([np.cos(final), np.sin(final)])
+    return SceneArrays(ego_xy, ego_yaw, ts, goal, slot, agent_xy, agent_yaw,
                        agent_velocity, agent_category, np.asarray(agent_extent, np.float32).reshape(-1, 2), light,
                        lane_geometry[lane_ids], crosswalks[cw_near],
                        _ego_kinematics(ego_xy, ego_yaw, ts))

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from pipelines.features import FeatureConfig, build_sample, index_scene
+from pipelines.features import GOAL_LOOKAHEAD_M, FeatureConfig, build_sample, build_step, index_scene
 from pipelines.scene import LightState
 
 F = 60  # frames at 10 Hz
@@ -79,7 +81,8 @@ def test_ego_state_is_in_the_body_frame():
     scene = straight_scene(speed=5.0, goal=(100.0, 400.0))  # goal to the north: frame rotated by ~90 deg
     out = build_sample(scene, 30, FeatureConfig(), 0.0, np.random.default_rng(0))
     x, y, psi, vx, vy = out["ego_state0"][:5]
-    heading = np.arctan2(400.0 - 30.0, 100.0 - scene.ego_xy[30, 0])
+    # the frame points at the goal moved GOAL_LOOKAHEAD_M on along the final heading (east here)
+    heading = np.arctan2(400.0 - 30.0, 100.0 + GOAL_LOOKAHEAD_M - scene.ego_xy[30, 0])
     assert abs(x) < 1e-4 and abs(y) < 1e-4
     assert psi == pytest.approx(-heading, abs=1e-5)
     assert vx == pytest.approx(5.0, abs=1e-4) and vy == pytest.approx(0.0, abs=1e-4)
@@ -128,3 +131,19 @@ def test_per_position_targets_are_each_frames_own_future(scene):
         np.testing.assert_array_equal(sample["frame_target_mask"][i], own["target_mask"])
         np.testing.assert_allclose(sample["frame_ego_state0"][i], own["ego_state0"], atol=1e-6)
     assert not sample["frame_target_mask"][0].any() and not sample["frame_target"][0].any()
+
+
+def test_the_frame_points_along_the_road_where_a_scene_ends_stopped_on_its_goal():
+    # Stopped from frame 50 on, exactly on the stored goal, heading north-east: without the lookahead the
+    # direction to the goal is 0 / 0 (atan2 gives 0, east) and flips once passed.
+    t = np.arange(F) * 0.1
+    s = np.minimum(t, 5.0) * 4.0
+    yaw = np.pi / 4
+    ego_xy = np.column_stack([s * np.cos(yaw), s * np.sin(yaw)])
+    base = straight_scene()
+    scene = replace(base, ego_xy=ego_xy, ego_yaw=np.full(F, yaw),
+                    goal=ego_xy[-1] + GOAL_LOOKAHEAD_M * np.array([np.cos(yaw), np.sin(yaw)]))
+    out = build_step(scene, F - 1, FeatureConfig())
+    assert float(out["heading"]) == pytest.approx(yaw, abs=1e-9)
+    rebuilt = straight_scene(goal=(400.0, 30.0))
+    np.testing.assert_allclose(rebuilt.goal, [400.0 + GOAL_LOOKAHEAD_M, 30.0])  # index_scene moves the goal on

@@ -43,12 +43,17 @@ head:  # modules.mixture_head.VariationalMixtureHead
   latent_dim: 16
   latent: true  # false: no latent v (mode means from h only)
   log_var_max: 10.0
+  # Training recipe (docs/learning.md; the paper's absolute metres: recipe=paper): the read-outs in units of
+  # output_scale (m, m, rad) around a constant-velocity anchor from the frame origin along the current heading.
+  anchor: constant_velocity  # none (the paper) | pose | constant_velocity
+  output_scale: [2.0, 2.0, 0.2]
 
 nms:  # modules.physics.TrajectorySampler
   enabled: true  # false: Table 2 "w/o NMS Sampling" (the K mode means)
   num_samples: 6
   threshold: 1.4  # d_NMS (m)
   samples_per_mode: 4  # M_sub: not in the paper
+  mean_first: true  # each mode's first candidate is its mean (the executed plan is the top mode's mean); the paper: false
 
 sector:  # modules.physics.SectorConstraint
   enabled: true  # false: Table 2 "w/o Sector Constraints"
@@ -84,6 +89,9 @@ loss:  # modules.losses.PhysVarMixLoss
   kl_weight: 0.01
   aux_weight: 0.3  # mu: mixture NLL of the ground truth; 0 = Table 2 "w/o Auxiliary Losses"
 
-optim:  # torch.optim.AdamW
-  lr: 1.0e-4  # not in the paper
+optim:  # torch.optim.AdamW and a per-step learning-rate factor (modules.lightning_module.lr_factor)
+  lr: 5.0e-4  # not in the paper (docs/learning.md)
   weight_decay: 0.001  # regularisation weight lambda; 0 = Table 2 "w/o Regularization"
+  schedule: cosine  # constant | cosine (to min_lr_ratio x lr at the last step); not in the paper
+  warmup_steps: 500  # linear warm-up; not in the paper
+  min_lr_ratio: 0.05
