@@ -112,7 +112,8 @@ def evaluate(cfg: DictConfig) -> Path:
     model, inputs, num_params = load_model(cfg, fabric.device)
     fc = feature_config(features, inputs, frames_per_future_step(features))
     split_dir = Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split
-    meta = {"mode": cfg.mode, "dataset": cfg.dataset.name, "split": cfg.split, "logs": cfg.logs,
+    logs = None if cfg.logs is None else [str(name) for name in cfg.logs]
+    meta = {"mode": cfg.mode, "dataset": cfg.dataset.name, "split": cfg.split, "logs": logs,
             "policy": cfg.policy, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": num_params,
             "world_size": fabric.world_size, **training_run(cfg.ckpt)}
     if cfg.mode == "open_loop":
@@ -128,7 +129,7 @@ def evaluate(cfg: DictConfig) -> Path:
 def _evaluate_open_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: dict, split_dir: Path,
                         meta: dict) -> None:
     """The policy and constant velocity on the same unperturbed validation windows."""
-    loader = window_loader(split_dir, fc, features, cfg.open_loop.sample_stride, cfg.open_loop.batch_size, cfg.logs)
+    loader = window_loader(split_dir, fc, features, cfg.open_loop.sample_stride, cfg.open_loop.batch_size, meta["logs"])
     step_s = features["future_step_s"]
     predictors = {"constant_velocity": constant_velocity_predictor(step_s)}
     predictors[cfg.policy] = {"physvarmix": lambda: model_predictor(model),
@@ -151,7 +152,7 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     history = round(sim_cfg.history_s / frame_s)
     horizon = None if sim_cfg.horizon_s is None else round(sim_cfg.horizon_s / frame_s)
     scenes = load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes,
-                         cfg.logs)
+                         meta["logs"])
     if len(scenes) < world:
         raise ValueError(f"{split_dir}: {len(scenes)} scenes cannot be split over {world} processes")
     mine = scenes[rank::world]

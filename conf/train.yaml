@@ -10,6 +10,7 @@ defaults:
   - callbacks: default
   - paths: default
   - _self_
+  - optional size: null     # size=sample_cpu: the model family sized for a CPU (conf/size/)
   - optional experiment: null
   - optional recipe: null   # recipe=paper: the paper's training as written (conf/recipe/paper.yaml)
 

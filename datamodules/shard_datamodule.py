@@ -22,11 +22,13 @@ class ShardDataModule(L.LightningDataModule):
     def __init__(self, shards_dir: str, train_split: str, val_split: str, features: dict, inputs: dict,
                  global_batch_size: int = 32, num_workers: int = 0, seed: int = 0, sample_stride: int = 1,
                  val_sample_stride: int = 5, pin_memory: bool = True, train_aggregation: str = "mean",
-                 train_logs: list[str] | None = None, val_logs: list[str] | None = None):
+                 train_logs: list[str] | None = None, val_logs: list[str] | None = None,
+                 fixed_windows: int | None = None):
         super().__init__()
         self.shards_dir = Path(shards_dir)
         self.train_split, self.val_split = train_split, val_split
         self.logs = {True: train_logs, False: val_logs}  # the log splits (nuPlan); None: every scene
+        self.fixed_windows = fixed_windows  # train and validate on the same first windows (an overfitting check)
         # Counts and the window come from the model's input spec, radii and rates from the feature config.
         self.feature_config = feature_config(features, inputs, frames_per_future_step(features))
         self.lane_points, self.crosswalk_points = features["lane_points"], features["crosswalk_points"]
@@ -48,7 +50,7 @@ class ShardDataModule(L.LightningDataModule):
             str(self.shards_dir / split), self.feature_config, self.perturb_std if train else 0.0,
             self.lane_points, self.crosswalk_points, shuffle=train, seed=self.seed,
             sample_stride=self.sample_stride if train else self.val_sample_stride, per_position=self.per_position,
-            logs=self.logs[train])
+            logs=self.logs[train], max_samples=self.fixed_windows)
 
     def _loader(self, split: str, train: bool) -> EpochDataLoader:
         dataset = self.window_dataset(split, train)

@@ -66,13 +66,14 @@ class ShardWindowDataset(IterableDataset):
 
     def __init__(self, split_dir: str, features: FeatureConfig, perturb_std: float, lane_points: int,
                  crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1, per_position: bool = False,
-                 logs: Sequence[str] | None = None):
+                 logs: Sequence[str] | None = None, max_samples: int | None = None):
         self.split_dir = Path(split_dir)
         self.features = features
         self.perturb_std = perturb_std
         self.lane_points, self.crosswalk_points = lane_points, crosswalk_points
         self.shuffle, self.seed = shuffle, seed
         self.sample_stride = sample_stride
+        self.max_samples = max_samples  # only the split's first windows (in order, shuffled among themselves)
         self.per_position = per_position  # every window frame's own targets (causal.train_aggregation)
         self.index = SampleIndex.scan(self.split_dir, logs)
         self.epoch = 0
@@ -86,8 +87,12 @@ class ShardWindowDataset(IterableDataset):
         return range(0, max(num_frames - self.features.future_stride, 0), self.sample_stride)
 
     def epoch_samples(self) -> list[tuple[int, int, int]]:
-        """(part, scene, t) in this epoch's order."""
+        """(part, scene, t) in this epoch's order; with ``max_samples`` the same first windows every epoch."""
         rng = np.random.default_rng([self.seed, self.epoch])
+        if self.max_samples is not None:
+            fixed = [(p, s, t) for p in range(len(self.index.parts)) for s, n in enumerate(self.index.frames[p])
+                     for t in self._end_frames(n)][: self.max_samples]
+            return [fixed[i] for i in rng.permutation(len(fixed))] if self.shuffle else fixed
         order = rng.permutation(len(self.index.parts)) if self.shuffle else np.arange(len(self.index.parts))
         out = []
         for p in order:

@@ -56,6 +56,7 @@ class LatentTrajectory(nn.Module):
 
 
 ANCHORS = ("none", "pose", "constant_velocity")
+ANCHOR_STARTS = ("state", "origin")
 
 
 def anchor_trajectory(x0: Tensor, steps: int, step_s: float, kind: str) -> Tensor:
@@ -81,20 +82,24 @@ class VariationalMixtureHead(nn.Module):
         latent: bool = True,
         log_var_max: float = 10.0,
         anchor: str = "none",
+        anchor_at: str = "state",
         output_scale: tuple[float, ...] | None = None,
         step_s: float = 0.2,
     ) -> None:
         """``output_scale`` (one per action dimension, default 1) multiplies the mean read-out and shifts the
         log-variance read-out by 2 log(scale), so unit-sized network outputs mean scale-sized offsets;
-        with an anchor other than ``none`` the offsets are along / across the current heading around it."""
+        with an anchor other than ``none`` the offsets are along / across the current heading around it, and
+        the anchor starts at the ego's current position (``anchor_at: state``) or at the frame's origin."""
         super().__init__()
         if anchor not in ANCHORS:
             raise ValueError(f"head.anchor must be one of {ANCHORS}, got {anchor!r}")
+        if anchor_at not in ANCHOR_STARTS:
+            raise ValueError(f"head.anchor_at must be one of {ANCHOR_STARTS}, got {anchor_at!r}")
         scale = torch.ones(act_dim) if output_scale is None else torch.tensor(output_scale, dtype=torch.float32)
         if scale.shape != (act_dim,) or bool((scale <= 0).any()):
             raise ValueError(f"head.output_scale needs {act_dim} positive values, got {output_scale}")
         self.register_buffer("scale", scale, persistent=False)
-        self.anchor, self.step_s = anchor, step_s
+        self.anchor, self.anchor_at, self.step_s = anchor, anchor_at, step_s
         self.shape = (num_modes, future_steps, act_dim)
         self.log_var_max = log_var_max
         size = num_modes * future_steps * act_dim
@@ -125,12 +130,11 @@ class VariationalMixtureHead(nn.Module):
         return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(self.pi(h), dim=-1))
 
     def _around_anchor(self, offsets: Tensor, x0: Tensor) -> Tensor:
-        """Offsets [N, K, T, D] along / across the current heading -> means in the sample frame. The anchor
-        starts at the frame's origin, not at the ego: in training the origin is the perturbed ego position
-        the network sees everything relative to, so the offsets must bring the ego back to its logged path
-        (the perturbation's recovery lesson); in closed loop the origin is the ego (no perturbation)."""
-        at_origin = torch.cat([torch.zeros_like(x0[:, :2]), x0[:, 2:]], dim=-1)
-        anchor = anchor_trajectory(at_origin, self.shape[1], self.step_s, self.anchor)[:, None]
+        """Offsets [N, K, T, D] along / across the current heading -> means in the sample frame. In closed loop
+        the origin is the ego (no perturbation), so the two starts differ in training only (docs/learning.md)."""
+        if self.anchor_at == "origin":
+            x0 = torch.cat([torch.zeros_like(x0[:, :2]), x0[:, 2:]], dim=-1)
+        anchor = anchor_trajectory(x0, self.shape[1], self.step_s, self.anchor)[:, None]
         c, s = torch.cos(x0[:, 2])[:, None, None], torch.sin(x0[:, 2])[:, None, None]
         along, across = offsets[..., 0], offsets[..., 1]
         xy = torch.stack([c * along - s * across, s * along + c * across], dim=-1)

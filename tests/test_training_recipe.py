@@ -33,7 +33,7 @@ def test_anchored_head_means_are_the_anchor_plus_scaled_offsets_along_the_headin
     scale = (2.0, 3.0, 0.5)
     plain = VariationalMixtureHead(16, 5, num_modes=2, latent=False).eval()
     anchored = VariationalMixtureHead(16, 5, num_modes=2, latent=False, anchor="constant_velocity",
-                                      output_scale=scale, step_s=0.2).eval()
+                                      anchor_at="origin", output_scale=scale, step_s=0.2).eval()
     anchored.load_state_dict(plain.state_dict())
     h = torch.randn(3, 16)
     x0 = torch.zeros(3, 9)
@@ -50,6 +50,10 @@ def test_anchored_head_means_are_the_anchor_plus_scaled_offsets_along_the_headin
     torch.testing.assert_close(out.mu[..., 2], psi + scale[2] * raw.mu[..., 2])
     # sigma scales with the output: log sigma^2 shifted by 2 log(scale)
     torch.testing.assert_close(out.sigma, raw.sigma * torch.tensor(scale))
+    at_ego = VariationalMixtureHead(16, 5, num_modes=2, latent=False, anchor="constant_velocity",
+                                    output_scale=scale, step_s=0.2).eval()
+    at_ego.load_state_dict(plain.state_dict())
+    torch.testing.assert_close(at_ego(h, x0=x0).mu[..., :2], out.mu[..., :2] + x0[:, None, None, :2])
     with pytest.raises(ValueError, match="needs the current state"):
         anchored(h)
     with pytest.raises(ValueError, match="anchor"):

@@ -14,3 +14,4 @@ seed: ${seed}
 sample_stride: 2          # every 2nd frame ends a training window
 val_sample_stride: 25
 pin_memory: false
+fixed_windows: null       # N: train and validate on the split's first N windows only (experiment=overfit)

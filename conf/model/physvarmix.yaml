@@ -44,8 +44,9 @@ head:  # modules.mixture_head.VariationalMixtureHead
   latent: true  # false: no latent v (mode means from h only)
   log_var_max: 10.0
   # Training recipe (docs/learning.md; the paper's absolute metres: recipe=paper): the read-outs in units of
-  # output_scale (m, m, rad) around a constant-velocity anchor from the frame origin along the current heading.
+  # output_scale (m, m, rad) around a constant-velocity anchor from the ego's state along its heading.
   anchor: constant_velocity  # none (the paper) | pose | constant_velocity
+  anchor_at: state  # state (the ego) | origin (the perturbed frame's origin: measured worse, docs/learning.md)
   output_scale: [2.0, 2.0, 0.2]
 
 nms:  # modules.physics.TrajectorySampler
