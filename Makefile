@@ -57,7 +57,7 @@ ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra mu
 	for ckpt in $$sweep*/checkpoints/last.ckpt; do run=$$(dirname $$(dirname $$ckpt)); \
 	  test -f $$run/closed_loop/report.json || $(PY) evaluate.py ckpt=$$ckpt num_scenes=$(EVAL_SCENES) \
 	    hydra.run.dir=$$run/closed_loop || exit 1; done; \
-	$(PY) -m pipelines.tables $$sweep
+	$(PY) -m pipelines.tools.tables $$sweep
 
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
 	$(PY) -m pipelines.ring_road
@@ -69,7 +69,7 @@ test: $(STAMP) ## run the test suite
 	$(PY) -m pytest
 
 bench: $(STAMP) ## run the benchmarks and write JSON to outputs/bench/
-	$(PY) -m pipelines.bench
+	$(PY) -m pipelines.tools.bench
 
 lint: $(STAMP) ## ruff
 	$(VENV)/bin/ruff check .

@@ -24,7 +24,6 @@ from tqdm import tqdm
 
 from modules.batch import InputSpec
 from modules.lightning_module import load_checkpoint
-from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
@@ -34,6 +33,7 @@ from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.features import feature_config
+from pipelines.preprocess.atomic import write_text_atomic
 from pipelines.scene import frames_per_future_step
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 
@@ -68,7 +68,7 @@ def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: f
 
 def training_run(ckpt: str | None) -> dict:
     """The checkpoint's training run (train.py saves its config two levels up): its folder, seed and Table 2 row,
-    so that ``python -m pipelines.tables`` can group evaluation reports by ablation row."""
+    so that ``python -m pipelines.tools.tables`` can group evaluation reports by ablation row."""
     config = Path(ckpt).parent.parent / "config_resolved.yaml" if ckpt else None
     if config is None or not config.is_file():
         return {}

@@ -10,7 +10,7 @@ import torch
 from preprocess_helpers import preprocess_config
 from train_helpers import train_config
 
-from pipelines.preprocess import run
+from pipelines.preprocess.driver import run
 from pipelines.sample.generate import SampleOptions, generate, write_sample
 from pipelines.sample.simulate import simulate
 from train import train

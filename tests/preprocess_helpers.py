@@ -7,7 +7,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from pipelines.preprocess import compose_config
+from pipelines.preprocess.driver import compose_config
 
 
 def preprocess_config(*overrides: str) -> DictConfig:

@@ -18,9 +18,9 @@ import pyogrio.raw
 import pytest
 import shapely
 
-from pipelines.nuplan import schema
-from pipelines.nuplan.map_reader import drivable_area, read_map, resolve_map
-from pipelines.nuplan.reader import AGENT_CATEGORIES, LIGHT_STATES, USED_COLUMNS, read_log, resample_by_time
+from pipelines.datasets.nuplan import schema
+from pipelines.datasets.nuplan.map_reader import drivable_area, read_map, resolve_map
+from pipelines.datasets.nuplan.reader import AGENT_CATEGORIES, LIGHT_STATES, USED_COLUMNS, read_log, resample_by_time
 from pipelines.sample.generate import SampleOptions, generate
 from pipelines.scene import resample_polyline
 

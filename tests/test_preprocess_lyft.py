@@ -17,7 +17,7 @@ import pytest
 import zarr
 from preprocess_helpers import preprocess_config, tree_digest
 
-from pipelines.preprocess import ConversionError, run
+from pipelines.preprocess.driver import ConversionError, run
 from pipelines.sample.generate import SampleOptions, generate
 from pipelines.sample.lyft_writer import EPOCH_NS
 from pipelines.sample.road_network import build_road_map

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from preprocess_helpers import preprocess_config, tree_digest
 
-from pipelines.preprocess import ConversionError, run
+from pipelines.preprocess.driver import ConversionError, run
 from pipelines.sample.generate import SampleOptions, generate
 
 

@@ -16,11 +16,11 @@ from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
 from datamodules.ring_road import ExpertStream, Perturbation
-from modules.ring_road.evaluation import closed_loop, radius_errors, start_histories
 from modules.ring_road.features import agent_features, ccil_features
 from modules.ring_road.ring import circle_pose, pure_pursuit, recovery_path, to_frame
-from modules.ring_road.simulator import unroll
-from pipelines.ring_road import link_latest, run
+from modules.ring_road.unroll import unroll
+from pipelines.ring_road.__main__ import link_latest, run
+from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 METHODS = ("bc", "bc_perturb", "urban_driver", "ccil", "physvarmix")

@@ -19,8 +19,8 @@ import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipelines import geo
-from pipelines.lyft import map_pb
+from pipelines.datasets import geo
+from pipelines.datasets.lyft import map_pb
 from pipelines.sample import lyft_writer
 from pipelines.sample.city import AgentKind, SimulatedCity
 from pipelines.sample.lyft_writer import CITY_OFFSET_M, EPOCH_NS, SENSOR_RADIUS_M, write_lyft

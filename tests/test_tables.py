@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from pipelines.tables import main
+from pipelines.tools.tables import main
 
 
 def prepare(root, row: str | None, seed: int, collision: float, l2: float, finished: bool = True) -> None:

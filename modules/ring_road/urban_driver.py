@@ -9,7 +9,7 @@ from torch import Tensor
 from modules.ring_road.bc import BCPolicy
 from modules.ring_road.loss import pose_l1
 from modules.ring_road.ring import to_frame
-from modules.ring_road.simulator import unroll
+from modules.ring_road.unroll import unroll
 
 
 class UrbanDriverPolicy(BCPolicy):

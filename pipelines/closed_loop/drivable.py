@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from pipelines.nuplan.map_reader import drivable_area, resolve_map
+from pipelines.datasets.nuplan.map_reader import drivable_area, resolve_map
 
 
 class DrivableArea:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipelines.features import SceneArrays
-from pipelines.shard_reader import load_maps, part_names, read_part
+from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Write a simulated city as a Lyft Level 5 prediction release: scene zarrs, semantic map and meta.json.
 
-The files follow l5kit 1.5 byte for byte in layout (see ``pipelines.lyft.schema`` and ``map_pb``), so the
+The files follow l5kit 1.5 byte for byte in layout (see ``pipelines.datasets.lyft.schema`` and ``map_pb``), so the
 Lyft reader serves the sample and the real data alike. The city frame (x east, y north) is placed at
 ``CITY_OFFSET_M`` inside Lyft's Palo Alto world frame, on its z = 0 plane. Map element ids are the city's
 own ids, and the zarr's traffic-light ids are the same strings. meta.json holds ``world_to_ecef`` only:
@@ -19,9 +19,9 @@ import numcodecs.blosc
 import numpy as np
 import zarr
 
-from pipelines import geo
-from pipelines.atomic import atomic_path, remove_path
-from pipelines.lyft import map_pb, schema
+from pipelines.datasets import geo
+from pipelines.datasets.lyft import map_pb, schema
+from pipelines.preprocess.atomic import atomic_path, remove_path
 from pipelines.sample.city import AgentKind, Crosswalk, Lane, RoadMap, Signal, SimulatedCity, TrafficLight
 from pipelines.sample.scenes import Span, cut_spans
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from pipelines.shard_reader import load_maps, part_names, read_part
+from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
 SIMULATION_CONF = Path(__file__).resolve().parents[2] / "conf" / "simulation"  # each dataset's ego footprint
 FOOTPRINTS = sorted(p.stem for p in SIMULATION_CONF.glob("*.yaml"))

@@ -6,10 +6,10 @@ import logging
 from functools import lru_cache
 from pathlib import Path
 
-from pipelines.lyft.reader import LyftZarr, read_block, read_world_to_ecef
-from pipelines.lyft.semantic_map import LyftMap, read_semantic_map
+from pipelines.datasets.lyft.reader import LyftZarr, read_block, read_world_to_ecef
+from pipelines.datasets.lyft.semantic_map import LyftMap, read_semantic_map
+from pipelines.preprocess.units import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.scene import MapRecord, SceneRecord, min_scene_frames
-from pipelines.units import MAP_SPLIT, Unit, quick_fingerprint
 
 log = logging.getLogger(__name__)
 MAP_ID = "lyft_semantic_map"

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from pipelines.lyft import schema
-from pipelines.lyft.semantic_map import LyftMap, lane_light_rows
+from pipelines.datasets.lyft import schema
+from pipelines.datasets.lyft.semantic_map import LyftMap, lane_light_rows
 from pipelines.scene import Category, SceneRecord, finite_difference_velocity
 
 _CATEGORY_OF_LABEL = np.full(len(schema.PERCEPTION_LABELS), -1, np.int8)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines import geo
-from pipelines.lyft import map_pb
+from pipelines.datasets import geo
+from pipelines.datasets.lyft import map_pb
 from pipelines.scene import LightState, MapRecord, resample_polyline
 
 FACE_COLOURS = {"signal_red_face": LightState.RED, "signal_yellow_face": LightState.YELLOW,

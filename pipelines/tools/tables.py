@@ -1,4 +1,4 @@
-"""``python -m pipelines.tables RUNS_DIR``: aggregate finished ablation runs into the paper's Table 2.
+"""``python -m pipelines.tools.tables RUNS_DIR``: aggregate finished ablation runs into the paper's Table 2.
 
 Every ``report.json`` under the folder (written by evaluate.py: ``collision_pct``, ``offroad_pct``,
 ``discomfort_pct``, ``l2_m``, and ``ablation_row``, copied from the evaluated checkpoint's training config) is
@@ -88,7 +88,7 @@ def latex(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pipelines.tables", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m pipelines.tools.tables", description=__doc__)
     parser.add_argument("runs_dir", type=Path, help="folder holding the ablation run folders (searched recursively)")
     parser.add_argument("--out", type=Path, default=None, help="write table2.md and table2.tex here")
     args = parser.parse_args(argv)

@@ -19,9 +19,9 @@ from hydra.utils import instantiate
 from lightning.pytorch.loggers import CSVLogger
 from omegaconf import DictConfig, OmegaConf
 
-from modules.ring_road.evaluation import closed_loop, radius_errors, start_histories, summarize
 from modules.ring_road.policy import RingPolicy
-from modules.ring_road.report import discussion, write_outputs
+from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories, summarize
+from pipelines.ring_road.report import discussion, write_outputs
 
 
 def train(name: str, method: DictConfig, cfg: DictConfig, run_dir: Path) -> RingPolicy:
@@ -89,7 +89,7 @@ def link_latest(run_dir: Path) -> None:
     tmp.replace(link)
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="ring_road")
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="ring_road")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     run(cfg, run_dir)

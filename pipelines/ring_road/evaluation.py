@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from modules.ring_road.ring import expert_poses
-from modules.ring_road.simulator import Policy, unroll
+from modules.ring_road.unroll import Policy, unroll
 
 
 def start_histories(radius: float, repetitions: int, history_steps: int, seed: int) -> Tensor:

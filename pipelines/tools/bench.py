@@ -41,8 +41,8 @@ def bench_sample(work: Path) -> dict:
 def bench_preprocess(work: Path) -> dict:
     """Conversion frames/s (one worker), shard vs source bytes per frame, and read-back rates."""
     from pipelines.features import FeatureConfig, build_sample
-    from pipelines.preprocess import compose_config, make_dataset, run
-    from pipelines.shard_reader import load_maps, part_names, read_part
+    from pipelines.preprocess.driver import compose_config, make_dataset, run
+    from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
     out = {}
     for name in ("lyft", "nuplan"):
@@ -104,7 +104,7 @@ def bench_training(work: Path) -> dict:
 
     from datamodules.shard_datamodule import ShardDataModule
     from modules.summary import compose_model_config
-    from pipelines.preprocess import compose_config
+    from pipelines.preprocess.driver import compose_config
 
     features = OmegaConf.to_container(compose_config([]).features, resolve=True)
     model_cfg = compose_model_config([])

@@ -1,6 +1,6 @@
-"""``python -m pipelines.preprocess``: convert a release into Parquet shards, resumably, on 1..N workers/machines.
+"""The preprocessing driver: convert a release into Parquet shards, resumably, on 1..N workers/machines.
 
-The driver is dataset-agnostic: a dataset adapter plans *units* (pipelines/units.py) and reads them into
+The driver is dataset-agnostic: a dataset adapter plans *units* (pipelines/preprocess/units.py) and reads them into
 scene records; this module partitions units over shards and workers, writes every unit's part files
 atomically with a completion record, skips units already recorded (resume), and rebuilds each split's
 ``manifest.json`` from the records, so the output is the same whatever the number of workers or shards.
@@ -11,23 +11,28 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import lru_cache
 from pathlib import Path
 
-import hydra
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from pipelines.atomic import write_text_atomic
-from pipelines.shards import MAP_TABLES, SCENE_TABLES, SCHEMA_VERSION, map_tables, scene_tables, write_parquet
-from pipelines.units import MAP_SPLIT, Unit, UnitResult, content_hash, quick_fingerprint
+from pipelines.preprocess.atomic import write_text_atomic
+from pipelines.preprocess.shards import (
+    MAP_TABLES,
+    SCENE_TABLES,
+    SCHEMA_VERSION,
+    map_tables,
+    scene_tables,
+    write_parquet,
+)
+from pipelines.preprocess.units import MAP_SPLIT, Unit, UnitResult, content_hash, quick_fingerprint
 
 log = logging.getLogger("preprocess")
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 
 def compose_config(overrides: list[str]) -> DictConfig:
@@ -43,10 +48,10 @@ class ConversionError(RuntimeError):
 def make_dataset(cfg: dict, features: dict):
     name = cfg["name"]
     if name == "lyft":
-        from pipelines.lyft.dataset import LyftDataset
+        from pipelines.datasets.lyft.dataset import LyftDataset
         return LyftDataset(cfg, features)
     if name == "nuplan":
-        from pipelines.nuplan.dataset import NuplanDataset
+        from pipelines.datasets.nuplan.dataset import NuplanDataset
         return NuplanDataset(cfg, features)
     raise ValueError(f"unknown dataset '{name}' (expected lyft or nuplan)")
 
@@ -216,18 +221,3 @@ def _summarise(name: str, results: dict[str, UnitResult], problems, out: Path) -
     if len(skipped) > 20:
         print(f"  ... and {len(skipped) - 20} more (see the manifests)")
     return 0 if frames > 0 else 1
-
-
-@hydra.main(config_path="../conf", config_name="preprocess", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    try:
-        status = run(cfg)
-    except (ValueError, ConversionError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        status = 1
-    if status:
-        sys.exit(status)
-
-
-if __name__ == "__main__":
-    main()

@@ -7,10 +7,10 @@ import sqlite3
 from functools import lru_cache
 from pathlib import Path
 
-from pipelines.nuplan.map_reader import read_map, resolve_map
-from pipelines.nuplan.reader import read_log
+from pipelines.datasets.nuplan.map_reader import read_map, resolve_map
+from pipelines.datasets.nuplan.reader import read_log
+from pipelines.preprocess.units import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.scene import MapRecord, SceneRecord, min_scene_frames
-from pipelines.units import MAP_SPLIT, Unit, quick_fingerprint
 
 log = logging.getLogger(__name__)
 

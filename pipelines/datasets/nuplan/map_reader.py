@@ -31,7 +31,7 @@ import pyogrio.errors
 import pyogrio.raw
 import shapely
 
-from pipelines.nuplan.schema import MAPS_JSON, META_LAYER, PROJECTED_CRS_KEY
+from pipelines.datasets.nuplan.schema import MAPS_JSON, META_LAYER, PROJECTED_CRS_KEY
 from pipelines.scene import MapRecord, resample_polyline
 
 DEFAULT_LANE_WIDTH_M = 3.7  # a US lane (12 ft): only when an object has neither boundary nor polygon

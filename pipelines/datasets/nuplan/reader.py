@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipelines.nuplan.map_reader import connector_id
+from pipelines.datasets.nuplan.map_reader import connector_id
 from pipelines.scene import Category, LightState, SceneRecord, finite_difference_velocity
 
 AGENT_CATEGORIES = {"vehicle": Category.VEHICLE, "bicycle": Category.CYCLIST,
