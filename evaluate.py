@@ -14,7 +14,6 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import hydra
 import pandas as pd
 import torch
 import wandb
@@ -32,6 +31,7 @@ from pipelines.closed_loop.report import rollout_table, summarise, write_report,
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
+from pipelines.config import hydra_entry
 from pipelines.features import feature_config
 from pipelines.preprocess.atomic import write_text_atomic
 from pipelines.scene import frames_per_future_step
@@ -190,7 +190,7 @@ def _log_wandb(cfg: DictConfig, run_dir: Path, summary: dict[str, float], figure
     run.finish()
 
 
-@hydra.main(config_path="conf", config_name="evaluate", version_base="1.3")
+@hydra_entry("evaluate")
 def main(cfg: DictConfig) -> None:
     try:
         run_dir = evaluate(cfg)

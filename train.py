@@ -9,11 +9,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import hydra
 import lightning as L
 from hydra.utils import instantiate
 from lightning.pytorch.loggers import WandbLogger
 from omegaconf import DictConfig, OmegaConf
+
+from pipelines.config import hydra_entry
 
 
 def resume_from(cfg: DictConfig, run_dir: Path) -> str | None:
@@ -52,7 +53,7 @@ def train(cfg: DictConfig) -> Path:
     return run_dir
 
 
-@hydra.main(config_path="conf", config_name="train", version_base="1.3")
+@hydra_entry("train")
 def main(cfg: DictConfig) -> None:
     try:
         run_dir = train(cfg)

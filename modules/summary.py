@@ -7,20 +7,17 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 from torch import nn
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "conf" / "model"
+from pipelines.config import compose_config
 
 
 def compose_model_config(overrides: Sequence[str] = ()) -> DictConfig:
     """conf/model/physvarmix.yaml with Hydra overrides applied (e.g. "encoder.local_layers=2")."""
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(config_name="physvarmix", overrides=list(overrides))
+    return compose_config("train", [f"model.{o}" for o in overrides]).model
 
 
 def trainable_parameters(module: nn.Module) -> int:

@@ -1,14 +1,15 @@
 """Session fixtures: the default sample city (simulated once) and its files; a small sample converted to shards;
-a tiny checkpoint trained on it."""
+the train and evaluate configs on it (``cfg_train``, ``cfg_eval``); a tiny checkpoint trained on it."""
 
 from __future__ import annotations
 
 from dataclasses import replace
+from functools import partial
 
 import pytest
 import torch
 from preprocess_helpers import preprocess_config
-from train_helpers import train_config
+from train_helpers import eval_config, train_config
 
 from pipelines.preprocess.driver import run
 from pipelines.sample.generate import SampleOptions, generate, write_sample
@@ -59,8 +60,20 @@ def shards(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def checkpoint(shards, tmp_path_factory):
+def cfg_train(shards):
+    """(run_dir, *overrides) -> the tiny model's train config on the small sample."""
+    return partial(train_config, shards)
+
+
+@pytest.fixture(scope="session")
+def cfg_eval(shards):
+    """(run_dir, dataset, *overrides) -> the evaluate config on the small sample."""
+    return partial(eval_config, shards)
+
+
+@pytest.fixture(scope="session")
+def checkpoint(cfg_train, tmp_path_factory):
     """A tiny model trained for 2 steps on the small sample: its last.ckpt (beside its run's resolved config)."""
     run_dir = tmp_path_factory.mktemp("ckpt_run")
-    train(train_config(shards, run_dir, "trainer.max_steps=2", "trainer.val_check_interval=2", "logger=csv"))
+    train(cfg_train(run_dir, "trainer.max_steps=2", "trainer.val_check_interval=2", "logger=csv"))
     return run_dir / "checkpoints" / "last.ckpt"

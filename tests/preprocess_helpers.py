@@ -7,11 +7,11 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from pipelines.preprocess.driver import compose_config
+from pipelines.config import compose_config
 
 
 def preprocess_config(*overrides: str) -> DictConfig:
-    return compose_config(["progress=false", *overrides])
+    return compose_config("preprocess", ["progress=false", *overrides])
 
 
 def tree_digest(root: Path) -> dict[str, str]:

@@ -14,8 +14,6 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from train_helpers import CONF
 
 from evaluate import evaluate
 from modules.batch import SCENE_KEYS
@@ -31,21 +29,15 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def run_eval(shards: Path, run_dir: Path, dataset: str, *overrides: str) -> dict:
+def run_eval(cfg_eval, run_dir: Path, dataset: str, *overrides: str) -> dict:
     """evaluate() with the composed config on the small sample; returns report.json."""
-    if dataset == "nuplan":
-        overrides = (f"dataset.maps_root={shards.parent / 'sample' / 'nuplan' / 'maps'}", *overrides)
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose(config_name="evaluate", overrides=[
-            f"dataset={dataset}", f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "wandb.enabled=false",
-            "render.figures=0", "render.animations=0", *overrides])
-    evaluate(cfg)
+    evaluate(cfg_eval(run_dir, dataset, *overrides))
     return json.loads((run_dir / "report.json").read_text())
 
 
 @pytest.mark.parametrize("dataset, split", [("lyft", "train"), ("nuplan", "mini")])
-def test_the_log_replaying_oracle_scores_zero(shards, tmp_path, dataset, split):
-    report = run_eval(shards, tmp_path, dataset, "policy=log_replay", f"split={split}", "num_scenes=2")
+def test_the_log_replaying_oracle_scores_zero(cfg_eval, tmp_path, dataset, split):
+    report = run_eval(cfg_eval, tmp_path, dataset, "policy=log_replay", f"split={split}", "num_scenes=2")
     assert report["num_scenes"] == 2
     for key in ("collision_pct", "offroad_pct", "offroad_lateral_pct", "offroad_l5kit_pct"):
         assert report[key] == 0.0, key
@@ -59,8 +51,8 @@ def test_the_log_replaying_oracle_scores_zero(shards, tmp_path, dataset, split):
     assert len(pd.read_csv(tmp_path / "per_scene.csv")) == 2
 
 
-def test_reactive_agents_keep_clear_of_the_replayed_ego(shards, tmp_path):
-    report = run_eval(shards, tmp_path, "nuplan", "policy=log_replay", "num_scenes=3",
+def test_reactive_agents_keep_clear_of_the_replayed_ego(cfg_eval, tmp_path):
+    report = run_eval(cfg_eval, tmp_path, "nuplan", "policy=log_replay", "num_scenes=3",
                       "simulation.reactive_agents=true")
     assert report["reactive_agents"] is True and report["collision_pct"] == 0.0 and report["l2_m"] < 1e-9
 
@@ -153,8 +145,8 @@ def test_an_mpc_plans_kinematics_become_the_egos_state(shards):
     assert seen[-1][3] > seen[0][3] + 2.0  # and the speed follows
 
 
-def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(shards, checkpoint, tmp_path):
-    report = run_eval(shards, tmp_path, "lyft", f"ckpt={checkpoint}", "seeds=[0,1]", "simulation.horizon_s=2.0",
+def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(cfg_eval, checkpoint, tmp_path):
+    report = run_eval(cfg_eval, tmp_path, "lyft", f"ckpt={checkpoint}", "seeds=[0,1]", "simulation.horizon_s=2.0",
                       "render.figures=1", "render.animations=1", "wandb.enabled=true")
     module = load_checkpoint(checkpoint)
     assert report["num_params"] == sum(p.numel() for p in module.parameters())

@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
+from pipelines.config import CONF_DIR as CONF
+from pipelines.config import compose_config
 
 
 def compose_with(name: str, overrides: list[str], hydra_config: bool = False):
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose(config_name=name, overrides=overrides, return_hydra_config=hydra_config)
+    return compose_config(name, overrides, return_hydra_config=hydra_config)
 
 
 @pytest.mark.parametrize("launcher", ["slurm", "submitit_slurm"])
@@ -49,7 +46,7 @@ def test_datamodule_and_model_instantiate(dataset, tmp_path):
 
 
 EXPERIMENTS = sorted(str(p.relative_to(CONF / "experiment").with_suffix("")) for p in
-                     (CONF / "experiment").rglob("*.yaml") if "ring_road" not in p.parts)
+                     (CONF / "experiment").rglob("*.yaml"))
 
 
 def test_all_thirteen_table_2_rows_exist():

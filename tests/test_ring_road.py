@@ -10,7 +10,6 @@ import lightning as L
 import pandas as pd
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
@@ -19,10 +18,10 @@ from datamodules.ring_road import ExpertStream, Perturbation
 from modules.ring_road.features import agent_features, ccil_features
 from modules.ring_road.ring import circle_pose, pure_pursuit, recovery_path, to_frame
 from modules.ring_road.unroll import unroll
+from pipelines.config import compose_config
 from pipelines.ring_road.__main__ import link_latest, run
 from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
 METHODS = ("bc", "bc_perturb", "urban_driver", "ccil", "physvarmix")
 
 
@@ -30,8 +29,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def config(*overrides: str):
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose("ring_road", overrides=list(overrides))
+    return compose_config("ring_road/main", overrides)
 
 
 def expert_policy(history: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
@@ -117,7 +115,7 @@ def test_the_expert_scores_zero_radius_error_and_a_drifting_policy_does_not() ->
 @pytest.mark.parametrize("method", METHODS)
 def test_each_method_trains(method: str, tmp_path: Path) -> None:
     """A few AdamW steps on one fixed batch from the method's own data config: finite, and the loss drops."""
-    cfg = config(f"experiment/ring_road=[{method}]", "data.batch_size=64")
+    cfg = config(f"ring_road/method=[{method}]", "data.batch_size=64")
     spec = cfg.methods[method]
     L.seed_everything(0, verbose=False)
     stream = instantiate(OmegaConf.merge(cfg.data, spec.get("data", {}))).stream

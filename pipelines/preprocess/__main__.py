@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import sys
 
-import hydra
 from omegaconf import DictConfig
 
+from pipelines.config import hydra_entry
 from pipelines.preprocess.driver import ConversionError, run
 
 
-@hydra.main(config_path="../../conf", config_name="preprocess", version_base="1.3")
+@hydra_entry("preprocess")
 def main(cfg: DictConfig) -> None:
     try:
         status = run(cfg)

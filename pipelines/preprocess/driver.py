@@ -16,7 +16,6 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import lru_cache
 from pathlib import Path
 
-from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
@@ -32,13 +31,6 @@ from pipelines.preprocess.shards import (
 from pipelines.preprocess.units import MAP_SPLIT, Unit, UnitResult, content_hash, quick_fingerprint
 
 log = logging.getLogger("preprocess")
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
-
-
-def compose_config(overrides: list[str]) -> DictConfig:
-    """The preprocessing config as the command line would build it (for tests, benchmarks, notebooks)."""
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(config_name="preprocess", overrides=overrides)
 
 
 class ConversionError(RuntimeError):

@@ -1,6 +1,6 @@
 """`python -m pipelines.ring_road` (make ring-road): the appendix's ring-road experiment, end to end, on CPU.
 
-Trains every method of `conf/experiment/ring_road/` with a Lightning Trainer on the same seeded expert stream,
+Trains every method of `conf/ring_road/method/` with a Lightning Trainer on the same seeded expert stream,
 unrolls each from the same seeded starts, and writes rollouts, figures and tables to
 outputs/ring_road/<timestamp>/ (printed last; outputs/ring_road/latest points at it).
 """
@@ -11,7 +11,6 @@ import time
 import warnings
 from pathlib import Path
 
-import hydra
 import lightning as L
 import torch
 from hydra.core.hydra_config import HydraConfig
@@ -20,6 +19,7 @@ from lightning.pytorch.loggers import CSVLogger
 from omegaconf import DictConfig, OmegaConf
 
 from modules.ring_road.policy import RingPolicy
+from pipelines.config import hydra_entry
 from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories, summarize
 from pipelines.ring_road.report import discussion, write_outputs
 
@@ -89,7 +89,7 @@ def link_latest(run_dir: Path) -> None:
     tmp.replace(link)
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="ring_road")
+@hydra_entry("ring_road/main")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     run(cfg, run_dir)

@@ -40,14 +40,15 @@ def bench_sample(work: Path) -> dict:
 
 def bench_preprocess(work: Path) -> dict:
     """Conversion frames/s (one worker), shard vs source bytes per frame, and read-back rates."""
+    from pipelines.config import compose_config
     from pipelines.features import FeatureConfig, build_sample
-    from pipelines.preprocess.driver import compose_config, make_dataset, run
+    from pipelines.preprocess.driver import make_dataset, run
     from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
     out = {}
     for name in ("lyft", "nuplan"):
-        cfg = compose_config([f"dataset={name}", f"dataset.root={work / 'sample' / name}",
-                                  f"out_dir={work / 'shards'}", "progress=false", "num_workers=1"])
+        cfg = compose_config("preprocess", [f"dataset={name}", f"dataset.root={work / 'sample' / name}",
+                                                f"out_dir={work / 'shards'}", "progress=false", "num_workers=1"])
         start = time.perf_counter()
         run(cfg)
         convert_s = time.perf_counter() - start
@@ -104,9 +105,9 @@ def bench_training(work: Path) -> dict:
 
     from datamodules.shard_datamodule import ShardDataModule
     from modules.summary import compose_model_config
-    from pipelines.preprocess.driver import compose_config
+    from pipelines.config import compose_config
 
-    features = OmegaConf.to_container(compose_config([]).features, resolve=True)
+    features = OmegaConf.to_container(compose_config("preprocess").features, resolve=True)
     model_cfg = compose_model_config([])
     inputs = OmegaConf.to_container(model_cfg.inputs, resolve=True)
     dm = ShardDataModule(str(work / "shards" / "lyft"), "train", "validate", features, inputs, global_batch_size=8)

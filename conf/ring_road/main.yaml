@@ -1,8 +1,9 @@
+# @package _global_
 # The ring-road experiment (paper appendix "A Simple Simulated Scenario"; issue 7): python -m pipelines.ring_road.
-# Each method is one file of conf/experiment/ring_road/ adding methods.<name> (module + data overrides); run a
-# subset with e.g. 'experiment/ring_road=[bc,ccil]'.
+# Each method is one file of conf/ring_road/method/ adding methods.<name> (module + data overrides); run a
+# subset with e.g. 'ring_road/method=[bc,ccil]'.
 defaults:
-  - experiment/ring_road: [bc, bc_perturb, urban_driver, ccil, physvarmix]
+  - /ring_road/method: [bc, bc_perturb, urban_driver, ccil, physvarmix]
   - _self_
 
 seed: 0  # training: Lightning's seed_everything per method and the expert stream
