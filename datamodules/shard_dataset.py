@@ -22,7 +22,8 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from pipelines.features import FeatureConfig, build_sample
-from pipelines.preprocess.shard_reader import MapArrays, load_maps, part_names, read_part
+from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
+from pipelines.scene import MapArrays
 
 
 @dataclass(frozen=True)

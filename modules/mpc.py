@@ -27,7 +27,7 @@ import torch
 from scipy.optimize import Bounds, minimize
 from torch import Tensor
 
-from modules.physics import wrap_angle
+from modules.geometry import wrap_angle
 
 STATE_DIM = 9
 CONTROL_DIM = 3

@@ -12,11 +12,6 @@ from torch import Tensor
 SIGMA_FLOOR = 1e-6  # the appendix samples from N(mu, diag(max(sigma, 1e-6)))
 
 
-def wrap_angle(angle: Tensor) -> Tensor:
-    """Angles (or angle differences) in (-pi, pi]."""
-    return torch.atan2(torch.sin(angle), torch.cos(angle))
-
-
 def sector_constraint(
     points: Tensor, origin: Tensor, heading: Tensor, r_max: float, theta_max: float
 ) -> Tensor:

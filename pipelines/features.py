@@ -21,31 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.scene import LightState
-
-
-@dataclass
-class SceneArrays:
-    """One scene's stored content, indexed for fast window building."""
-
-    ego_xy: np.ndarray  # (F, 2) float64
-    ego_yaw: np.ndarray  # (F,)
-    timestamp_s: np.ndarray  # (F,)
-    goal: np.ndarray  # (2,)
-    slot: np.ndarray  # (F, K) int32: row of track k at frame f in the agent arrays, -1 if absent
-    agent_xy: np.ndarray  # (A, 2)
-    agent_yaw: np.ndarray  # (A,)
-    agent_velocity: np.ndarray  # (A, 2)
-    agent_category: np.ndarray  # (A,)
-    agent_extent: np.ndarray  # (A, 2) length, width (collision checks in closed loop)
-    light_onehot: np.ndarray  # (F, N_lanes_near, 4) float32: green, yellow, red, unknown per map lane
-    lanes: np.ndarray  # (N, P, 6) float64 centre, left, right of the lanes near this scene
-    crosswalks: np.ndarray  # (M, Q, 2) float64
-    ego_kinematics: np.ndarray  # (F, 7) world-frame vx, vy, ax, ay, unwrapped yaw, yaw rate, yaw acceleration
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.ego_xy)
+from modules.geometry import rotate_into_frames, to_frames, wrap_to_pi
+from pipelines.scene import LightState, SceneArrays
 
 
 def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, agent_xy, agent_yaw,
@@ -92,23 +69,6 @@ def _boxes_overlap(polylines: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
         return np.zeros(0, bool)
     pmin, pmax = polylines.min(axis=1), polylines.max(axis=1)
     return (pmax >= lo).all(axis=1) & (pmin <= hi).all(axis=1)
-
-
-def _to_frame(points: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """World points (n, ..., 2) into the n frames (origin (n, 2), heading (n,))."""
-    c, s = np.cos(heading), np.sin(heading)
-    shape = (len(origin),) + (1,) * (points.ndim - 2)
-    d = points - origin.reshape(shape + (2,))
-    c, s = c.reshape(shape), s.reshape(shape)
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def _wrap(angle):
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
-def _rotate(vectors: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    return _to_frame(vectors, np.zeros((len(heading), 2)), heading)
 
 
 @dataclass(frozen=True)
@@ -200,18 +160,18 @@ def build_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.n
 def _ego_features(scene, frames, origin, heading, cfg) -> np.ndarray:
     ego = np.zeros((len(frames), 7), np.float32)
     if cfg.ego_mode == "goal":
-        ego[:, 0:2] = _to_frame(scene.goal[None, None], origin, heading)[:, 0]
+        ego[:, 0:2] = to_frames(scene.goal[None, None], origin, heading)[:, 0]
         ego[:, 2] = 1.0
         return ego
     if cfg.ego_mode not in ("full", "position"):
         raise ValueError(f"ego_mode must be goal, full or position, got {cfg.ego_mode!r}")
-    xy = _to_frame(scene.ego_xy[frames][:, None], origin, heading)[:, 0]
+    xy = to_frames(scene.ego_xy[frames][:, None], origin, heading)[:, 0]
     ego[:, 0:2] = xy
     ego[:, 6] = 1.0
     if cfg.ego_mode == "full":
         yaw = scene.ego_yaw[frames] - heading
         ego[:, 2:6] = np.column_stack([np.cos(yaw), np.sin(yaw),
-                                       _rotate(scene.ego_kinematics[frames, None, 0:2], heading)[:, 0]])
+                                       rotate_into_frames(scene.ego_kinematics[frames, None, 0:2], heading)[:, 0]])
     return ego
 
 
@@ -278,7 +238,7 @@ def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]
     order, ok = _nearest(_min_distances(centre, origin), cfg.lane_radius_m, cfg.max_lanes)
     k = order.shape[1]
     chosen = scene.lanes[order].reshape(n, k, p, 3, 2)  # only the selected lanes are transformed
-    picked = _to_frame(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
+    picked = to_frames(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
     lights = np.take_along_axis(scene.light_onehot[frames], order[:, :, None], axis=1)  # (n, k, 4)
     feats[:, :k, :, :6] = picked
     feats[:, :k, :, 6:] = lights[:, :, None]
@@ -292,7 +252,7 @@ def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:
     feats = np.zeros((n, cfg.max_crosswalks, q, 5), np.float32)
     mask = np.zeros((n, cfg.max_crosswalks), bool)
     if len(scene.crosswalks):
-        pts = _to_frame(scene.crosswalks[None], origin, heading)  # (n, M, Q, 2)
+        pts = to_frames(scene.crosswalks[None], origin, heading)  # (n, M, Q, 2)
         order, ok = _nearest(_min_distances(scene.crosswalks, origin), cfg.crosswalk_radius_m, cfg.max_crosswalks)
         k = order.shape[1]
         picked = np.take_along_axis(pts, order[:, :, None, None], axis=1)
@@ -308,8 +268,8 @@ def _targets(scene, t, origin, heading, cfg) -> dict[str, np.ndarray]:
     future = t + cfg.future_stride * np.arange(1, cfg.future_steps + 1)
     ok = future < scene.num_frames
     idx = np.minimum(future, scene.num_frames - 1)
-    xy = _to_frame(scene.ego_xy[idx][None], origin[None], np.array([heading]))[0]
-    yaw = np.unwrap(_wrap(scene.ego_kinematics[idx, 4] - heading))
+    xy = to_frames(scene.ego_xy[idx][None], origin[None], np.array([heading]))[0]
+    yaw = np.unwrap(wrap_to_pi(scene.ego_kinematics[idx, 4] - heading))
     target = np.column_stack([xy, yaw]).astype(np.float32)
     target[~ok] = 0.0
     return {"target": target, "target_mask": ok, "ego_state0": ego_state(scene, t, origin, heading)}
@@ -323,7 +283,7 @@ def ego_state(scene: SceneArrays, t: int, origin: np.ndarray, heading: float) ->
     """
     k = scene.ego_kinematics[t]
     yaw = np.array([scene.ego_yaw[t]])
-    xy = _to_frame(scene.ego_xy[t][None, None], origin[None], np.array([heading]))[0, 0]
-    v = _rotate(k[None, None, 0:2], yaw)[0, 0]
-    a = _rotate(k[None, None, 2:4], yaw)[0, 0]
-    return np.array([xy[0], xy[1], _wrap(k[4] - heading), v[0], v[1], k[5], a[0], a[1], k[6]], np.float32)
+    xy = to_frames(scene.ego_xy[t][None, None], origin[None], np.array([heading]))[0, 0]
+    v = rotate_into_frames(k[None, None, 0:2], yaw)[0, 0]
+    a = rotate_into_frames(k[None, None, 2:4], yaw)[0, 0]
+    return np.array([xy[0], xy[1], wrap_to_pi(k[4] - heading), v[0], v[1], k[5], a[0], a[1], k[6]], np.float32)

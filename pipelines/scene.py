@@ -3,7 +3,8 @@
 A reader turns one scene of a release (a Lyft zarr scene, a nuPlan log resampled to the configured rate)
 into a ``SceneRecord``: columnar numpy arrays in the dataset's own world frame (Lyft world, nuPlan UTM),
 one row per frame / per agent observation / per lane traffic-light observation. Maps become ``MapRecord``s,
-once per map. Nothing here depends on a dataset.
+once per map. Read back from the shards, a scene is a ``SceneArrays`` (indexed for window building) and a map a
+``MapArrays``. Nothing here depends on a dataset.
 """
 
 from __future__ import annotations
@@ -78,6 +79,40 @@ class MapRecord:
         return cls(map_id, np.zeros(0, object), np.zeros((0, points, 2)), np.zeros((0, points, 2)),
                    np.zeros((0, points, 2)), np.zeros(0, bool), np.zeros(0, object),
                    np.zeros((0, crosswalk_points, 2)))
+
+
+@dataclass
+class SceneArrays:
+    """One scene's stored content, indexed for fast window building."""
+
+    ego_xy: np.ndarray  # (F, 2) float64
+    ego_yaw: np.ndarray  # (F,)
+    timestamp_s: np.ndarray  # (F,)
+    goal: np.ndarray  # (2,)
+    slot: np.ndarray  # (F, K) int32: row of track k at frame f in the agent arrays, -1 if absent
+    agent_xy: np.ndarray  # (A, 2)
+    agent_yaw: np.ndarray  # (A,)
+    agent_velocity: np.ndarray  # (A, 2)
+    agent_category: np.ndarray  # (A,)
+    agent_extent: np.ndarray  # (A, 2) length, width (collision checks in closed loop)
+    light_onehot: np.ndarray  # (F, N_lanes_near, 4) float32: green, yellow, red, unknown per map lane
+    lanes: np.ndarray  # (N, P, 6) float64 centre, left, right of the lanes near this scene
+    crosswalks: np.ndarray  # (M, Q, 2) float64
+    ego_kinematics: np.ndarray  # (F, 7) world-frame vx, vy, ax, ay, unwrapped yaw, yaw rate, yaw acceleration
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.ego_xy)
+
+
+@dataclass
+class MapArrays:
+    """One map as read back from the shards, for building features."""
+
+    lane_geometry: np.ndarray  # (N, P, 6) centre, left, right
+    lane_has_light: np.ndarray  # (N,)
+    lane_index: dict[str, int]
+    crosswalks: np.ndarray  # (M, Q, 2)
 
 
 def finite_difference_velocity(frame: np.ndarray, track: np.ndarray, xy: np.ndarray,

@@ -9,12 +9,12 @@ import torch
 from torch import distributions as D
 
 from modules.causal_network import CausalNetwork, SceneEmbeddingCache, mean_over_frames
+from modules.geometry import wrap_angle
 from modules.losses import (
     categorical_kl_uniform,
     mixture_nll,
     position_loss,
     uncertainty_loss,
-    wrap_angle,
     yaw_loss,
 )
 from modules.mixture_head import VariationalMixtureHead

@@ -13,6 +13,7 @@ from scipy.signal import savgol_filter
 from torch import Tensor
 from torchmetrics import Metric
 
+from modules.geometry import wrap_angle
 from modules.metrics.boxes import boxes_intersect, footprint_boxes
 
 
@@ -233,5 +234,5 @@ class ComfortViolationRate(_SceneRate):
 
 def _unwrap(angle: Tensor) -> Tensor:
     step = torch.diff(angle)
-    step = torch.atan2(torch.sin(step), torch.cos(step))
+    step = wrap_angle(step)
     return torch.cat([angle[:1], angle[:1] + torch.cumsum(step, 0)])

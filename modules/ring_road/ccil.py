@@ -8,10 +8,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from modules.geometry import from_frame, to_frame
 from modules.ring_road.features import ccil_feature_dim, ccil_features
 from modules.ring_road.loss import pose_l1
 from modules.ring_road.policy import PolicyMLP, RingPolicy
-from modules.ring_road.ring import from_frame, to_frame
 
 
 class CCILPolicy(RingPolicy):

@@ -6,7 +6,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from modules.ring_road.ring import nearest_circle_point, points_to_frame, to_frame
+from modules.geometry import points_to_frame, to_frame
+from modules.ring_road.ring import nearest_circle_point
 
 
 def agent_feature_dim(history_steps: int) -> int:

@@ -10,7 +10,7 @@ import math
 import torch
 from torch import Tensor
 
-from modules.losses import wrap_angle
+from modules.geometry import from_frame, to_frame, wrap_angle
 
 SPEED = 1.0  # m/s
 DT = 1.0  # s
@@ -26,27 +26,6 @@ def circle_pose(radius: Tensor, angle: Tensor) -> Tensor:
 def expert_poses(radius: Tensor, angle: Tensor, steps: Tensor) -> Tensor:
     """Expert poses [B, S, 3] `steps` ([S], in steps) from the pose at `angle`; radius and angle are [B]."""
     return circle_pose(radius[:, None], angle[:, None] + steps * STEP / radius[:, None])
-
-
-def points_to_frame(xy: Tensor, frame: Tensor) -> Tensor:
-    """World points [B, N, 2] expressed in the frame (origin x, y and x-axis direction yaw) [B, 3]."""
-    cos, sin = torch.cos(frame[:, None, 2]), torch.sin(frame[:, None, 2])
-    dx, dy = xy[..., 0] - frame[:, None, 0], xy[..., 1] - frame[:, None, 1]
-    return torch.stack([dx * cos + dy * sin, -dx * sin + dy * cos], dim=-1)
-
-
-def to_frame(poses: Tensor, frame: Tensor) -> Tensor:
-    """World poses [B, N, 3] expressed in the frame [B, 3]."""
-    yaw = wrap_angle(poses[..., 2:] - frame[:, None, 2:])
-    return torch.cat([points_to_frame(poses[..., :2], frame), yaw], dim=-1)
-
-
-def from_frame(poses: Tensor, frame: Tensor) -> Tensor:
-    """Inverse of `to_frame`: poses [B, N, 3] in the frame [B, 3] -> world poses."""
-    cos, sin = torch.cos(frame[:, None, 2]), torch.sin(frame[:, None, 2])
-    x, y = poses[..., 0], poses[..., 1]
-    world_x, world_y = frame[:, None, 0] + x * cos - y * sin, frame[:, None, 1] + x * sin + y * cos
-    return torch.stack([world_x, world_y, wrap_angle(poses[..., 2] + frame[:, None, 2])], dim=-1)
 
 
 def nearest_circle_point(xy: Tensor, radius: Tensor) -> Tensor:

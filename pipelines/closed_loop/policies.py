@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from modules.batch import SCENE_KEYS
+from modules.geometry import body_to_world, to_world
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
 from pipelines.closed_loop.scenes import EvalScene
 
@@ -29,20 +30,6 @@ class Plan:
     poses: np.ndarray
     extras: dict[str, np.ndarray] = field(default_factory=dict)
     kinematics: np.ndarray | None = None
-
-
-def to_world(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Points [B, ..., >=2] in the step frames (origin [B, 2], heading [B]) -> world; a third channel is a
-    yaw and gets the heading added."""
-    c, s = np.cos(heading), np.sin(heading)
-    shape = (len(origin),) + (1,) * (local.ndim - 2)
-    c, s = c.reshape(shape), s.reshape(shape)
-    out = local.astype(np.float64).copy()
-    out[..., 0] = origin[:, 0].reshape(shape) + c * local[..., 0] - s * local[..., 1]
-    out[..., 1] = origin[:, 1].reshape(shape) + s * local[..., 0] + c * local[..., 1]
-    if local.shape[-1] > 2:
-        out[..., 2] = local[..., 2] + heading.reshape(shape)
-    return out
 
 
 class PhysVarMixPolicy:
@@ -86,15 +73,9 @@ def plan_from_output(out: PhysVarMixOutput, origin: np.ndarray, heading: np.ndar
     kinematics = None
     if out.states is not None:
         state = out.states[:, 0].double().cpu().numpy()  # x, y, psi, v_x, v_y, psi_dot, a_x, a_y, psi_ddot
-        kinematics = np.concatenate([_body_to_world(state[..., 3:5], poses[..., 2]),
-                                     _body_to_world(state[..., 6:8], poses[..., 2]), state[..., [5, 8]]], axis=-1)
+        kinematics = np.concatenate([body_to_world(state[..., 3:5], poses[..., 2]),
+                                     body_to_world(state[..., 6:8], poses[..., 2]), state[..., [5, 8]]], axis=-1)
     return Plan(times, poses, extras, kinematics)
-
-
-def _body_to_world(vectors: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """Body-frame (along, across the heading) vectors [..., 2] at world yaws [...] -> world vectors."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c * vectors[..., 0] - s * vectors[..., 1], s * vectors[..., 0] + c * vectors[..., 1]], -1)
 
 
 class LogReplayPolicy:

@@ -17,8 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.features import SceneArrays
-from pipelines.scene import Category
+from pipelines.scene import Category, SceneArrays
 
 
 @dataclass(frozen=True)

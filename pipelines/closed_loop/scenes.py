@@ -6,8 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipelines.features import SceneArrays
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
+from pipelines.scene import SceneArrays
 
 
 @dataclass

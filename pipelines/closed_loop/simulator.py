@@ -18,11 +18,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from modules.geometry import wrap_to_pi
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import Plan
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
-from pipelines.features import FeatureConfig, SceneArrays, build_step
+from pipelines.features import FeatureConfig, build_step
+from pipelines.scene import SceneArrays
 
 # Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
 KINEMATICS = [0, 1, 2, 3, 5, 6]
@@ -83,7 +85,7 @@ def _interpolate(plan: Plan, current: np.ndarray, current_kinematics: np.ndarray
     k = int(np.clip(np.searchsorted(times, elapsed_s, side="right") - 1, 0, len(times) - 2))
     w = np.clip((elapsed_s - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
     out = (1 - w) * poses[:, k] + w * poses[:, k + 1]
-    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    out[:, 2] = wrap_to_pi(out[:, 2])
     if plan.kinematics is None:
         return out, None
     kin = np.concatenate([current_kinematics[:, None], plan.kinematics], axis=1)

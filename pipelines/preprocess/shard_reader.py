@@ -7,21 +7,13 @@ Parquet files and split into scenes by their (sorted) scene ids: memory stays bo
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipelines.features import SceneArrays, index_scene
-
-
-@dataclass
-class MapArrays:
-    lane_geometry: np.ndarray  # (N, P, 6) centre, left, right
-    lane_has_light: np.ndarray  # (N,)
-    lane_index: dict[str, int]
-    crosswalks: np.ndarray  # (M, Q, 2)
+from pipelines.features import index_scene
+from pipelines.scene import MapArrays, SceneArrays
 
 
 def _points(column, width: int) -> np.ndarray:

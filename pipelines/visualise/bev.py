@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # annotations only: importing the policies and the metrics wo
     from pipelines.closed_loop.policies import Plan
     from pipelines.closed_loop.scenes import EvalScene
     from pipelines.closed_loop.simulator import Rollout
-    from pipelines.features import SceneArrays
+    from pipelines.scene import SceneArrays
 
 FUTURE_STEPS = 30  # ground truth drawn: the next 3 s of logged poses at 10 Hz
 PANEL_IN = 4.8  # inches per panel

@@ -9,7 +9,8 @@ from torch.utils.data.dataloader import default_collate
 
 from modules.physvarmix import PhysVarMix
 from pipelines.closed_loop.policies import Plan, plan_from_output
-from pipelines.features import FeatureConfig, SceneArrays, build_sample, goal_frame
+from pipelines.features import FeatureConfig, build_sample, goal_frame
+from pipelines.scene import SceneArrays
 
 
 @torch.no_grad()
