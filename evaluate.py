@@ -26,6 +26,7 @@ from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.policy import Policy
 from pipelines.closed_loop.reactive import IDMConfig
 from pipelines.closed_loop.report import rollout_table, summarise, write_report, write_rollouts
 from pipelines.closed_loop.scenes import load_scenes
@@ -50,7 +51,7 @@ def make_fabric(trainer: DictConfig) -> Fabric:
     return fabric
 
 
-def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: float):
+def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: float) -> tuple[Policy, dict, int]:
     """(policy, the model's input spec as a dict, number of parameters) for ``cfg.policy``."""
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
@@ -139,7 +140,7 @@ class RankRun:
     scene_steps: int = 0
 
 
-def _simulate(cfg: DictConfig, simulator: Simulator, policy, scenes: list, scorer_args: tuple,
+def _simulate(cfg: DictConfig, simulator: Simulator, policy: Policy, scenes: list, scorer_args: tuple,
               device: torch.device, keep_first: bool) -> RankRun:
     """Every seed over this rank's scenes, in batches of ``batch_scenes``."""
     batches = [scenes[i: i + cfg.batch_scenes] for i in range(0, len(scenes), cfg.batch_scenes)]

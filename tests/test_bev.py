@@ -16,7 +16,7 @@ from PIL import Image
 
 from modules.metrics.boxes import box_corners, footprint_boxes
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.policies import Plan
+from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.simulator import Rollout, agent_boxes
 from pipelines.features import index_scene

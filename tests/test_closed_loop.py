@@ -20,7 +20,8 @@ from modules.batch import SCENE_KEYS
 from modules.geometry import to_world
 from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy, Plan
+from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Simulator

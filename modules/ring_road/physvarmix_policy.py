@@ -36,7 +36,7 @@ def current_state(history: Tensor) -> Tensor:
     return torch.stack([zeros, zeros, zeros, speed, zeros, yaw_rate, zeros, zeros, zeros], dim=-1)
 
 
-class PhysVarMixPolicy(RingPolicy):
+class PhysVarMixRingPolicy(RingPolicy):
     def __init__(
         self,
         history_steps: int,

@@ -1,5 +1,5 @@
 """What every ring-road method shares: the policy MLP and a LightningModule base whose `act` maps a world pose
-history to the next world pose (the `simulator.Policy` contract), so one simulator evaluates them all."""
+history to the next world pose (the `unroll.PoseStep` contract), so one simulator evaluates them all."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""The ring-road simulator: a policy drives itself, its predicted poses feeding its own history. The same
-unroll trains UrbanDriver (differentiable, back-propagated through) and evaluates every method."""
+"""The ring-road unroll: a policy drives itself, its predicted poses feeding its own history. It is a model part
+because UrbanDriver trains through it (differentiable, back-propagated through); the closed-loop evaluation
+(``pipelines/ring_road/evaluation.py``) drives every method with the same unroll."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import torch
 from torch import Tensor
 
 # (world pose history [B, H, 3] oldest first, circle radius [B]) -> the next world pose [B, 3]
-Policy = Callable[[Tensor, Tensor], Tensor]
+PoseStep = Callable[[Tensor, Tensor], Tensor]
 
 
 def slide(history: Tensor, pose: Tensor) -> Tensor:
@@ -17,7 +18,7 @@ def slide(history: Tensor, pose: Tensor) -> Tensor:
     return torch.cat([history[:, 1:], pose[:, None]], dim=1)
 
 
-def unroll(policy: Policy, history: Tensor, radius: Tensor, steps: int) -> Tensor:
+def unroll(policy: PoseStep, history: Tensor, radius: Tensor, steps: int) -> Tensor:
     """Poses [B, steps, 3] the policy drives from `history`, each step conditioned on its own outputs."""
     poses = []
     for _ in range(steps):

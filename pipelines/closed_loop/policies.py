@@ -1,5 +1,4 @@
-"""Closed-loop policies. Each sees the simulator's per-step inputs (stacked ``build_step`` arrays of all
-scenes, numpy) and returns a ``Plan`` in the world frame; the simulator executes its start.
+"""The closed-loop policies, each a ``pipelines.closed_loop.policy.Policy``:
 
 - ``PhysVarMixPolicy``: the model, incrementally (its embedding cache holds the window's frames).
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
@@ -8,28 +7,14 @@ scenes, numpy) and returns a ``Plan`` in the world frame; the simulator executes
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import torch
 
 from modules.batch import SCENE_KEYS
 from modules.geometry import body_to_world, to_world
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
+from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import EvalScene
-
-
-@dataclass
-class Plan:
-    """Poses [B, P, 3] (x, y, yaw, world) at ``times`` [P] seconds after the planning frame; for an MPC plan
-    also its kinematics [B, P, 6] (world vx, vy, ax, ay, yaw rate, yaw acceleration), which the simulator
-    executes (the MPC's controls act on the accelerations first and reach the positions steps later); and what
-    the renderer draws (world frame): mode means, their weights, NMS samples and their weights."""
-
-    times: np.ndarray
-    poses: np.ndarray
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
-    kinematics: np.ndarray | None = None
 
 
 class PhysVarMixPolicy:

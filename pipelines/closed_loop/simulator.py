@@ -20,7 +20,7 @@ import numpy as np
 
 from modules.geometry import wrap_to_pi
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.policies import Plan
+from pipelines.closed_loop.policy import Plan, Policy
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.features import FeatureConfig, build_step
@@ -101,7 +101,7 @@ class Simulator:
         steps = [build_step(s, t, self.features) for s, t in zip(scenes, frames, strict=True)]
         return {k: np.stack([step[k] for step in steps]) for k in steps[0]}
 
-    def run(self, scenes: list[EvalScene], policy, seed: int, keep_plans: bool = False,
+    def run(self, scenes: list[EvalScene], policy: Policy, seed: int, keep_plans: bool = False,
             on_step: Callable[[], None] | None = None) -> Rollout:
         """Simulate every scene from its start to its end; ``keep_plans`` records each plan (for renders),
         ``on_step`` is called after every frame (a progress bar)."""

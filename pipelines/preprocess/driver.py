@@ -19,6 +19,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from pipelines.datasets.adapter import MAP_SPLIT, DatasetAdapter, Unit, make_adapter, quick_fingerprint
 from pipelines.preprocess.atomic import write_text_atomic
 from pipelines.preprocess.shards import (
     MAP_TABLES,
@@ -28,24 +29,13 @@ from pipelines.preprocess.shards import (
     scene_tables,
     write_parquet,
 )
-from pipelines.preprocess.units import MAP_SPLIT, Unit, UnitResult, content_hash, quick_fingerprint
+from pipelines.preprocess.units import UnitResult, content_hash
 
 log = logging.getLogger("preprocess")
 
 
 class ConversionError(RuntimeError):
     """An expected bad-input problem under ``on_error=raise``: reported as one line, no traceback."""
-
-
-def make_dataset(cfg: dict, features: dict):
-    name = cfg["name"]
-    if name == "lyft":
-        from pipelines.datasets.lyft.dataset import LyftDataset
-        return LyftDataset(cfg, features)
-    if name == "nuplan":
-        from pipelines.datasets.nuplan.dataset import NuplanDataset
-        return NuplanDataset(cfg, features)
-    raise ValueError(f"unknown dataset '{name}' (expected lyft or nuplan)")
 
 
 def config_hash(dataset_cfg: dict, features: dict) -> str:
@@ -63,8 +53,8 @@ def record_path(out: Path, key: str) -> Path:
 
 
 @lru_cache(maxsize=1)
-def _dataset_in_worker(cfg_json: str, features_json: str):
-    return make_dataset(json.loads(cfg_json), json.loads(features_json))
+def _dataset_in_worker(cfg_json: str, features_json: str) -> DatasetAdapter:
+    return make_adapter(json.loads(cfg_json), json.loads(features_json))
 
 
 def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, fingerprint: str) -> UnitResult:
@@ -108,7 +98,7 @@ def run(cfg: DictConfig) -> int:
         raise ValueError(f"on_error must be skip or raise, got {cfg.on_error}")
     if not (0 <= cfg.shard_index < cfg.num_shards):
         raise ValueError(f"shard_index {cfg.shard_index} outside [0, num_shards={cfg.num_shards})")
-    dataset = make_dataset(dataset_cfg, features)
+    dataset: DatasetAdapter = make_adapter(dataset_cfg, features)
     out = Path(cfg.out_dir) / dataset.name
     units, problems = dataset.plan()
     if problems and raise_on_error:
@@ -180,7 +170,8 @@ def _source_hashes(out: Path, paths: list[Path]) -> list[dict]:
     return entries
 
 
-def write_manifests(out: Path, dataset, units: list[Unit], problems, dataset_cfg: dict, features: dict) -> None:
+def write_manifests(out: Path, dataset: DatasetAdapter, units: list[Unit], problems, dataset_cfg: dict,
+                    features: dict) -> None:
     """One manifest per split (and one for the maps), from every completion record present."""
     for split in sorted({u.split for u in units} | set(dataset_cfg.get("splits", []))):
         planned = [u for u in units if u.split == split]

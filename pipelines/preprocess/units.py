@@ -1,9 +1,5 @@
-"""Units of preprocessing work, their results, and the fingerprints that make reruns resume.
-
-A *unit* is the smallest piece converted on its own: a chunk-aligned block of Lyft scenes, one nuPlan
-log, or one map. Every unit writes its own part files, so the output does not depend on how units are
-spread over workers or machines.
-"""
+"""What the driver records of a converted unit (``pipelines.datasets.adapter.Unit``): its result, written as
+the unit's completion record so that reruns resume, and the content hashes of the sources in the manifests."""
 
 from __future__ import annotations
 
@@ -11,17 +7,6 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-
-MAP_SPLIT = "maps"
-
-
-@dataclass(frozen=True)
-class Unit:
-    key: str  # unique within the dataset; names the part files
-    split: str  # a data split, or MAP_SPLIT
-    source: str  # the file or store it reads
-    fingerprint: str  # cheap identity of the source (sizes, mtimes): a changed source is redone
-    params: tuple = ()
 
 
 @dataclass
@@ -41,17 +26,6 @@ class UnitResult:
         data = json.loads(text)
         data["skipped"] = [tuple(x) for x in data["skipped"]]
         return cls(**data)
-
-
-def quick_fingerprint(path: Path) -> str:
-    """Sizes and modification times of a file or of every file under a directory (a zarr store)."""
-    path = Path(path)
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    digest = hashlib.sha256()
-    for p in files:
-        st = p.stat()
-        digest.update(f"{p.relative_to(path) if path.is_dir() else p.name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
-    return digest.hexdigest()[:32]
 
 
 def content_hash(path: Path) -> dict:

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from modules.ring_road.ring import expert_poses
-from modules.ring_road.unroll import Policy, unroll
+from modules.ring_road.unroll import PoseStep, unroll
 
 
 def start_histories(radius: float, repetitions: int, history_steps: int, seed: int) -> Tensor:
@@ -20,7 +20,7 @@ def start_histories(radius: float, repetitions: int, history_steps: int, seed: i
 
 
 @torch.no_grad()
-def closed_loop(policy: Policy, history: Tensor, radius: float, steps: int) -> Tensor:
+def closed_loop(policy: PoseStep, history: Tensor, radius: float, steps: int) -> Tensor:
     """Poses [R, steps + 1, 3]: the starting pose, then the policy's own `steps` poses."""
     radii = torch.full(history.shape[:1], float(radius))
     return torch.cat([history[:, -1:], unroll(policy, history, radii, steps)], dim=1)

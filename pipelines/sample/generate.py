@@ -10,7 +10,7 @@ from pathlib import Path
 from pipelines.sample.city import SimulatedCity
 from pipelines.sample.lyft_writer import write_lyft
 from pipelines.sample.nuplan_writer import write_nuplan
-from pipelines.sample.simulate import SimulationConfig, simulate
+from pipelines.sample.simulate import CitySimulationConfig, simulate
 
 LYFT_SCENE_S = 25.0
 NUPLAN_SCENE_S = 20.0
@@ -41,11 +41,11 @@ class SampleOptions:
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"--out {self.out} exists and is not a directory")
 
-    def simulation(self) -> SimulationConfig:
+    def simulation(self) -> CitySimulationConfig:
         """Simulate just long enough for every host to drive its share of scenes and logs."""
         lyft = math.ceil((self.lyft_train_scenes + self.lyft_validate_scenes) / HOSTS) * LYFT_SCENE_S
         nuplan = math.ceil(self.nuplan_logs / HOSTS) * self.nuplan_scenes_per_log * NUPLAN_SCENE_S
-        return SimulationConfig(seed=self.seed, duration_s=max(lyft, nuplan) + 1.0, hosts=HOSTS)
+        return CitySimulationConfig(seed=self.seed, duration_s=max(lyft, nuplan) + 1.0, hosts=HOSTS)
 
 
 def generate(options: SampleOptions, progress: bool = True) -> dict[str, float]:

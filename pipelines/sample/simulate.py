@@ -18,7 +18,7 @@ DT = 0.05
 
 
 @dataclass(frozen=True)
-class SimulationConfig:
+class CitySimulationConfig:
     seed: int = 0
     duration_s: float = 260.0
     warmup_s: float = 30.0  # simulated before the first recorded step, so traffic is in motion
@@ -27,7 +27,7 @@ class SimulationConfig:
     walker_spacing_m: float = 32.0
 
 
-def simulate(config: SimulationConfig, progress: bool = False) -> SimulatedCity:
+def simulate(config: CitySimulationConfig, progress: bool = False) -> SimulatedCity:
     """Simulate the city; the tracks start after the warm-up and last ``duration_s``."""
     rng = np.random.default_rng(config.seed)
     road_map = build_road_map()

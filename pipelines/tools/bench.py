@@ -41,8 +41,9 @@ def bench_sample(work: Path) -> dict:
 def bench_preprocess(work: Path) -> dict:
     """Conversion frames/s (one worker), shard vs source bytes per frame, and read-back rates."""
     from pipelines.config import compose_config
+    from pipelines.datasets.adapter import make_adapter
     from pipelines.features import FeatureConfig, build_sample
-    from pipelines.preprocess.driver import make_dataset, run
+    from pipelines.preprocess.driver import run
     from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
     out = {}
@@ -55,7 +56,7 @@ def bench_preprocess(work: Path) -> dict:
         root = work / "shards" / name
         splits = [d for d in root.iterdir() if d.is_dir() and not d.name.startswith("_") and d.name != "maps"]
         frames = sum(json.loads((d / "manifest.json").read_text())["frames"] for d in splits)
-        dataset = make_dataset(OmegaConf.to_container(cfg.dataset, resolve=True),
+        dataset = make_adapter(OmegaConf.to_container(cfg.dataset, resolve=True),
                                OmegaConf.to_container(cfg.features, resolve=True))
         source = _bytes([p for s in [*cfg.dataset.splits, "maps"] for p in dataset.sources(s)])
         shards = _bytes([root / s.name for s in splits] + [root / "maps"])

@@ -26,7 +26,7 @@ from pipelines.preprocess.atomic import atomic_path
 
 if TYPE_CHECKING:  # annotations only: importing the policies and the metrics would load the model and scipy
     from pipelines.closed_loop.footprint import EgoFootprint
-    from pipelines.closed_loop.policies import Plan
+    from pipelines.closed_loop.policy import Plan
     from pipelines.closed_loop.scenes import EvalScene
     from pipelines.closed_loop.simulator import Rollout
     from pipelines.scene import SceneArrays

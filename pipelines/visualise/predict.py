@@ -8,7 +8,8 @@ import torch
 from torch.utils.data.dataloader import default_collate
 
 from modules.physvarmix import PhysVarMix
-from pipelines.closed_loop.policies import Plan, plan_from_output
+from pipelines.closed_loop.policies import plan_from_output
+from pipelines.closed_loop.policy import Plan
 from pipelines.features import FeatureConfig, build_sample, goal_frame
 from pipelines.scene import SceneArrays
 

@@ -8,7 +8,7 @@ methods:
     data:
       future_steps: 1  # the head's horizon: the next pose, as in the appendix (MPC: 5 steps of 0.2 s)
     module:
-      _target_: modules.ring_road.physvarmix_policy.PhysVarMixPolicy
+      _target_: modules.ring_road.physvarmix_policy.PhysVarMixRingPolicy
       history_steps: ${data.history_steps}
       future_steps: ${methods.physvarmix.data.future_steps}
       d_model: 128

@@ -6,9 +6,9 @@ import logging
 from functools import lru_cache
 from pathlib import Path
 
+from pipelines.datasets.adapter import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.datasets.lyft.reader import LyftZarr, read_block, read_world_to_ecef
 from pipelines.datasets.lyft.semantic_map import LyftMap, read_semantic_map
-from pipelines.preprocess.units import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.scene import MapRecord, SceneRecord, min_scene_frames
 
 log = logging.getLogger(__name__)
@@ -16,7 +16,7 @@ MAP_ID = "lyft_semantic_map"
 
 
 class LyftDataset:
-    """Adapter between the generic preprocessing driver and the Lyft readers."""
+    """The Lyft readers as a ``DatasetAdapter`` of the generic preprocessing driver."""
 
     name = "lyft"
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from pipelines.datasets.adapter import SceneError
 from pipelines.datasets.lyft import schema
 from pipelines.datasets.lyft.semantic_map import LyftMap, lane_light_rows
 from pipelines.scene import Category, SceneRecord, finite_difference_velocity
@@ -26,10 +27,6 @@ for _name, _cat in {"CAR": Category.VEHICLE, "VAN": Category.VEHICLE, "TRAM": Ca
                     "PEDESTRIAN": Category.PEDESTRIAN, "ANIMAL": Category.PEDESTRIAN}.items():
     _CATEGORY_OF_LABEL[schema.PERCEPTION_LABELS.index(f"PERCEPTION_LABEL_{_name}")] = _cat
 _ACTIVE = schema.TL_FACE_LABELS.index("ACTIVE")
-
-
-class SceneError(ValueError):
-    """A scene that cannot be converted; the message is the one-line reason recorded in the manifest."""
 
 
 def read_world_to_ecef(meta_path: Path) -> np.ndarray:

@@ -7,9 +7,9 @@ import sqlite3
 from functools import lru_cache
 from pathlib import Path
 
+from pipelines.datasets.adapter import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.datasets.nuplan.map_reader import read_map, resolve_map
 from pipelines.datasets.nuplan.reader import read_log
-from pipelines.preprocess.units import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.scene import MapRecord, SceneRecord, min_scene_frames
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ def log_map_name(path: Path) -> str:
 
 
 class NuplanDataset:
-    """Adapter between the generic preprocessing driver and the nuPlan readers."""
+    """The nuPlan readers as a ``DatasetAdapter`` of the generic preprocessing driver."""
 
     name = "nuplan"
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipelines.datasets.adapter import SceneError
 from pipelines.datasets.nuplan.map_reader import connector_id
 from pipelines.scene import Category, LightState, SceneRecord, finite_difference_velocity
 
@@ -51,10 +52,6 @@ USED_COLUMNS: dict[str, tuple[str, ...]] = {  # every table and column the reade
     "traffic_light_status": ("lidar_pc_token", "lane_connector_id", "status"),
 }
 SQLITE_MAGIC = b"SQLite format 3\x00"
-
-
-class SceneError(ValueError):
-    """A scene that cannot be converted; the message is the one-line reason recorded in the manifest."""
 
 
 def open_log(path: Path) -> sqlite3.Connection:
