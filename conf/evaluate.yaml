@@ -3,6 +3,8 @@
 defaults:
   - dataset: lyft
   - features: default
+  - model: physvarmix       # only its inputs are read here: the feature counts (the checkpoint brings the model)
+  - footprint: ${dataset}
   - simulation: ${dataset}   # conf/simulation/<dataset>.yaml: horizon, footprint, off-road definition
   - trainer: cpu             # only accelerator / devices / num_nodes are read: DDP splits scenes over ranks
   - paths: default

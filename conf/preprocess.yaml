@@ -3,6 +3,7 @@
 defaults:
   - dataset: lyft
   - features: default
+  - model: physvarmix       # only its inputs are read: the feature counts the shards are cut for
   - _self_
 
 out_dir: data/shards

@@ -2,7 +2,7 @@
 defaults:
   - dataset: lyft
   - features: default
-  - simulation: ${dataset}   # the dataset's ego footprint (validation BEV figures)
+  - footprint: ${dataset}    # the dataset's ego box (validation BEV figures)
   - model: physvarmix
   - datamodule: shards
   - trainer: cpu

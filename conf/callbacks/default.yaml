@@ -13,6 +13,6 @@ progress:
   refresh_rate: 5
 bev:  # predictions on a few validation scenes after every validation: <run>/figures/ and wandb
   _target_: pipelines.visualise.callback.ValidationBEV
-  footprint: ${simulation.footprint}
+  footprint: ${footprint}
   num_scenes: 4
   step_s: ${features.future_step_s}

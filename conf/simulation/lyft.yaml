@@ -12,10 +12,7 @@ idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit
   lookahead_m: 60.0
   corridor_m: 0.5
   min_travel_m: 1.0
-footprint:                # pipelines.closed_loop.footprint.EgoFootprint: the pose is the box centre
-  length: 4.87
-  width: 1.85
-  centre_offset: 0.0
+footprint: ${footprint}   # conf/footprint/lyft.yaml
 offroad: lateral          # the paper's (after UrbanDriver): lateral deviation from the logged path
 metrics:
   lateral_m: 2.0          # off-road: lateral deviation from the logged ego path

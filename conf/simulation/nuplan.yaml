@@ -12,10 +12,7 @@ idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit
   lookahead_m: 60.0
   corridor_m: 0.5
   min_travel_m: 1.0
-footprint:                # the Pacifica: poses are the rear axle, the box centre is 1.461 m ahead
-  length: 5.176
-  width: 2.297
-  centre_offset: 1.461
+footprint: ${footprint}   # conf/footprint/nuplan.yaml: the Pacifica
 offroad: drivable         # drivable_area_compliance: a footprint corner > 0.3 m outside the drivable area
 metrics:
   lateral_m: 2.0

@@ -11,10 +11,10 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from pipelines.config import CONF_DIR
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
-SIMULATION_CONF = Path(__file__).resolve().parents[2] / "conf" / "simulation"  # each dataset's ego footprint
-FOOTPRINTS = sorted(p.stem for p in SIMULATION_CONF.glob("*.yaml"))
+FOOTPRINTS = sorted(p.stem for p in (CONF_DIR / "footprint").glob("*.yaml"))
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -68,7 +68,7 @@ def render(args: argparse.Namespace) -> list[Path]:
     from pipelines.closed_loop.footprint import EgoFootprint
     from pipelines.visualise.bev import render_scene_frames
 
-    footprint = EgoFootprint(**OmegaConf.load(SIMULATION_CONF / f"{args.footprint or info['dataset']}.yaml").footprint)
+    footprint = EgoFootprint(**OmegaConf.load(CONF_DIR / "footprint" / f"{args.footprint or info['dataset']}.yaml"))
     features = info["config"]["features"]
     predict = _predictor(args.ckpt, features) if args.ckpt is not None else None
     maps = load_maps(split.parent, features["lane_points"], features["crosswalk_points"])
