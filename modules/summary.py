@@ -5,7 +5,7 @@ The last line is `total_params=<integer>`.
 
 from __future__ import annotations
 
-import sys
+import argparse
 from collections.abc import Sequence
 
 from hydra.utils import instantiate
@@ -44,4 +44,6 @@ def main(overrides: Sequence[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    parser = argparse.ArgumentParser(prog="python -m modules.summary", description=__doc__)
+    parser.add_argument("overrides", nargs="*", help='of conf/model/physvarmix.yaml, e.g. "encoder.local_layers=2"')
+    main(parser.parse_args().overrides)

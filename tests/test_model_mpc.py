@@ -8,7 +8,8 @@ import pytest
 import torch
 from torch.func import jacfwd, vmap
 
-from modules.mpc import MPCConfig, MPCSmoother, cost, random_references, residuals, rollout, run_benchmark
+from modules.mpc import MPCConfig, MPCSmoother, cost, residuals, rollout
+from pipelines.tools.mpc_bench import random_references, run_benchmark
 
 CONFIG = MPCConfig()
 

@@ -145,7 +145,7 @@ def test_ddp_on_two_cpu_processes_keeps_replicas_identical(shards, tmp_path):
                  "datamodule.global_batch_size=4", "datamodule.sample_stride=25", "trainer.max_steps=-1",
                  "trainer.max_epochs=1", "trainer.limit_val_batches=1", "trainer.val_check_interval=1.0",
                  "trainer.check_val_every_n_epoch=1", "callbacks.progress.refresh_rate=0",
-                 "+callbacks.replica._target_=modules.callbacks.ReplicaCheck",
+                 "+callbacks.replica._target_=pipelines.callbacks.replica_check.ReplicaCheck",
                  f"+callbacks.replica.out_dir={tmp_path / 'replica'}", *TINY_MODEL]
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run([sys.executable, str(root / "train.py"), *overrides], cwd=root, capture_output=True,
@@ -170,7 +170,8 @@ def test_two_nodes_simulated_with_torchrun(shards, tmp_path):
     overrides = [f"paths.shards_dir={shards}", f"hydra.run.dir={tmp_path}", "trainer=ddp_cpu", "trainer.devices=1",
                  "+trainer.num_nodes=2", "logger=csv", "datamodule.global_batch_size=4", "datamodule.sample_stride=25",
                  "trainer.max_steps=3", "trainer.val_check_interval=3", "trainer.limit_val_batches=1",
-                 "callbacks.progress.refresh_rate=0", "+callbacks.replica._target_=modules.callbacks.ReplicaCheck",
+                 "callbacks.progress.refresh_rate=0",
+                 "+callbacks.replica._target_=pipelines.callbacks.replica_check.ReplicaCheck",
                  f"+callbacks.replica.out_dir={tmp_path / 'replica'}", *TINY_MODEL]
     nodes = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node_rank", str(r),
                                "--nproc_per_node", "1", "--master_addr", "127.0.0.1", "--master_port", "29617",

@@ -12,7 +12,7 @@ progress:
   _target_: lightning.pytorch.callbacks.TQDMProgressBar
   refresh_rate: 5
 bev:  # predictions on a few validation scenes after every validation: <run>/figures/ and wandb
-  _target_: pipelines.visualise.callback.ValidationBEV
+  _target_: pipelines.callbacks.validation_bev.ValidationBEV
   footprint: ${footprint}
   num_scenes: 4
   step_s: ${features.future_step_s}

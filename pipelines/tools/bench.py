@@ -1,4 +1,5 @@
-"""``make bench``: run every benchmark, print one JSON line each and write them to ``outputs/bench/``.
+"""``make bench`` (``python -m pipelines.tools.bench``): run every benchmark, print one JSON line each and write
+them to ``outputs/bench/``.
 
 Figures are measured on the built-in sample in this process; where a published baseline exists (l5kit's
 ~180 samples/s per core) the ratio is reported too, since this machine is shared and absolute times drift.
@@ -6,6 +7,7 @@ Figures are measured on the built-in sample in this process; where a published b
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 import tempfile
@@ -147,7 +149,7 @@ def bench_training(work: Path) -> dict:
 
 
 def bench_mpc(work: Path) -> dict:
-    from modules.mpc import run_benchmark
+    from pipelines.tools.mpc_bench import run_benchmark
 
     return run_benchmark()
 
@@ -194,7 +196,8 @@ BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "training"
               "closed_loop": bench_closed_loop}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    argparse.ArgumentParser(prog="python -m pipelines.tools.bench", description=__doc__).parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="bench-"))
     try:

@@ -1,4 +1,4 @@
-"""Lightning callbacks of the training platform."""
+"""The DDP replica check of training (see ReplicaCheck)."""
 
 from __future__ import annotations
 
