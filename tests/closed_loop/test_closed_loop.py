@@ -27,7 +27,7 @@ from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Simulator
 from pipelines.features import FeatureConfig, build_sample
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
