@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from modules.batch import InputSpec
 from modules.lightning_module import load_checkpoint
+from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
@@ -34,7 +35,6 @@ from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.config import hydra_entry
 from pipelines.features import feature_config
-from pipelines.preprocess.atomic import write_text_atomic
 from pipelines.scene import frames_per_future_step
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 

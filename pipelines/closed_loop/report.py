@@ -11,8 +11,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipelines.atomic import atomic_path, write_text_atomic
 from pipelines.closed_loop.simulator import Rollout
-from pipelines.preprocess.atomic import atomic_path, write_text_atomic
 
 TABLE1 = (("collision_pct", "Collision %"), ("offroad_pct", "Off-road %"), ("discomfort_pct", "Discomfort %"),
           ("l2_m", "L2 m"))

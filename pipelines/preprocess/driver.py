@@ -19,8 +19,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from pipelines.atomic import write_text_atomic
 from pipelines.datasets.adapter import MAP_SPLIT, DatasetAdapter, Unit, make_adapter, quick_fingerprint
-from pipelines.preprocess.atomic import write_text_atomic
 from pipelines.preprocess.shards import (
     MAP_TABLES,
     SCENE_TABLES,

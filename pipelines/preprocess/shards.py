@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipelines.preprocess.atomic import atomic_path
+from pipelines.atomic import atomic_path
 from pipelines.scene import MapRecord, SceneRecord
 
 SCHEMA_VERSION = 1

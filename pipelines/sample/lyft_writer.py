@@ -19,9 +19,9 @@ import numcodecs.blosc
 import numpy as np
 import zarr
 
+from pipelines.atomic import atomic_path, remove_path
 from pipelines.datasets import geo
 from pipelines.datasets.lyft import map_pb, schema
-from pipelines.preprocess.atomic import atomic_path, remove_path
 from pipelines.sample.city import AgentKind, Crosswalk, Lane, RoadMap, Signal, SimulatedCity, TrafficLight
 from pipelines.sample.scenes import Span, cut_spans
 

@@ -26,6 +26,7 @@ import pyogrio
 import pyogrio.raw
 import shapely
 
+from pipelines.atomic import write_text_atomic
 from pipelines.datasets.nuplan.schema import (
     CATEGORIES,
     LIDAR_CHANNEL,
@@ -43,7 +44,6 @@ from pipelines.datasets.nuplan.schema import (
     MapSpec,
     create_table_sql,
 )
-from pipelines.preprocess.atomic import write_text_atomic
 from pipelines.sample.city import AgentKind, Lane, RoadMap, Signal, SimulatedCity, Tracks
 from pipelines.sample.scenes import Span, cut_spans
 

@@ -22,7 +22,7 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 
 from modules.metrics.boxes import box_corners, footprint_boxes
-from pipelines.preprocess.atomic import atomic_path
+from pipelines.atomic import atomic_path
 
 if TYPE_CHECKING:  # annotations only: importing the policies and the metrics would load the model and scipy
     from pipelines.closed_loop.footprint import EgoFootprint
