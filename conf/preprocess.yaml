@@ -22,4 +22,5 @@ hydra:
     dir: outputs/preprocess/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${dataset.name}_${shard_index}
   job:
+    name: preprocess  # run as python -m <package> (__main__): the log file and --help keep this name
     chdir: false

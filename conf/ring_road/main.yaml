@@ -40,4 +40,5 @@ hydra:
   run:
     dir: outputs/ring_road/${now:%Y-%m-%d_%H-%M-%S}
   job:
+    name: ring_road  # run as python -m <package> (__main__): the log file and --help keep this name
     chdir: false
