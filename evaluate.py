@@ -16,7 +16,6 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import hydra
 import pandas as pd
 import torch
 import wandb
@@ -32,11 +31,13 @@ from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.policy import Policy
 from pipelines.closed_loop.reactive import IDMConfig
 from pipelines.closed_loop.report import rollout_table, summarise, write_report, write_rollouts
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
+from pipelines.config import hydra_entry
 from pipelines.features import feature_config
 from pipelines.open_loop import constant_velocity_predictor, log_replay_predictor, model_predictor, score_open_loop
 from pipelines.scene import frames_per_future_step
@@ -71,7 +72,7 @@ def load_model(cfg: DictConfig, device: torch.device):
     return model, dict(module.hparams["inputs"]), sum(p.numel() for p in model.parameters())
 
 
-def make_policy(name: str, model, device: torch.device, step_s: float, frame_s: float):
+def make_policy(name: str, model, device: torch.device, step_s: float, frame_s: float) -> Policy:
     """The closed-loop policy of that name (``physvarmix`` drives ``model``)."""
     if name == "log_replay":
         return LogReplayPolicy(frame_s)
@@ -93,7 +94,7 @@ def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch
 
 def training_run(ckpt: str | None) -> dict:
     """The checkpoint's training run (train.py saves its config two levels up): its folder, seed and Table 2 row,
-    so that ``python -m pipelines.tables`` can group evaluation reports by ablation row."""
+    so that ``python -m pipelines.tools.tables`` can group evaluation reports by ablation row."""
     config = Path(ckpt).parent.parent / "config_resolved.yaml" if ckpt else None
     if config is None or not config.is_file():
         return {}
@@ -201,7 +202,7 @@ class RankRun:
     scene_steps: int = 0
 
 
-def _simulate(cfg: DictConfig, simulator: Simulator, policy, scenes: list, scorer_args: tuple,
+def _simulate(cfg: DictConfig, simulator: Simulator, policy: Policy, scenes: list, scorer_args: tuple,
               device: torch.device, keep_first: bool) -> RankRun:
     """Every seed over this rank's scenes, in batches of ``batch_scenes``."""
     batches = [scenes[i: i + cfg.batch_scenes] for i in range(0, len(scenes), cfg.batch_scenes)]
@@ -252,7 +253,7 @@ def _log_wandb(cfg: DictConfig, run_dir: Path, summary: dict[str, float], figure
     run.finish()
 
 
-@hydra.main(config_path="conf", config_name="evaluate", version_base="1.3")
+@hydra_entry("evaluate")
 def main(cfg: DictConfig) -> None:
     try:
         run_dir = evaluate(cfg)

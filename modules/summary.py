@@ -5,22 +5,19 @@ The last line is `total_params=<integer>`.
 
 from __future__ import annotations
 
-import sys
+import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 from torch import nn
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "conf" / "model"
+from pipelines.config import compose_config
 
 
 def compose_model_config(overrides: Sequence[str] = ()) -> DictConfig:
     """conf/model/physvarmix.yaml with Hydra overrides applied (e.g. "encoder.local_layers=2")."""
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(config_name="physvarmix", overrides=list(overrides))
+    return compose_config("train", [f"model.{o}" for o in overrides]).model
 
 
 def trainable_parameters(module: nn.Module) -> int:
@@ -47,4 +44,6 @@ def main(overrides: Sequence[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    parser = argparse.ArgumentParser(prog="python -m modules.summary", description=__doc__)
+    parser.add_argument("overrides", nargs="*", help='of conf/model/physvarmix.yaml, e.g. "encoder.local_layers=2"')
+    main(parser.parse_args().overrides)

@@ -14,7 +14,7 @@ from train_helpers import train_config
 from modules.lightning_module import lr_factor
 from modules.mixture_head import VariationalMixtureHead, anchor_trajectory
 from modules.physics import nms_sampling
-from pipelines.shard_reader import in_logs
+from pipelines.preprocess.shard_reader import in_logs
 from train import train
 
 

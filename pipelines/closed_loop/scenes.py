@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipelines.features import SceneArrays
-from pipelines.shard_reader import in_logs, load_maps, part_names, read_part
+from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
+from pipelines.scene import SceneArrays
 
 
 @dataclass

@@ -27,7 +27,7 @@ import pyogrio.raw
 import shapely
 
 from pipelines.atomic import write_text_atomic
-from pipelines.nuplan.schema import (
+from pipelines.datasets.nuplan.schema import (
     CATEGORIES,
     LIDAR_CHANNEL,
     LIDAR_HZ,

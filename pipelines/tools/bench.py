@@ -1,0 +1,214 @@
+"""``make bench`` (``python -m pipelines.tools.bench``): run every benchmark, print one JSON line each and write
+them to ``outputs/bench/``.
+
+Figures are measured on the built-in sample in this process; where a published baseline exists (l5kit's
+~180 samples/s per core) the ratio is reported too, since this machine is shared and absolute times drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+OUT = Path("outputs/bench")
+L5KIT_SAMPLES_PER_S_PER_CORE = 180.0  # l5kit EgoDatasetVectorized, one core (shared/reference)
+
+
+def _bytes(paths) -> int:
+    total = 0
+    for p in paths:
+        p = Path(p)
+        total += sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
+    return total
+
+
+def bench_sample(work: Path) -> dict:
+    """Seconds to simulate and write the default sample, and its size on disk."""
+    from pipelines.sample.generate import SampleOptions, generate
+
+    start = time.perf_counter()
+    timings = generate(SampleOptions(out=work / "sample"), progress=False)
+    total = time.perf_counter() - start
+    sizes = {f"{name}_bytes": _bytes([work / "sample" / name]) for name in ("lyft", "nuplan")}
+    return {"total_s": round(total, 2), **{k: round(v, 2) for k, v in timings.items()}, **sizes}
+
+
+def bench_preprocess(work: Path) -> dict:
+    """Conversion frames/s (one worker), shard vs source bytes per frame, and read-back rates."""
+    from pipelines.config import compose_config
+    from pipelines.datasets.adapter import make_adapter
+    from pipelines.features import FeatureConfig, build_sample
+    from pipelines.preprocess.driver import run
+    from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
+
+    out = {}
+    for name in ("lyft", "nuplan"):
+        cfg = compose_config("preprocess", [f"dataset={name}", f"dataset.root={work / 'sample' / name}",
+                                                f"out_dir={work / 'shards'}", "progress=false", "num_workers=1"])
+        start = time.perf_counter()
+        run(cfg)
+        convert_s = time.perf_counter() - start
+        root = work / "shards" / name
+        splits = [d for d in root.iterdir() if d.is_dir() and not d.name.startswith("_") and d.name != "maps"]
+        frames = sum(json.loads((d / "manifest.json").read_text())["frames"] for d in splits)
+        dataset = make_adapter(OmegaConf.to_container(cfg.dataset, resolve=True),
+                               OmegaConf.to_container(cfg.features, resolve=True))
+        source = _bytes([p for s in [*cfg.dataset.splits, "maps"] for p in dataset.sources(s)])
+        shards = _bytes([root / s.name for s in splits] + [root / "maps"])
+        maps = load_maps(root, cfg.features.lane_points, cfg.features.crosswalk_points)
+        start = time.perf_counter()
+        scenes = [s for d in splits for n in part_names(d) for _, _, s in read_part(d, n, maps)]
+        read_s = time.perf_counter() - start
+        rng, fcfg = np.random.default_rng(0), FeatureConfig()
+        start, samples = time.perf_counter(), 0
+        while time.perf_counter() - start < 3.0:
+            scene = scenes[samples % len(scenes)]
+            build_sample(scene, int(rng.integers(scene.num_frames)), fcfg, 2.0, rng)
+            samples += 1
+        samples_per_s = samples / (time.perf_counter() - start)
+        out[name] = {
+            "frames": frames,
+            "convert_frames_per_s_per_core": round(frames / convert_s, 1),
+            "convert_vs_l5kit_per_core": round(frames / convert_s / L5KIT_SAMPLES_PER_S_PER_CORE, 1),
+            "source_bytes_per_frame": round(source / frames, 1),
+            "shard_bytes_per_frame": round(shards / frames, 1),
+            "shard_to_source_ratio": round(shards / source, 3),
+            "read_back_frames_per_s": round(frames / read_s, 1),
+            "window_samples_per_s_one_core": round(samples_per_s, 1),
+        }
+    return out
+
+
+def _matmul_peak_flops(size: int = 1024, seconds: float = 2.0) -> float:
+    """This machine's achievable float32 matmul rate, measured now (the denominator of the FLOP fraction)."""
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    start, count = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        a @ b
+        count += 1
+    return 2 * size**3 * count / (time.perf_counter() - start)
+
+
+def bench_training(work: Path) -> dict:
+    """Dataloader samples/s (one worker), training samples/s and the FLOP fraction of a training step (CPU)."""
+    import torch
+    from hydra.utils import instantiate
+    from torch.utils.data.dataloader import default_collate
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from datamodules.shard_datamodule import ShardDataModule
+    from modules.summary import compose_model_config
+    from pipelines.config import compose_config
+
+    features = OmegaConf.to_container(compose_config("preprocess").features, resolve=True)
+    model_cfg = compose_model_config([])
+    inputs = OmegaConf.to_container(model_cfg.inputs, resolve=True)
+    dm = ShardDataModule(str(work / "shards" / "lyft"), "train", "validate", features, inputs, global_batch_size=8)
+    dataset = dm.window_dataset("train", train=True)
+    stream = iter(dataset)
+    start, loaded = time.perf_counter(), []
+    while time.perf_counter() - start < 5.0:
+        loaded.append(next(stream))
+    loader_rate = len(loaded) / (time.perf_counter() - start)
+    batch = default_collate([{k: v for k, v in s.items() if k != "sample_id"} for s in loaded[:8]])
+    module = instantiate(model_cfg, _convert_="all")
+    optimiser = module.configure_optimizers()
+
+    def step() -> None:
+        optimiser.zero_grad()
+        loss, _ = module._step(batch, "bench")  # noqa: SLF001 - the LightningModule's own training computation
+        loss.backward()
+        optimiser.step()
+
+    module.log_dict = lambda *args, **kwargs: None
+    step()
+    with FlopCounterMode(display=False) as counter:
+        step()
+    flops = counter.get_total_flops()
+    start, steps = time.perf_counter(), 0
+    while time.perf_counter() - start < 20.0 or steps < 2:
+        step()
+        steps += 1
+    step_s = (time.perf_counter() - start) / steps
+    peak = _matmul_peak_flops()
+    return {"threads": torch.get_num_threads(), "batch": 8,
+            "dataloader_samples_per_s_per_worker": round(loader_rate, 1),
+            "train_step_s": round(step_s, 3), "train_samples_per_s": round(8 / step_s, 2),
+            "step_gflop": round(flops / 1e9, 2), "achieved_gflop_per_s": round(flops / step_s / 1e9, 2),
+            "matmul_peak_gflop_per_s": round(peak / 1e9, 2), "flop_fraction_of_peak": round(flops / step_s / peak, 3)}
+
+
+def bench_mpc(work: Path) -> dict:
+    from pipelines.tools.mpc_bench import run_benchmark
+
+    return run_benchmark()
+
+
+def bench_closed_loop(work: Path) -> dict:
+    """Closed-loop scene-steps/s on CPU with the full-size model (untrained: speed does not depend on the
+    weights), the share of a step spent outside the policy (features, bookkeeping, metrics), the simulator
+    alone (log-replay policy), and batched vs one-scene-at-a-time."""
+    import torch
+    from hydra.utils import instantiate
+
+    from modules.summary import compose_model_config
+    from pipelines.closed_loop.footprint import EgoFootprint
+    from pipelines.closed_loop.policies import LogReplayPolicy, PhysVarMixPolicy
+    from pipelines.closed_loop.scenes import load_scenes
+    from pipelines.closed_loop.scoring import RolloutScorer
+    from pipelines.closed_loop.simulator import Simulator
+    from pipelines.features import FeatureConfig
+
+    torch.manual_seed(0)
+    scenes = load_scenes(work / "shards" / "lyft" / "validate", 20, 13, 0, 50, 10)  # 10 scenes x 5 s
+    model = instantiate(compose_model_config([]), _convert_="all").model
+    simulator = Simulator(FeatureConfig())
+
+    def timed(policy, batch) -> tuple[float, float, int]:
+        rollout = simulator.run(batch, policy, seed=0)
+        tic = time.perf_counter()
+        RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral").update(rollout)
+        score_s = time.perf_counter() - tic
+        return rollout.total_s + score_s, rollout.policy_s, int(rollout.mask.sum())
+
+    wall, policy_s, steps = timed(PhysVarMixPolicy(model, 0.2), scenes)
+    replay_wall, _, replay_steps = timed(LogReplayPolicy(0.1), scenes)
+    single = [timed(PhysVarMixPolicy(model, 0.2), [s]) for s in scenes[:2]]
+    single_rate = sum(x[2] for x in single) / sum(x[0] for x in single)
+    return {"threads": torch.get_num_threads(), "scenes": len(scenes), "scene_steps": steps,
+            "scene_steps_per_s": round(steps / wall, 2), "outside_policy_share": round(1 - policy_s / wall, 4),
+            "simulator_only_scene_steps_per_s": round(replay_steps / replay_wall, 1),
+            "one_scene_at_a_time_scene_steps_per_s": round(single_rate, 2),
+            "batched_speedup": round(steps / wall / single_rate, 2)}
+
+
+BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "training": bench_training, "mpc": bench_mpc,
+              "closed_loop": bench_closed_loop}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argparse.ArgumentParser(prog="python -m pipelines.tools.bench", description=__doc__).parse_args(argv)
+    OUT.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="bench-"))
+    try:
+        for name, bench in BENCHMARKS.items():
+            line = json.dumps({"benchmark": name, **bench(work)})
+            print(line, flush=True)
+            (OUT / f"{name}.json").write_text(line + "\n")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
