@@ -50,6 +50,9 @@ class MPCConfig:
     damping: float = 1e-6
     slsqp_maxiter: int = 200
     slsqp_ftol: float = 1e-10
+    # The yaw-rate state is penalised against the reference's own yaw rate (its yaw's finite differences), not
+    # against 0: on constant curvature a zero target makes the smoother under-turn (docs/paper-notes.md).
+    yaw_rate_reference: bool = True
 
     def residual_scale(self) -> tuple[float, ...]:
         """Square roots of the weights of the 12 residuals stacked by `residuals`."""
@@ -85,13 +88,24 @@ def rollout(controls: Tensor, x0: Tensor, dt: float) -> Tensor:
     return torch.stack([s[..., 1:] for s in states] + [psi_ddot], dim=-1)
 
 
+def reference_yaw_rate(reference: Tensor, dt: float) -> Tensor:
+    """[..., T, 1]: the yaw rate that carries the reference's yaw from step t to t + 1 (the last step repeats
+    the one before), i.e. the yaw-rate state that follows the reference exactly."""
+    rate = torch.diff(reference[..., 2], dim=-1) / dt
+    last = rate[..., -1:] if rate.shape[-1] else torch.zeros_like(reference[..., :1, 2])
+    return torch.cat([rate, last], dim=-1)[..., None]
+
+
 def residuals(controls: Tensor, reference: Tensor, x0: Tensor, config: MPCConfig) -> Tensor:
     """Weighted residuals [..., T, 12] whose squared sum is the cost J (plus the table's jerk term)."""
     states = rollout(controls, x0, config.dt)
     previous_acc = torch.cat([x0[..., None, 6:8], states[..., :-1, 6:8]], dim=-2)
     jerk = (controls[..., :2] - previous_acc) / config.dt
+    yaw_rate = states[..., 5:6]
+    if config.yaw_rate_reference:
+        yaw_rate = yaw_rate - reference_yaw_rate(reference, config.dt)
     raw = torch.cat(
-        [states[..., :3] - reference, states[..., 6:8], states[..., 5:6], states[..., 8:9], controls, jerk],
+        [states[..., :3] - reference, states[..., 6:8], yaw_rate, states[..., 8:9], controls, jerk],
         dim=-1,
     )
     return raw * raw.new_tensor(config.residual_scale())

@@ -74,6 +74,7 @@ mpc:  # modules.mpc.MPCSmoother keywords, plus enabled and solver
   yaw_acc_w: 0.1
   control_w: 0.01
   yaw_control_w: 0.001
+  yaw_rate_reference: true  # psi_dot against the reference's yaw rate (0 in the paper's reading: recipe=paper)
   jerk_w: 0.01
   u_min: [-6.0, -4.0, -1.0]  # a_x, a_y (m/s^2), psi_dot (rad/s): not in the paper
   u_max: [4.0, 4.0, 1.0]

@@ -40,7 +40,8 @@ def paper_step(state: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
 def paper_cost(
     controls: torch.Tensor, reference: torch.Tensor, x0: torch.Tensor, c: MPCConfig
 ) -> torch.Tensor:
-    """J = sum_t (x_{t+1} - x_ref)^T Q (x_{t+1} - x_ref) + u_t^T R u_t, plus the table's jerk term."""
+    """J = sum_t (x_{t+1} - x_ref)^T Q (x_{t+1} - x_ref) + u_t^T R u_t, plus the table's jerk term; x_ref's yaw
+    rate is the reference yaw's step-to-step rate (the last step's repeated) or 0 (``yaw_rate_reference``)."""
     q = torch.diag(
         torch.tensor(
             [c.pos_w, c.pos_w, c.yaw_w, 0, 0, c.yaw_vel_w, c.acc_w, c.acc_w, c.yaw_acc_w], dtype=torch.float64
@@ -65,7 +66,16 @@ def paper_cost(
                 (u[2] - psi_dot) / c.dt,
             ]
         )
-        error = nxt - torch.cat([reference[t], torch.zeros(6, dtype=nxt.dtype)])
+        steps = reference.shape[0]
+        if not c.yaw_rate_reference or steps == 1:
+            rate = 0.0
+        elif t + 1 < steps:
+            rate = (reference[t + 1, 2] - reference[t, 2]) / c.dt
+        else:
+            rate = (reference[t, 2] - reference[t - 1, 2]) / c.dt
+        x_ref = torch.zeros(9, dtype=nxt.dtype)
+        x_ref[:3], x_ref[5] = reference[t], rate
+        error = nxt - x_ref
         jerk = (u[:2] - state[6:8]) / c.dt
         total = total + error @ q.to(error) @ error + u @ r.to(u) @ u + c.jerk_w * jerk.square().sum()
         state = nxt
@@ -105,11 +115,31 @@ def test_rollout_satisfies_the_paper_dynamics_and_bounds() -> None:
     assert at_bound.any()  # the references do push the controls to their bounds
 
 
-def test_cost_matches_the_paper() -> None:
+@pytest.mark.parametrize("yaw_rate_reference", [True, False])
+def test_cost_matches_the_paper(yaw_rate_reference: bool) -> None:
+    config = MPCConfig(yaw_rate_reference=yaw_rate_reference)
     reference, x0 = references(3, 0)
     controls = torch.randn(3, 15, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    expected = torch.stack([paper_cost(controls[b], reference[b], x0[b], CONFIG) for b in range(3)])
-    assert torch.allclose(cost(controls, reference, x0, CONFIG), expected, rtol=1e-10)
+    expected = torch.stack([paper_cost(controls[b], reference[b], x0[b], config) for b in range(3)])
+    assert torch.allclose(cost(controls, reference, x0, config), expected, rtol=1e-10)
+
+
+@pytest.mark.parametrize("yaw_rate_reference", [True, False])
+def test_constant_curvature_is_tracked_without_a_steady_state_bias(yaw_rate_reference: bool) -> None:
+    # The ring road's arc (radius 50 m at 1 m/s, 5 steps of 0.2 s), the state on it with its speed and yaw
+    # rate: with the yaw rate penalised against the reference's the smoother turns as the arc does; against 0
+    # it under-turns (the 0.0174 vs 0.0200 rad per second the ring-road issue measured).
+    v, radius, dt = 1.0, 50.0, CONFIG.dt
+    angle = v / radius * dt * torch.arange(1, 6, dtype=torch.float64)
+    reference = torch.stack([radius * torch.sin(angle), radius * (1 - torch.cos(angle)), angle], -1)[None]
+    x0 = torch.zeros(1, 9, dtype=torch.float64)
+    x0[0, 3], x0[0, 5] = v, v / radius
+    states = MPCSmoother(yaw_rate_reference=yaw_rate_reference, iterations=8).smooth(reference, x0, "batched")
+    turned = float(states[0, -1, 2] / angle[-1])
+    if yaw_rate_reference:
+        assert turned == pytest.approx(1.0, abs=0.02)
+    else:
+        assert turned < 0.9
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # inside torch.func
