@@ -3,7 +3,7 @@
 # Each method is one file of conf/ring_road/method/ adding methods.<name> (module + data overrides); run a
 # subset with e.g. 'ring_road/method=[bc,ccil]'.
 defaults:
-  - /ring_road/method: [bc, bc_perturb, urban_driver, ccil, physvarmix]
+  - /ring_road/method: [bc, bc_perturb, urban_driver, ccil, physvarmix, physvarmix_bc_data]
   - _self_
 
 seed: 0  # training: Lightning's seed_everything per method and the expert stream

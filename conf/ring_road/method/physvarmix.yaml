@@ -1,12 +1,17 @@
 # @package _global_
 # PhysVarMix: the 32 agent-frame inputs through the policy MLP, then modules/'s mixture head, NMS sampling,
-# sector constraint and MPC, trained with PhysVarMixLoss (modules/ring_road/physvarmix_policy.py). Sections
-# mirror conf/model/physvarmix.yaml; values are the paper's table unless a comment says otherwise.
+# sector constraint and MPC, trained with PhysVarMixLoss (modules/ring_road/physvarmix_policy.py) on the
+# perturbed histories BC-perturb uses (bc_perturb must be selected too: its perturbation is read from there).
+# Sections mirror conf/model/physvarmix.yaml; values are the paper's table unless a comment says otherwise.
 methods:
   physvarmix:
     label: PhysVarMix
     data:
       future_steps: 1  # the head's horizon: the next pose, as in the appendix (MPC: 5 steps of 0.2 s)
+      # The paper's perturbation augmentation (Table 2's chosen Data.Std row trains PhysVarMix on perturbed
+      # ego states): on the ring the histories drift off the circle and the targets lead back, as BC-perturb's
+      # (physvarmix_bc_data.yaml is the same model on the expert's own states only).
+      perturb: ${methods.bc_perturb.data.perturb}
     module:
       _target_: modules.ring_road.physvarmix_policy.PhysVarMixRingPolicy
       history_steps: ${data.history_steps}
@@ -24,6 +29,7 @@ methods:
         num_samples: 6
         threshold: 1.4
         samples_per_mode: 4
+        mean_first: true  # the executed trajectory is the top mode's mean (conf/model/physvarmix.yaml)
       sector:
         enabled: true
         mode: origin
@@ -43,6 +49,7 @@ methods:
         u_min: [-6.0, -4.0, -1.0]
         u_max: [4.0, 4.0, 1.0]
         iterations: 5
+        yaw_rate_reference: true  # psi_dot against the reference's: no steady-state under-turning on the ring
       loss:
         yaw_weight: 1.0
         unc_weight: 0.1
