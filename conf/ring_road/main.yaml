@@ -3,7 +3,7 @@
 # Each method is one file of conf/ring_road/method/ adding methods.<name> (module + data overrides); run a
 # subset with e.g. 'ring_road/method=[bc,ccil]'.
 defaults:
-  - /ring_road/method: [bc, bc_perturb, urban_driver, ccil, physvarmix, physvarmix_bc_data]
+  - /ring_road/method: [bc, bc_perturb, urban_driver, ccil, physvarmix]
   - _self_
 
 seed: 0  # training: Lightning's seed_everything per method and the expert stream
@@ -18,6 +18,16 @@ data:  # datamodules.ring_road.RingRoadDataModule; a method's `data:` is merged 
   radius_max: 100.0
   seed: ${seed}
   perturb: null
+
+# Drifted histories with targets refit back to the circle (datamodules/ring_road.py Perturbation; offsets from
+# baselines-and-conventions.md): the perturbation of the methods that train on perturbed states (bc_perturb,
+# physvarmix). A longitudinal offset is a no-op on the ring (rotational symmetry), so only the lateral and yaw
+# ones are drawn.
+perturbation:
+  prob: 0.5
+  lateral_std: 0.5  # m
+  yaw_std: 0.5235987755982988  # pi / 6
+  lookahead: 10.0  # m of arc, pure pursuit's look-ahead; not in the paper (5 m made the clone oscillate)
 
 trainer:
   _target_: lightning.Trainer

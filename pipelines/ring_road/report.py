@@ -112,35 +112,40 @@ def write_outputs(run_dir: Path, rollouts: Mapping[str, Tensor], results: Mappin
 
 
 WHY = (
-    "Why: PhysVarMix is trained, like BC, on the expert's own states only. There the nearest-circle-point "
-    "input is always (0, 0), so neither model ever sees how to get back to the circle; off it, both continue "
-    "the curvature of their own history and nothing pulls the radius back. The mixture head, NMS sampling, "
-    "sector constraint and MPC change how the next pose is produced, not which states the data cover, so "
-    "whether PhysVarMix ends nearer the circle than BC is down to the sign and size of small biases of the "
-    "fit (and of the MPC, which under-turns: docs/ring-road.md), and it changes with the training seed. The "
-    "methods that stay on the circle are those whose training shows off-circle states (BC-perturb's "
-    "perturbations, UrbanDriver's own unrolls) or whose input is only where the circle is (CCIL)."
+    "Why the augmentation matters: on the expert's own states the nearest-circle-point input is always (0, 0), "
+    "so a model trained there alone (BC, or PhysVarMix with methods.physvarmix.data.perturb=null) never sees how "
+    "to get back to the circle; off it, it continues the curvature of its own history and nothing pulls the "
+    "radius back. The perturbed histories (BC-perturb's, which PhysVarMix now trains on as the paper trains it) "
+    "show those states with targets that lead back. PhysVarMix then stays on the road but oscillates around the "
+    "circle: its executed pose is the MPC's smoothing of the predicted one, and the MPC's control and "
+    "acceleration penalties make it turn back later than BC-perturb's direct prediction does."
 )
 SYMMETRY = (
     "The deterministic methods drive (up to rounding) the same path from every start, rotated: the ring and "
-    "every input are rotation-invariant, so their std over repetitions is ~0 and only PhysVarMix's sampling "
-    "makes repetitions differ. Variation between training seeds is the spread that matters (docs/ring-road.md)."
+    "every input are rotation-invariant, so their std over repetitions is ~0 (PhysVarMix executes its top "
+    "mode's mean, so it is deterministic too). Variation between training seeds is the spread that matters "
+    "(docs/ring-road.md)."
 )
 
 
+def _verdict(results: Mapping[str, Mapping], ours: str, other: str, threshold: float) -> str:
+    """'PhysVarMix beats / does not beat / only partly beats <other> (... vs ...)' over the table's columns."""
+    mine, theirs = results[ours]["metrics"], results[other]["metrics"]
+    better = [mine[key]["mean"] <= theirs[key]["mean"] for key, _ in COLUMNS]
+    verdict = "beats" if all(better) else "does not beat" if not any(better) else "only partly beats"
+    compared = "; ".join(f"{title.format(threshold=threshold)} {mine[key]['mean']:.2f} vs {theirs[key]['mean']:.2f}"
+                         for key, title in COLUMNS)
+    return f"In this run {results[ours]['label']} {verdict} {results[other]['label']} ({compared})."
+
+
 def discussion(results: Mapping[str, Mapping], radius: float, threshold: float) -> str:
-    """The measured ranking and PhysVarMix-vs-BC verdict of this run, with the reasons that do not depend on
-    the numbers."""
+    """The measured ranking and PhysVarMix's verdicts against BC-perturb and BC, with the reasons that do not
+    depend on the numbers."""
     mean = {m: r["metrics"]["mean_abs_error"]["mean"] for m, r in results.items()}
     ranking = ", ".join(f"{results[m]['label']} {mean[m]:.2f} m" for m in sorted(mean, key=mean.get))
     lines = ["## Discussion", "", f"Ranked by mean abs(r - {radius:g}): {ranking}.", ""]
-    if "physvarmix" in results and "bc" in results:
-        ours, bc = results["physvarmix"]["metrics"], results["bc"]["metrics"]
-        better = [ours[key]["mean"] < bc[key]["mean"] for key, _ in COLUMNS]
-        verdict = "beats" if all(better) else "does not beat" if not any(better) else "only partly beats"
-        compared = "; ".join(
-            f"{title.format(threshold=threshold)} {ours[key]['mean']:.2f} vs {bc[key]['mean']:.2f}"
-            for key, title in COLUMNS
-        )
-        lines += [f"In this run PhysVarMix {verdict} plain BC (PhysVarMix vs BC: {compared}).", "", WHY, ""]
+    verdicts = [_verdict(results, "physvarmix", other, threshold)
+                for other in ("bc_perturb", "bc") if "physvarmix" in results and other in results]
+    if verdicts:
+        lines += [*verdicts, "", WHY, ""]
     return "\n".join([*lines, SYMMETRY])

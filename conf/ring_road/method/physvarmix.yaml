@@ -1,7 +1,7 @@
 # @package _global_
 # PhysVarMix: the 32 agent-frame inputs through the policy MLP, then modules/'s mixture head, NMS sampling,
 # sector constraint and MPC, trained with PhysVarMixLoss (modules/ring_road/physvarmix_policy.py) on the
-# perturbed histories BC-perturb uses (bc_perturb must be selected too: its perturbation is read from there).
+# perturbed histories BC-perturb uses.
 # Sections mirror conf/model/physvarmix.yaml; values are the paper's table unless a comment says otherwise.
 methods:
   physvarmix:
@@ -9,9 +9,9 @@ methods:
     data:
       future_steps: 1  # the head's horizon: the next pose, as in the appendix (MPC: 5 steps of 0.2 s)
       # The paper's perturbation augmentation (Table 2's chosen Data.Std row trains PhysVarMix on perturbed
-      # ego states): on the ring the histories drift off the circle and the targets lead back, as BC-perturb's
-      # (physvarmix_bc_data.yaml is the same model on the expert's own states only).
-      perturb: ${methods.bc_perturb.data.perturb}
+      # ego states): on the ring the histories drift off the circle and the targets lead back, as BC-perturb's.
+      # The plain-BC-data row of docs/ring-road.md: methods.physvarmix.data.perturb=null.
+      perturb: ${perturbation}
     module:
       _target_: modules.ring_road.physvarmix_policy.PhysVarMixRingPolicy
       history_steps: ${data.history_steps}
