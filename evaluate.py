@@ -41,16 +41,18 @@ POLICIES = ("physvarmix", "log_replay", "constant_velocity")
 
 
 def make_fabric(trainer: DictConfig) -> Fabric:
-    """A Fabric on the trainer config's devices: DDP (gloo on CPU) when there is more than one process."""
+    """A Fabric on the trainer config's devices and precision (the policy runs under its autocast): DDP (gloo
+    on CPU) when there is more than one process."""
     devices, nodes = trainer.get("devices", 1), trainer.get("num_nodes", 1)
     accelerator = trainer.get("accelerator", "cpu")
     world = (devices if isinstance(devices, int) else 1) * nodes
-    fabric = Fabric(accelerator=accelerator, devices=devices, num_nodes=nodes, strategy="ddp" if world > 1 else "auto")
+    fabric = Fabric(accelerator=accelerator, devices=devices, num_nodes=nodes, strategy="ddp" if world > 1 else "auto",
+                    precision=trainer.get("precision", "32-true"))
     fabric.launch()
     return fabric
 
 
-def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: float):
+def load_policy(cfg: DictConfig, fabric: Fabric, step_s: float, frame_s: float):
     """(policy, the model's input spec as a dict, number of parameters) for ``cfg.policy``."""
     if cfg.policy not in POLICIES:
         raise ValueError(f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
@@ -60,10 +62,11 @@ def load_policy(cfg: DictConfig, device: torch.device, step_s: float, frame_s: f
         return ConstantVelocityPolicy(step_s), dataclasses.asdict(InputSpec()), 0
     if cfg.ckpt is None:
         raise ValueError("policy=physvarmix needs ckpt=PATH (a checkpoint written by train.py)")
-    module = load_checkpoint(cfg.ckpt, device)
-    model = module.model.to(device)
+    module = load_checkpoint(cfg.ckpt, fabric.device)
+    model = module.model.to(fabric.device)
     inputs = dict(module.hparams["inputs"])
-    return PhysVarMixPolicy(model, step_s, device), inputs, sum(p.numel() for p in model.parameters())
+    policy = PhysVarMixPolicy(model, step_s, fabric.device, fabric.autocast)
+    return policy, inputs, sum(p.numel() for p in model.parameters())
 
 
 def training_run(ckpt: str | None) -> dict:
@@ -84,7 +87,7 @@ def evaluate(cfg: DictConfig) -> Path:
     rank, world = fabric.global_rank, fabric.world_size
     features = OmegaConf.to_container(cfg.features, resolve=True)
     frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
-    policy, inputs, num_params = load_policy(cfg, fabric.device, step_s, frame_s)
+    policy, inputs, num_params = load_policy(cfg, fabric, step_s, frame_s)
     sim_cfg = cfg.simulation
     fc = feature_config(features, inputs, frames_per_future_step(features))
     history = round(sim_cfg.history_s / frame_s)

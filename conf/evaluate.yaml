@@ -1,10 +1,10 @@
 # python evaluate.py ckpt=PATH [dataset=lyft|nuplan] [split=...] [num_scenes=N] [seeds=[0,1,2]]
-#                    [policy=physvarmix|log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu]
+#                    [policy=physvarmix|log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu|ddp_4gpu]
 defaults:
   - dataset: lyft
   - features: default
   - simulation: ${dataset}   # conf/simulation/<dataset>.yaml: horizon, footprint, off-road definition
-  - trainer: cpu             # only accelerator / devices / num_nodes are read: DDP splits scenes over ranks
+  - trainer: cpu             # only accelerator, devices, num_nodes, precision are read: DDP splits scenes over ranks
   - paths: default
   - _self_
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from modules.precision import float32, full_precision
 from modules.scene_encoder import MLP
 
 
@@ -42,16 +43,19 @@ class LatentTrajectory(nn.Module):
         self.readout = nn.Linear(latent_dim, out_dim)
 
     def forward(self, h: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """h [N, d] -> offsets [N, T, out_dim]."""
-        initial = self.initial_state[:, None].expand(-1, h.shape[0], -1)
-        mu_v, _ = self.mean(h, (initial[0], initial[1]))
-        v = mu_v
-        if self.training:
-            log_var_v = self.log_var(h).clamp(max=self.log_var_max)
-            noise = torch.randn(mu_v.shape, generator=generator, device=h.device, dtype=h.dtype)
-            v = mu_v + torch.exp(0.5 * log_var_v) * noise
-        sequence, _ = self.transition(v[:, None].expand(-1, self.future_steps, -1))
-        return self.readout(sequence)
+        """h [N, d] -> offsets [N, T, out_dim], float32: the recurrence runs with autocast off (a few tiny
+        matmuls, error compounding over T steps; and oneDNN has no fp16 LSTM on the CPU)."""
+        with full_precision(h):
+            h = float32(h)
+            initial = self.initial_state[:, None].expand(-1, h.shape[0], -1)
+            mu_v, _ = self.mean(h, (initial[0], initial[1]))
+            v = mu_v
+            if self.training:
+                log_var_v = self.log_var(h).clamp(max=self.log_var_max)
+                noise = torch.randn(mu_v.shape, generator=generator, device=h.device, dtype=h.dtype)
+                v = mu_v + torch.exp(0.5 * log_var_v) * noise
+            sequence, _ = self.transition(v[:, None].expand(-1, self.future_steps, -1))
+            return self.readout(sequence)
 
 
 class VariationalMixtureHead(nn.Module):
@@ -79,11 +83,12 @@ class VariationalMixtureHead(nn.Module):
         )
 
     def forward(self, h: Tensor, generator: torch.Generator | None = None) -> MixtureOutput:
-        """h [N, d] -> mixture parameters."""
+        """h [N, d] -> mixture parameters, float32 whatever the autocast dtype (sampling, MPC and the losses
+        take them from here)."""
         modes, steps, act = self.shape
-        mu = self.mu(h).view(-1, *self.shape)
+        mu = float32(self.mu(h)).view(-1, *self.shape)
         if self.latent is not None:
             offsets = self.latent(h, generator).view(-1, steps, modes, act).transpose(1, 2)
             mu = mu + offsets
-        log_var = self.log_var(h).view(-1, *self.shape).clamp(max=self.log_var_max)
-        return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(self.pi(h), dim=-1))
+        log_var = float32(self.log_var(h)).view(-1, *self.shape).clamp(max=self.log_var_max)
+        return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(float32(self.pi(h)), dim=-1))

@@ -28,6 +28,7 @@ from scipy.optimize import Bounds, minimize
 from torch import Tensor
 
 from modules.physics import wrap_angle
+from modules.precision import float32, full_precision
 
 STATE_DIM = 9
 CONTROL_DIM = 3
@@ -125,16 +126,20 @@ class MPCSmoother:
 
     def smooth(self, reference: Tensor, x0: Tensor, solver: str = "batched") -> Tensor:
         """reference [B, T, 3], x0 [B, 9] (the state at step 0) -> states [B, T, 9] of steps 1..T."""
-        controls = self.solve(reference, x0, solver)
-        return rollout(controls, x0, self.config.dt)
+        reference, x0 = float32(reference), float32(x0)
+        with full_precision(reference):
+            return rollout(self.solve(reference, x0, solver), x0, self.config.dt)
 
     def solve(self, reference: Tensor, x0: Tensor, solver: str = "batched") -> Tensor:
-        """Optimal controls [B, T, 3] for each reference."""
-        reference = unwrap_yaw(reference, x0)
-        if solver == "batched":
-            return self._solve_batched(reference, x0)
-        if solver == "slsqp":
-            return self._solve_slsqp(reference, x0)
+        """Optimal controls [B, T, 3] for each reference. In float32 (or float64) with autocast off, under
+        mixed precision too: bf16 Gauss-Newton matrices and Cholesky factors lose the controls' accuracy."""
+        reference, x0 = float32(reference), float32(x0)
+        with full_precision(reference):
+            reference = unwrap_yaw(reference, x0)
+            if solver == "batched":
+                return self._solve_batched(reference, x0)
+            if solver == "slsqp":
+                return self._solve_slsqp(reference, x0)
         raise ValueError(f"unknown MPC solver {solver!r}: expected 'batched' or 'slsqp'")
 
     def _bounds(self, like: Tensor) -> tuple[Tensor, Tensor]:

@@ -15,6 +15,7 @@ from modules.causal_network import AGGREGATIONS, CausalNetwork, SceneEmbeddingCa
 from modules.mixture_head import MixtureOutput, VariationalMixtureHead
 from modules.mpc import MPCSmoother
 from modules.physics import SectorConstraint, TrajectorySampler
+from modules.precision import full_precision
 from modules.scene_encoder import SceneEncoder, TransformerSpec
 
 
@@ -90,7 +91,8 @@ class PhysVarMix(nn.Module):
         valid = frame_mask.flatten()
         frames = {key: scene[key].flatten(0, 1)[valid] for key in SCENE_KEYS}
         embeddings = scene["ego"].new_zeros(batch * length, self.transformer.d_model)
-        embeddings[valid] = self.scene_encoder(**frames, generator=generator)
+        # float32 whatever the autocast dtype: the causal window (and the inference cache) stay full precision
+        embeddings[valid] = self.scene_encoder(**frames, generator=generator).to(embeddings.dtype)
         return embeddings.view(batch, length, -1)
 
     def context(self, embeddings: Tensor, frame_mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -108,17 +110,19 @@ class PhysVarMix(nn.Module):
     def decode(
         self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None
     ) -> PhysVarMixOutput:
-        """Context h [N, d], current states x0 [N, 9] -> mixture, sampled references, smoothed states."""
+        """Context h [N, d], current states x0 [N, 9] -> mixture, sampled references, smoothed states. The
+        head's outputs are float32; NMS, the sector and the MPC run on them with autocast off."""
         mixture = self.head(h, generator)
-        references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
-        references = self.sector(references, x0)
-        states = None
-        if self.mpc_enabled:
-            rows, samples, steps, _ = references.shape
-            states = self.mpc.smooth(
-                references.flatten(0, 1), x0.repeat_interleave(samples, dim=0), self.mpc_solver
-            )
-            states = states.view(rows, samples, steps, -1)
+        with full_precision(h):
+            references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
+            references = self.sector(references, x0)
+            states = None
+            if self.mpc_enabled:
+                rows, samples, steps, _ = references.shape
+                states = self.mpc.smooth(
+                    references.flatten(0, 1), x0.repeat_interleave(samples, dim=0), self.mpc_solver
+                )
+                states = states.view(rows, samples, steps, -1)
         return PhysVarMixOutput(mixture, references, probs, states, row_mask)
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> PhysVarMixOutput:

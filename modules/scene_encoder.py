@@ -54,15 +54,22 @@ class PolylineEncoder(nn.Module):
     def forward(self, polylines: Tensor, mask: Tensor, point_mask: Tensor) -> tuple[Tensor, Tensor]:
         """polylines [N, P, Q, F], mask [N, P], point_mask [N, P, Q] -> (tokens [N, P, d], valid [N, P]).
 
-        A polyline is valid when it is and has a valid point. Invalid ones are not run at all (zero tokens,
-        masked downstream), which also keeps attention away from fully masked rows."""
+        A polyline is valid when it is and has a valid point. Invalid ones are not run (zero tokens, masked
+        downstream), which also keeps attention away from fully masked rows. The first polyline always runs
+        (if invalid, with its first point unmasked and its token zeroed): the encoder never gets zero rows, so
+        every weight is in every step's graph, with a zero gradient when nothing is valid, and DDP needs no
+        find_unused_parameters. Tokens take the encoder's dtype (bf16 / fp16 under autocast)."""
         points = point_mask & mask[..., None]
         valid = points.any(dim=-1)
-        tokens = polylines.new_zeros(*mask.shape, self.embed[0].out_features)
-        if valid.any():
-            kept = points[valid]
-            x = self.encoder(self.embed(polylines[valid]), src_key_padding_mask=~kept)
-            tokens[valid] = x.masked_fill(~kept[..., None], float("-inf")).amax(dim=1)
+        run = valid.clone()
+        run.view(-1)[0] = True
+        run_points = points[run]
+        run_points[:, 0] |= ~valid[run]
+        x = self.encoder(self.embed(polylines[run]), src_key_padding_mask=~run_points)
+        pooled = x.masked_fill(~run_points[..., None], float("-inf")).amax(dim=1)
+        tokens = pooled.new_zeros(*mask.shape, pooled.shape[-1])
+        tokens[run] = pooled
+        tokens = tokens.masked_fill(~valid[..., None], 0.0)
         return tokens, valid
 
 

@@ -8,6 +8,8 @@ scenes, numpy) and returns a ``Plan`` in the world frame; the simulator executes
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,12 +49,15 @@ def to_world(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.n
 
 class PhysVarMixPolicy:
     """Encodes every frame once (``observe`` or ``plan``) and plans from the cached causal window; executes
-    the most probable trajectory (index 0), MPC-smoothed when the model's MPC is on."""
+    the most probable trajectory (index 0), MPC-smoothed when the model's MPC is on. ``autocast`` makes the
+    context the model runs in (evaluate.py: the Fabric's, so bf16-mixed evaluates in bf16)."""
 
-    def __init__(self, model: PhysVarMix, step_s: float, device: str | torch.device = "cpu") -> None:
+    def __init__(self, model: PhysVarMix, step_s: float, device: str | torch.device = "cpu",
+                 autocast: Callable[[], AbstractContextManager] = nullcontext) -> None:
         self.model = model.eval()
         self.step_s = step_s
         self.device = torch.device(device)
+        self.autocast = autocast
         self.like = next(model.parameters())
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
@@ -65,11 +70,13 @@ class PhysVarMixPolicy:
 
     @torch.no_grad()
     def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
-        self.model.observe(self._frame(inputs), self.cache)
+        with self.autocast():
+            self.model.observe(self._frame(inputs), self.cache)
 
     @torch.no_grad()
     def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
-        out = self.model.step(self._frame(inputs), self.cache, self.generator)
+        with self.autocast():
+            out = self.model.step(self._frame(inputs), self.cache, self.generator)
         return plan_from_output(out, inputs["origin"], inputs["heading"], self.step_s)
 
 
