@@ -29,5 +29,7 @@ class ReplicaCheck(L.Callback):
             flat = torch.cat([p.detach().double().flatten() for p in pl_module.parameters()])
         self.out_dir.mkdir(parents=True, exist_ok=True)
         record = {"rank": trainer.global_rank, "world_size": trainer.world_size, "global_step": trainer.global_step,
-                  "weights_sum": flat.sum().item(), "weights_abs_sum": flat.abs().sum().item(), "samples": self.seen}
+                  "weights_sum": flat.sum().item(), "weights_abs_sum": flat.abs().sum().item(), "samples": self.seen,
+                  "precision": trainer.precision, "strategy": type(trainer.strategy).__name__,
+                  "gradient_clip_val": trainer.gradient_clip_val}
         (self.out_dir / f"replica_rank{trainer.global_rank}.json").write_text(json.dumps(record))

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import lightning as L
 import pytest
 import torch
 from hydra.utils import instantiate
-from train_helpers import TINY_MODEL, train_config
+from train_helpers import TINY_MODEL, launch_overrides, train_config, two_rank_run
 
 from modules.summary import compose_model_config
 from train import train
 
+ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -137,49 +140,26 @@ def test_samples_split_exactly_over_ranks_and_workers(shards, monkeypatch):
 
 def test_ddp_on_two_cpu_processes_keeps_replicas_identical(shards, tmp_path):
     """trainer=ddp_cpu (gloo): both ranks end with the same weights; each saw its own half of the epoch."""
-    import json
-    import subprocess
-    import sys
-
-    overrides = [f"paths.shards_dir={shards}", f"hydra.run.dir={tmp_path}", "trainer=ddp_cpu", "logger=csv",
-                 "datamodule.global_batch_size=4", "datamodule.sample_stride=25", "trainer.max_steps=-1",
-                 "trainer.max_epochs=1", "trainer.limit_val_batches=1", "trainer.val_check_interval=1.0",
-                 "trainer.check_val_every_n_epoch=1", "callbacks.progress.refresh_rate=0",
-                 "+callbacks.replica._target_=modules.callbacks.ReplicaCheck",
-                 f"+callbacks.replica.out_dir={tmp_path / 'replica'}", *TINY_MODEL]
-    root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, str(root / "train.py"), *overrides], cwd=root, capture_output=True,
+    overrides = launch_overrides(shards, tmp_path, f"hydra.run.dir={tmp_path}", "trainer=ddp_cpu",
+                                 "trainer.max_steps=-1", "trainer.max_epochs=1", "trainer.val_check_interval=1.0",
+                                 "trainer.check_val_every_n_epoch=1")
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), *overrides], cwd=ROOT, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    ranks = [json.loads((tmp_path / "replica" / f"replica_rank{r}.json").read_text()) for r in (0, 1)]
-    assert ranks[0]["world_size"] == 2 and ranks[0]["global_step"] == ranks[1]["global_step"] > 0
-    assert ranks[0]["weights_sum"] == ranks[1]["weights_sum"]
-    assert ranks[0]["weights_abs_sum"] == ranks[1]["weights_abs_sum"]
-    a, b = set(ranks[0]["samples"]), set(ranks[1]["samples"])
-    assert a and b and not a & b and len(a) == len(b)
-    assert not (tmp_path / "train_ddp_process_1").exists()  # one run folder for both ranks
+    ranks = two_rank_run(tmp_path)
+    assert len(ranks[0]["samples"]) == len(ranks[1]["samples"])
 
 
 def test_two_nodes_simulated_with_torchrun(shards, tmp_path):
     """Two torchrun launches on 127.0.0.1 (node_rank 0 and 1, one process each) form one 2-rank DDP run."""
-    import json
-    import subprocess
-    import sys
-
-    root = Path(__file__).resolve().parents[1]
-    overrides = [f"paths.shards_dir={shards}", f"hydra.run.dir={tmp_path}", "trainer=ddp_cpu", "trainer.devices=1",
-                 "+trainer.num_nodes=2", "logger=csv", "datamodule.global_batch_size=4", "datamodule.sample_stride=25",
-                 "trainer.max_steps=3", "trainer.val_check_interval=3", "trainer.limit_val_batches=1",
-                 "callbacks.progress.refresh_rate=0", "+callbacks.replica._target_=modules.callbacks.ReplicaCheck",
-                 f"+callbacks.replica.out_dir={tmp_path / 'replica'}", *TINY_MODEL]
+    overrides = launch_overrides(shards, tmp_path, f"hydra.run.dir={tmp_path}", "trainer=ddp_cpu",
+                                 "trainer.devices=1", "+trainer.num_nodes=2", "trainer.max_steps=3",
+                                 "trainer.val_check_interval=3")
     nodes = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node_rank", str(r),
                                "--nproc_per_node", "1", "--master_addr", "127.0.0.1", "--master_port", "29617",
-                               str(root / "train.py"), *overrides], cwd=root, stdout=subprocess.PIPE,
+                               str(ROOT / "train.py"), *overrides], cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True) for r in (0, 1)]
     outputs = [node.communicate(timeout=600)[0] for node in nodes]
     assert [node.returncode for node in nodes] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
-    ranks = [json.loads((tmp_path / "replica" / f"replica_rank{r}.json").read_text()) for r in (0, 1)]
-    assert ranks[0]["world_size"] == 2 and ranks[0]["global_step"] == ranks[1]["global_step"] == 3
-    assert ranks[0]["weights_sum"] == ranks[1]["weights_sum"]
-    assert not set(ranks[0]["samples"]) & set(ranks[1]["samples"])
+    assert two_rank_run(tmp_path)[0]["global_step"] == 3
     assert all(out.strip().splitlines()[-1] == str(tmp_path) for out in outputs)  # both print the one run folder

@@ -1,7 +1,9 @@
-"""Shared by the training and evaluation tests: a tiny model and the composed train config."""
+"""Shared by the training and evaluation tests: a tiny model, the composed train config, and the command-line
+overrides and read-back of a multi-process train.py run."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
@@ -17,5 +19,29 @@ def train_config(shards: Path, run_dir: Path, *overrides: str):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return compose(config_name="train", overrides=[
             f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "datamodule.global_batch_size=2",
-            "datamodule.sample_stride=40", "trainer.limit_val_batches=1",
+            "datamodule.sample_stride=40", "++trainer.limit_val_batches=1",
             *TINY_MODEL, *overrides])
+
+
+def launch_overrides(shards: Path, run_dir: Path, *overrides: str) -> list[str]:
+    """train.py command-line overrides of a multi-process run on the small sample (tiny model, CSV logger, no
+    progress bar); every rank writes its ReplicaCheck record under run_dir/replica. The caller sets the run
+    folder (hydra.run.dir) and the launcher."""
+    return [f"paths.shards_dir={shards}", "logger=csv", "datamodule.global_batch_size=4", "datamodule.sample_stride=25",
+            "++trainer.limit_val_batches=1", "callbacks.progress.refresh_rate=0",
+            "+callbacks.replica._target_=modules.callbacks.ReplicaCheck",
+            f"+callbacks.replica.out_dir={run_dir / 'replica'}", *TINY_MODEL, *overrides]
+
+
+def two_rank_run(run_dir: Path) -> list[dict]:
+    """The two ranks' ReplicaCheck records, checked to form one 2-rank DDP run: the same step count, identical
+    weights, disjoint halves of the data, and one run folder."""
+    ranks = [json.loads((run_dir / "replica" / f"replica_rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["world_size"] == ranks[1]["world_size"] == 2
+    assert ranks[0]["global_step"] == ranks[1]["global_step"] > 0
+    assert ranks[0]["weights_sum"] == ranks[1]["weights_sum"]
+    assert ranks[0]["weights_abs_sum"] == ranks[1]["weights_abs_sum"]
+    a, b = set(ranks[0]["samples"]), set(ranks[1]["samples"])
+    assert a and b and not a & b
+    assert not (run_dir / "train_ddp_process_1").exists()
+    return ranks

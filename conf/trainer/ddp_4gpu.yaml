@@ -3,8 +3,10 @@ _target_: lightning.pytorch.Trainer
 accelerator: gpu
 devices: 4
 num_nodes: 5
-strategy: ddp_find_unused_parameters_true  # the encoders skip empty polylines, so a rank may not use every weight
-precision: bf16-mixed
+strategy:
+  _target_: lightning.pytorch.strategies.DDPStrategy  # NCCL on GPUs (gloo when tested on the CPU)
+  find_unused_parameters: false  # every weight takes part in every step (modules/scene_encoder.py)
+precision: bf16-mixed  # V100-class GPUs (no bf16): trainer.precision=16-mixed
 max_epochs: 30
 gradient_clip_val: 1.0
 log_every_n_steps: 50

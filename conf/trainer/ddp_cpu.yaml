@@ -5,7 +5,7 @@ devices: 2
 strategy:
   _target_: lightning.pytorch.strategies.DDPStrategy
   process_group_backend: gloo
-  find_unused_parameters: true  # the encoders skip polylines with no valid point: a rank may not use them all
+  find_unused_parameters: false  # every weight takes part in every step (modules/scene_encoder.py)
 max_steps: 10
 max_epochs: -1
 val_check_interval: 10
