@@ -113,6 +113,7 @@ def evaluate(cfg: DictConfig) -> Path:
     if rank == 0:
         meta = {"dataset": cfg.dataset.name, "split": cfg.split, "policy": cfg.policy, "ckpt": cfg.ckpt,
                 "seeds": list(cfg.seeds), "num_scenes": len(scenes), "num_params": num_params, "world_size": world,
+                "precision": str(fabric.strategy.precision.precision),
                 "offroad": sim_cfg.offroad, "reactive_agents": sim_cfg.reactive_agents,
                 "scene_steps_per_s": run.scene_steps / max(run.wall_s, 1e-9),
                 "simulator_share": 1.0 - run.policy_s / max(run.wall_s, 1e-9), "per_seed": run.per_seed,

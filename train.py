@@ -17,17 +17,19 @@ from omegaconf import DictConfig, OmegaConf
 
 
 def resume_from(cfg: DictConfig, run_dir: Path) -> str | None:
-    """The checkpoint to resume from: ``ckpt_path`` if given, else (``auto_resume``) the run folder's own
-    last.ckpt, so a requeued job rerun into the same folder (SLURM: hydra.run.dir fixed) picks up where it
-    stopped. Nothing else is ever loaded."""
+    """The checkpoint to resume from: ``ckpt_path`` if given, else (``auto_resume``) the newest of the run
+    folder's own last.ckpt and the hpc_ckpt_<n>.ckpt Lightning saves on SLURM's requeue signal, so a requeued
+    job rerun into the same folder (SLURM: hydra.run.dir fixed) picks up where it stopped. Nothing else is ever
+    loaded."""
     if cfg.ckpt_path is not None:
         if not Path(cfg.ckpt_path).is_file():
             raise FileNotFoundError(f"checkpoint not found: {cfg.ckpt_path}")
         return str(cfg.ckpt_path)
-    last = run_dir / "checkpoints" / "last.ckpt"
-    if cfg.get("auto_resume", True) and last.is_file():
-        print(f"resuming from {last}", file=sys.stderr)
-        return str(last)
+    own = [p for p in [run_dir / "checkpoints" / "last.ckpt", *run_dir.glob("hpc_ckpt_*.ckpt")] if p.is_file()]
+    if cfg.get("auto_resume", True) and own:
+        newest = max(own, key=lambda p: p.stat().st_mtime)
+        print(f"resuming from {newest}", file=sys.stderr)
+        return str(newest)
     return None
 
 

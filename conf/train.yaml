@@ -15,7 +15,7 @@ defaults:
 task_name: train
 seed: 0
 ckpt_path: null           # a checkpoint to resume from
-auto_resume: true         # no ckpt_path: resume from this run folder's checkpoints/last.ckpt if it exists
+auto_resume: true         # no ckpt_path: resume from this run folder's newest checkpoints/last.ckpt or hpc_ckpt_<n>.ckpt
 
 hydra:
   run:

@@ -31,5 +31,6 @@ class ReplicaCheck(L.Callback):
         record = {"rank": trainer.global_rank, "world_size": trainer.world_size, "global_step": trainer.global_step,
                   "weights_sum": flat.sum().item(), "weights_abs_sum": flat.abs().sum().item(), "samples": self.seen,
                   "precision": trainer.precision, "strategy": type(trainer.strategy).__name__,
-                  "gradient_clip_val": trainer.gradient_clip_val}
+                  "gradient_clip_val": trainer.gradient_clip_val,
+                  "cluster": type(getattr(trainer.strategy, "cluster_environment", None)).__name__}
         (self.out_dir / f"replica_rank{trainer.global_rank}.json").write_text(json.dumps(record))
