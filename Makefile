@@ -4,7 +4,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road ablations
+.PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road ablations gpu-wheels \
+	gpu-check
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -70,6 +71,34 @@ test: $(STAMP) ## run the test suite
 
 bench: $(STAMP) ## run the benchmarks and write JSON to outputs/bench/
 	$(PY) -m pipelines.bench
+
+# GPU nodes: their own Python with CUDA torch; the project's packages a GPU image may lack come as wheels made by
+# make gpu-wheels (on a machine that reaches the registry) and are installed, only where missing, into GPU_SITE.
+GPU_PYTHON ?= $(if $(wildcard $(PY)),$(PY),python3)
+GPU_WHEELS := outputs/gpu-wheels
+GPU_SITE := outputs/gpu-site
+GPU_PACKAGES := hydra-core zarr wandb shapely pyogrio
+GPU_PLATFORM := --only-binary=:all: --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64 \
+	--platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64
+
+gpu-wheels: $(STAMP) ## download the wheels make gpu-check needs on a GPU node without registry (CPython 3.12, x86-64 Linux)
+	rm -rf $(GPU_WHEELS) && mkdir -p $(GPU_WHEELS)
+	@# hydra's antlr4 runtime 4.9 is published as an sdist only: build its pure-Python wheel here
+	$(PY) -m pip wheel --quiet --no-deps -c constraints.txt antlr4-python3-runtime -w $(GPU_WHEELS)
+	$(PY) -m pip download --quiet $(GPU_PLATFORM) -c constraints.txt --find-links $(GPU_WHEELS) -d $(GPU_WHEELS) \
+		$(GPU_PACKAGES)
+	@echo "$(GPU_WHEELS): $$(ls $(GPU_WHEELS) | wc -l) wheels; copy the folder into the project on the GPU node"
+
+gpu-check: ## on a GPU node: bf16 training steps, closed-loop evaluation, loader and FLOP figures as one JSON line
+	@site=; if ! $(GPU_PYTHON) -c "import hydra, zarr, wandb, shapely, pyogrio" 2>/dev/null && test -d $(GPU_WHEELS); then \
+	  site=$(CURDIR)/$(GPU_SITE); \
+	  missing=$$(for whl in $(GPU_WHEELS)/*.whl; do name=$$(basename $$whl | cut -d- -f1); \
+	    PYTHONPATH=$$site $(GPU_PYTHON) -c "import importlib.metadata as m, sys; m.version(sys.argv[1])" $$name \
+	      2>/dev/null || echo $$whl; done); \
+	  test -z "$$missing" || $(GPU_PYTHON) -m pip install --quiet --no-index --no-deps --upgrade --target $$site \
+	    $$missing || exit 1; \
+	fi; \
+	PYTHONPATH=$${site:+$$site:}$$PYTHONPATH $(GPU_PYTHON) -m pipelines.gpu_check $(ARGS)
 
 lint: $(STAMP) ## ruff
 	$(VENV)/bin/ruff check .

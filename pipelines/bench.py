@@ -82,16 +82,22 @@ def bench_preprocess(work: Path) -> dict:
     return out
 
 
-def _matmul_peak_flops(size: int = 1024, seconds: float = 2.0) -> float:
-    """This machine's achievable float32 matmul rate, measured now (the denominator of the FLOP fraction)."""
+def matmul_peak_flops(size: int = 1024, seconds: float = 2.0, device="cpu", dtype=None) -> float:
+    """This machine's achievable matmul rate (float32 unless ``dtype``), measured now: the denominator of a FLOP
+    fraction. On a GPU the queue is drained before the clock stops (kernels run asynchronously)."""
     import torch
 
-    a, b = torch.randn(size, size), torch.randn(size, size)
+    a, b = (torch.randn(size, size, device=device, dtype=dtype) for _ in range(2))
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
     a @ b
+    sync()
     start, count = time.perf_counter(), 0
     while time.perf_counter() - start < seconds:
         a @ b
         count += 1
+        if count % 10 == 0:
+            sync()
+    sync()
     return 2 * size**3 * count / (time.perf_counter() - start)
 
 
@@ -136,7 +142,7 @@ def bench_training(work: Path) -> dict:
         step()
         steps += 1
     step_s = (time.perf_counter() - start) / steps
-    peak = _matmul_peak_flops()
+    peak = matmul_peak_flops()
     return {"threads": torch.get_num_threads(), "batch": 8,
             "dataloader_samples_per_s_per_worker": round(loader_rate, 1),
             "train_step_s": round(step_s, 3), "train_samples_per_s": round(8 / step_s, 2),
