@@ -36,7 +36,8 @@ def test_every_trainer_composes(trainer):
     assert cfg.trainer._target_ == "lightning.pytorch.Trainer"
     if trainer == "ddp_4gpu":
         assert (cfg.trainer.devices, cfg.trainer.num_nodes) == (4, 5)
-        assert cfg.trainer.strategy.startswith("ddp")
+        assert cfg.trainer.strategy._target_ == "lightning.pytorch.strategies.DDPStrategy"
+        assert cfg.trainer.strategy.find_unused_parameters is False
         assert cfg.trainer.precision == "bf16-mixed"
 
 
