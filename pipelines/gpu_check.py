@@ -85,6 +85,11 @@ def step_flops(module, batch: dict, device: torch.device) -> int:
     return counter.get_total_flops()
 
 
+def significant(value: float) -> float:
+    """Three significant digits: FLOP figures span orders of magnitude (a tiny CPU test model, an H100)."""
+    return float(f"{value:.3g}")
+
+
 def check(args: argparse.Namespace) -> dict:
     from hydra.utils import instantiate
 
@@ -131,9 +136,9 @@ def check(args: argparse.Namespace) -> dict:
         "batch": args.batch, "train_steps": len(steps), "train_step_s": round(step_s, 4),
         "train_samples_per_s": round(train_rate, 1),
         "peak_memory_gib": None if peak_memory is None else round(peak_memory, 2),
-        "step_gflop": round(flops / 1e9, 2), "achieved_tflop_per_s": round(flops / step_s / 1e12, 4),
+        "step_gflop": significant(flops / 1e9), "achieved_tflop_per_s": significant(flops / step_s / 1e12),
         "bf16_matmul_peak_tflop_per_s": round(peak / 1e12, 2),
-        "flop_fraction_of_peak": round(flops / step_s / peak, 4),
+        "flop_fraction_of_peak": significant(flops / step_s / peak),
         "loader_workers": args.workers, "loader_samples_per_s": round(loader_samples_per_s, 1),
         "loader_keeps_gpu_fed": loader_samples_per_s >= train_rate,
         "eval_precision": report["precision"], "eval_scenes": report["num_scenes"],
