@@ -17,15 +17,23 @@ from train import resume_from
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "slurm" / "train_ddp_4gpu.sbatch"
-# srun on one node: every task gets its ranks; the job-wide variables come from sbatch (the test sets them).
+# srun on one node: SLURM_NTASKS copies of the command, each with its task's ranks (the job-wide variables come
+# from sbatch: the test sets them); each task's output is printed when all have ended, labelled "<task>: " as
+# srun --label does, so the two tasks' lines cannot interleave.
 FAKE_SRUN = """#!/bin/bash
+out=$(mktemp -d)
 pids=()
 for ((task = 0; task < SLURM_NTASKS; task++)); do
-  SLURM_PROCID=$task SLURM_LOCALID=$task SLURM_NODEID=0 "$@" &
+  SLURM_PROCID=$task SLURM_LOCALID=$task SLURM_NODEID=0 "$@" > "$out/$task.out" 2> "$out/$task.err" &
   pids+=($!)
 done
 status=0
 for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+for ((task = 0; task < SLURM_NTASKS; task++)); do
+  sed "s/^/$task: /" "$out/$task.out"
+  sed "s/^/$task: /" "$out/$task.err" >&2
+done
+rm -rf "$out"
 exit $status
 """
 
@@ -59,7 +67,8 @@ def test_the_sbatch_script_forms_one_two_rank_run(shards, tmp_path):
     ranks = two_rank_run(run_dir)
     assert {r["cluster"] for r in ranks} == {"SLURMEnvironment"} and ranks[0]["global_step"] == 3
     assert OmegaConf.load(run_dir / "config_resolved.yaml").task_name == "paper"  # the experiment argument
-    assert proc.stdout.strip().splitlines()[-2:] == [str(run_dir)] * 2  # both tasks print the one run folder
+    for task in ("0", "1"):  # both tasks print the one run folder last
+        assert [line for line in proc.stdout.splitlines() if line.startswith(f"{task}: ")][-1] == f"{task}: {run_dir}"
 
 
 def test_the_sbatch_script_needs_the_experiment(tmp_path):
