@@ -49,11 +49,13 @@ REFERENCES = ("constant_velocity", "log_replay")  # driven on the same scenes an
 
 
 def make_fabric(trainer: DictConfig) -> Fabric:
-    """A Fabric on the trainer config's devices: DDP (gloo on CPU) when there is more than one process."""
+    """A Fabric on the trainer config's devices and precision (the policy runs under its autocast): DDP (gloo
+    on CPU) when there is more than one process."""
     devices, nodes = trainer.get("devices", 1), trainer.get("num_nodes", 1)
     accelerator = trainer.get("accelerator", "cpu")
     world = (devices if isinstance(devices, int) else 1) * nodes
-    fabric = Fabric(accelerator=accelerator, devices=devices, num_nodes=nodes, strategy="ddp" if world > 1 else "auto")
+    fabric = Fabric(accelerator=accelerator, devices=devices, num_nodes=nodes, strategy="ddp" if world > 1 else "auto",
+                    precision=trainer.get("precision", "32-true"))
     fabric.launch()
     return fabric
 
@@ -72,13 +74,13 @@ def load_model(cfg: DictConfig, device: torch.device):
     return model, dict(module.hparams["inputs"]), sum(p.numel() for p in model.parameters())
 
 
-def make_policy(name: str, model, device: torch.device, step_s: float, frame_s: float) -> Policy:
-    """The closed-loop policy of that name (``physvarmix`` drives ``model``)."""
+def make_policy(name: str, model, fabric: Fabric, step_s: float, frame_s: float) -> Policy:
+    """The closed-loop policy of that name (``physvarmix`` drives ``model`` under the fabric's autocast)."""
     if name == "log_replay":
         return LogReplayPolicy(frame_s)
     if name == "constant_velocity":
         return ConstantVelocityPolicy(step_s)
-    return PhysVarMixPolicy(model, step_s, device)
+    return PhysVarMixPolicy(model, step_s, fabric.device, fabric.autocast)
 
 
 def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch_size: int,
@@ -116,7 +118,8 @@ def evaluate(cfg: DictConfig) -> Path:
     logs = None if cfg.logs is None else [str(name) for name in cfg.logs]
     meta = {"mode": cfg.mode, "dataset": cfg.dataset.name, "split": cfg.split, "logs": logs,
             "policy": cfg.policy, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": num_params,
-            "world_size": fabric.world_size, **training_run(cfg.ckpt)}
+            "world_size": fabric.world_size, "precision": str(fabric.strategy.precision.precision),
+            **training_run(cfg.ckpt)}
     if cfg.mode == "open_loop":
         _evaluate_open_loop(cfg, fabric, model, fc, features, split_dir, meta)
     else:
@@ -133,7 +136,7 @@ def _evaluate_open_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: di
     loader = window_loader(split_dir, fc, features, cfg.open_loop.sample_stride, cfg.open_loop.batch_size, meta["logs"])
     step_s = features["future_step_s"]
     predictors = {"constant_velocity": constant_velocity_predictor(step_s)}
-    predictors[cfg.policy] = {"physvarmix": lambda: model_predictor(model),
+    predictors[cfg.policy] = {"physvarmix": lambda: model_predictor(model, fabric.autocast),
                               "constant_velocity": lambda: predictors["constant_velocity"],
                               "log_replay": log_replay_predictor}[cfg.policy]()
     per_seed = score_open_loop(predictors, loader, cfg.seeds, fabric.device, fabric.global_rank == 0)
@@ -165,9 +168,9 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
                                   footprint)
     simulator = Simulator(fc, simulation)
-    policy = make_policy(cfg.policy, model, fabric.device, step_s, frame_s)
+    policy = make_policy(cfg.policy, model, fabric, step_s, frame_s)
     run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
-    references = {name: summarise(_simulate(cfg, simulator, make_policy(name, None, fabric.device, step_s, frame_s),
+    references = {name: summarise(_simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s),
                                             mine, scorer_args, fabric.device, keep_first=False).per_seed)
                   for name in REFERENCES if name != cfg.policy}
     write_rollouts(run.tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")

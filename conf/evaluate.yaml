@@ -1,12 +1,12 @@
 # python evaluate.py ckpt=PATH [mode=closed_loop|open_loop] [dataset=lyft|nuplan] [split=...] [num_scenes=N]
-#                    [seeds=[0,1,2]] [policy=physvarmix|log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu]
+#                    [seeds=[0,1,2]] [policy=physvarmix|log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu|ddp_4gpu]
 defaults:
   - dataset: lyft
   - features: default
   - model: physvarmix       # only its inputs are read here: the feature counts (the checkpoint brings the model)
   - footprint: ${dataset}
   - simulation: ${dataset}   # conf/simulation/<dataset>.yaml: horizon, footprint, off-road definition
-  - trainer: cpu             # only accelerator / devices / num_nodes are read: DDP splits scenes over ranks
+  - trainer: cpu             # only accelerator, devices, num_nodes, precision are read: DDP splits scenes over ranks
   - paths: default
   - _self_
 

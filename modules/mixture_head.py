@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from modules.precision import float32, full_precision
 from modules.scene_encoder import MLP
 
 
@@ -43,16 +44,19 @@ class LatentTrajectory(nn.Module):
         self.readout = nn.Linear(latent_dim, out_dim)
 
     def forward(self, h: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """h [N, d] -> offsets [N, T, out_dim]."""
-        initial = self.initial_state[:, None].expand(-1, h.shape[0], -1)
-        mu_v, _ = self.mean(h, (initial[0], initial[1]))
-        v = mu_v
-        if self.training:
-            log_var_v = self.log_var(h).clamp(max=self.log_var_max)
-            noise = torch.randn(mu_v.shape, generator=generator, device=h.device, dtype=h.dtype)
-            v = mu_v + torch.exp(0.5 * log_var_v) * noise
-        sequence, _ = self.transition(v[:, None].expand(-1, self.future_steps, -1))
-        return self.readout(sequence)
+        """h [N, d] -> offsets [N, T, out_dim], float32: the recurrence runs with autocast off (a few tiny
+        matmuls, error compounding over T steps; and oneDNN has no fp16 LSTM on the CPU)."""
+        with full_precision(h):
+            h = float32(h)
+            initial = self.initial_state[:, None].expand(-1, h.shape[0], -1)
+            mu_v, _ = self.mean(h, (initial[0], initial[1]))
+            v = mu_v
+            if self.training:
+                log_var_v = self.log_var(h).clamp(max=self.log_var_max)
+                noise = torch.randn(mu_v.shape, generator=generator, device=h.device, dtype=h.dtype)
+                v = mu_v + torch.exp(0.5 * log_var_v) * noise
+            sequence, _ = self.transition(v[:, None].expand(-1, self.future_steps, -1))
+            return self.readout(sequence)
 
 
 ANCHORS = ("none", "pose", "constant_velocity")
@@ -115,19 +119,21 @@ class VariationalMixtureHead(nn.Module):
     def forward(
         self, h: Tensor, generator: torch.Generator | None = None, x0: Tensor | None = None
     ) -> MixtureOutput:
-        """h [N, d] (and the current MPC state x0 [N, 9] when anchored) -> mixture parameters."""
+        """h [N, d] (and the current MPC state x0 [N, 9] when anchored) -> mixture parameters, float32 whatever
+        the autocast dtype (sampling, MPC and the losses take them from here)."""
         modes, steps, act = self.shape
-        mu = self.mu(h).view(-1, *self.shape)
+        mu = float32(self.mu(h)).view(-1, *self.shape)
         if self.latent is not None:
             offsets = self.latent(h, generator).view(-1, steps, modes, act).transpose(1, 2)
             mu = mu + offsets
         mu = mu * self.scale
-        log_var = (self.log_var(h).view(-1, *self.shape) + 2 * torch.log(self.scale)).clamp(max=self.log_var_max)
+        log_var = float32(self.log_var(h)).view(-1, *self.shape) + 2 * torch.log(self.scale)
+        log_var = log_var.clamp(max=self.log_var_max)
         if self.anchor != "none":
             if x0 is None:
                 raise ValueError(f"head.anchor={self.anchor} needs the current state x0")
             mu = self._around_anchor(mu, x0)
-        return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(self.pi(h), dim=-1))
+        return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(float32(self.pi(h)), dim=-1))
 
     def _around_anchor(self, offsets: Tensor, x0: Tensor) -> Tensor:
         """Offsets [N, K, T, D] along / across the current heading -> means in the sample frame. In closed loop

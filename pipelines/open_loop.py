@@ -6,6 +6,7 @@ logs, so the two agree; constant velocity is scored on the same windows as the r
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 
 import torch
 from torch import Tensor
@@ -24,12 +25,15 @@ REPORT_KEYS = {"ade": "ade_m", "fde": "fde_m", "min_ade": "min_ade_m", "min_fde"
 Predictor = Callable[[dict[str, Tensor], torch.Generator], tuple[Tensor, Tensor]]
 
 
-def model_predictor(model: PhysVarMix) -> Predictor:
-    """The model in eval mode: its final trajectories (MPC-smoothed when on) and their probabilities."""
+def model_predictor(model: PhysVarMix,
+                    autocast: Callable[[], AbstractContextManager] = nullcontext) -> Predictor:
+    """The model in eval mode, under ``autocast`` (the evaluation's precision): its final trajectories
+    (MPC-smoothed when on) and their probabilities."""
     model.eval()
 
     def predict(batch: dict[str, Tensor], generator: torch.Generator) -> tuple[Tensor, Tensor]:
-        out = model(batch, generator)
+        with autocast():
+            out = model(batch, generator)
         return out.trajectories, out.probs
 
     return predict

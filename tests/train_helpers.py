@@ -1,7 +1,9 @@
-"""Shared by the training and evaluation tests: a tiny model and the composed train and evaluate configs."""
+"""Shared by the training and evaluation tests: a tiny model, the composed train and evaluate configs, and the
+command-line overrides and read-back of a multi-process train.py run."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from pipelines.config import compose_config
@@ -15,7 +17,7 @@ TINY_MODEL = ["model.transformer.d_model=32", "model.transformer.num_heads=4", "
 def train_config(shards: Path, run_dir: Path, *overrides: str):
     return compose_config("train", [
         f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "datamodule.global_batch_size=2",
-        "datamodule.sample_stride=40", "trainer.limit_val_batches=1",
+        "datamodule.sample_stride=40", "++trainer.limit_val_batches=1",
         # the small sample's one nuPlan log is in no log split: train and validate on every scene
         "dataset.log_splits.train=null", "dataset.log_splits.val=null",
         *TINY_MODEL, *overrides])
@@ -28,3 +30,27 @@ def eval_config(shards: Path, run_dir: Path, dataset: str, *overrides: str):
     return compose_config("evaluate", [
         f"dataset={dataset}", f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "wandb.enabled=false",
         "render.figures=0", "render.animations=0", *overrides])
+
+
+def launch_overrides(shards: Path, run_dir: Path, *overrides: str) -> list[str]:
+    """train.py command-line overrides of a multi-process run on the small sample (tiny model, CSV logger, no
+    progress bar); every rank writes its ReplicaCheck record under run_dir/replica. The caller sets the run
+    folder (hydra.run.dir) and the launcher."""
+    return [f"paths.shards_dir={shards}", "logger=csv", "datamodule.global_batch_size=4", "datamodule.sample_stride=25",
+            "++trainer.limit_val_batches=1", "callbacks.progress.refresh_rate=0",
+            "+callbacks.replica._target_=pipelines.callbacks.replica_check.ReplicaCheck",
+            f"+callbacks.replica.out_dir={run_dir / 'replica'}", *TINY_MODEL, *overrides]
+
+
+def two_rank_run(run_dir: Path) -> list[dict]:
+    """The two ranks' ReplicaCheck records, checked to form one 2-rank DDP run: the same step count, identical
+    weights, disjoint halves of the data, and one run folder."""
+    ranks = [json.loads((run_dir / "replica" / f"replica_rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["world_size"] == ranks[1]["world_size"] == 2
+    assert ranks[0]["global_step"] == ranks[1]["global_step"] > 0
+    assert ranks[0]["weights_sum"] == ranks[1]["weights_sum"]
+    assert ranks[0]["weights_abs_sum"] == ranks[1]["weights_abs_sum"]
+    a, b = set(ranks[0]["samples"]), set(ranks[1]["samples"])
+    assert a and b and not a & b
+    assert not (run_dir / "train_ddp_process_1").exists()
+    return ranks
