@@ -35,20 +35,27 @@ SHARDS := data/shards/lyft/train/manifest.json
 $(SHARDS): | $(SAMPLE)
 	$(PY) -m pipelines.preprocess
 
-train: $(STAMP) | $(SHARDS) ## train PhysVarMix on the Lyft sample shards on the CPU (Hydra overrides: ARGS="...")
-	$(PY) train.py $(ARGS)
+# What make train trains on each sample (docs/learning.md); TRAIN="" trains the default (paper-size) config.
+TRAIN ?= experiment=sample_cpu
 
-# The newest checkpoint of a dataset's training runs (make train writes Lyft's); CKPT=... overrides.
+train: $(STAMP) | $(SHARDS) ## train PhysVarMix (sample_cpu size) on the Lyft and on the nuPlan sample, one run each (ARGS="...")
+	$(PY) train.py $(TRAIN) dataset=lyft $(ARGS)
+	$(PY) train.py $(TRAIN) dataset=nuplan $(ARGS)
+
+# The newest checkpoint of a dataset's training runs; CKPT=... / CKPT_NUPLAN=... override.
 latest_ckpt = $(shell ls -t outputs/train/$(1)/*/checkpoints/last.ckpt 2>/dev/null | head -1)
 CKPT ?= $(call latest_ckpt,lyft)
-CKPT_NUPLAN ?= $(or $(call latest_ckpt,nuplan),$(CKPT))
+CKPT_NUPLAN ?= $(call latest_ckpt,nuplan)
 # Scenes per dataset for make evaluate and make ablations (the first by id); "null" evaluates them all.
 EVAL_SCENES ?= 10
 
-evaluate: $(STAMP) ## closed-loop evaluation of the newest checkpoint on the Lyft and nuPlan samples (CKPT=..., ARGS="...")
+evaluate: $(STAMP) ## closed- and open-loop evaluation of each sample's newest checkpoint, beside the reference policies
 	@test -n "$(CKPT)" || { echo "error: no checkpoint under outputs/train/lyft: run make train first (or CKPT=...)" >&2; exit 1; }
+	@test -n "$(CKPT_NUPLAN)" || { echo "error: no checkpoint under outputs/train/nuplan: run make train first (or CKPT_NUPLAN=...)" >&2; exit 1; }
 	$(PY) evaluate.py ckpt=$(CKPT) dataset=lyft num_scenes=$(EVAL_SCENES) $(ARGS)
+	$(PY) evaluate.py ckpt=$(CKPT) dataset=lyft mode=open_loop $(ARGS)
 	$(PY) evaluate.py ckpt=$(CKPT_NUPLAN) dataset=nuplan num_scenes=$(EVAL_SCENES) $(ARGS)
+	$(PY) evaluate.py ckpt=$(CKPT_NUPLAN) dataset=nuplan mode=open_loop $(ARGS)
 
 ABLATIONS := $(shell ls conf/experiment/ablation | sed 's/\.yaml$$//; s/^/ablation\//' | paste -sd, -)
 
@@ -63,7 +70,7 @@ ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra mu
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
 	$(PY) -m pipelines.ring_road
 
-demo: sample preprocess train ## the whole main job on the sample: sample, preprocess, a short CPU training run, closed-loop evaluation
+demo: sample preprocess train ## the whole main job on the sample: sample, preprocess, one sample_cpu run per dataset, evaluation
 	$(MAKE) evaluate
 
 test: $(STAMP) ## run the test suite

@@ -18,7 +18,7 @@ from train_helpers import launch_overrides, train_config, two_rank_run
 from modules.lightning_module import PhysVarMixModule
 from train import train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ON_TWO_CPU_PROCESSES = ["trainer.accelerator=cpu", "trainer.devices=2", "trainer.num_nodes=1"]
 SHORT = ["++trainer.max_steps=3", "++trainer.val_check_interval=3"]  # the run length: a few steps, one validation
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -4,25 +4,27 @@ evaluation under autocast, a bf16 forward pass against float32, and the float32 
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 from hydra.utils import instantiate
-from test_closed_loop import run_eval
 from test_model_physvarmix import TINY
 from train_helpers import train_config
 
+from evaluate import evaluate
 from modules.batch import random_batch
 from modules.lightning_module import PhysVarMixModule, load_checkpoint
-from modules.mpc import MPCSmoother, random_references
+from modules.mpc import MPCSmoother
 from modules.physvarmix import PhysVarMix
 from modules.summary import compose_model_config
 from pipelines.closed_loop.policies import PhysVarMixPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
 from pipelines.features import FeatureConfig
+from pipelines.tools.mpc_bench import random_references
 from train import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -113,9 +115,10 @@ def test_closed_loop_rollout_under_autocast(shards, checkpoint, monkeypatch, dty
     assert drift < 1.0  # metres after 1.1 s of closed loop
 
 
-def test_evaluate_reads_bf16_from_the_trainer_config(shards, checkpoint, tmp_path, monkeypatch):
+def test_evaluate_reads_bf16_from_the_trainer_config(cfg_eval, checkpoint, tmp_path, monkeypatch):
     seen = record_autocast(monkeypatch, PhysVarMix, "step")
-    report = run_eval(shards, tmp_path, "lyft", f"ckpt={checkpoint}", "simulation.horizon_s=1.0",
-                      "+trainer.precision=bf16-mixed")
+    evaluate(cfg_eval(tmp_path, "lyft", f"ckpt={checkpoint}", "simulation.horizon_s=1.0",
+                      "+trainer.precision=bf16-mixed"))
+    report = json.loads((tmp_path / "report.json").read_text())
     assert seen and set(seen) == {torch.bfloat16}
     assert report["l2_m"] > 0.0
