@@ -113,9 +113,9 @@ def test_incremental_inference_equals_full_recompute(interval: int, padded: int)
 
 
 def test_loss_decreases_when_training() -> None:
-    module, spec = build("optim.lr=1e-3")
+    module, spec = build("optim.lr=1e-3", "optim.warmup_steps=0")  # no warm-up: the full rate from step 0
     batch = batch_for(spec, size=4)
-    optimizer = module.configure_optimizers()
+    optimizer = module.configure_optimizers()["optimizer"]
     losses = []
     for step in range(8):
         terms = loss_of(module, batch, torch.Generator().manual_seed(step))
