@@ -135,10 +135,11 @@ def _evaluate_open_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: di
     """The policy and constant velocity on the same unperturbed validation windows."""
     loader = window_loader(split_dir, fc, features, cfg.open_loop.sample_stride, cfg.open_loop.batch_size, meta["logs"])
     step_s = features["future_step_s"]
-    predictors = {"constant_velocity": constant_velocity_predictor(step_s)}
-    predictors[cfg.policy] = {"physvarmix": lambda: model_predictor(model, fabric.autocast),
-                              "constant_velocity": lambda: predictors["constant_velocity"],
-                              "log_replay": log_replay_predictor}[cfg.policy]()
+    predictors = {"constant_velocity": constant_velocity_predictor(step_s)}  # the reference, or the policy itself
+    if cfg.policy == "physvarmix":
+        predictors["physvarmix"] = model_predictor(model, fabric.autocast)
+    elif cfg.policy == "log_replay":
+        predictors["log_replay"] = log_replay_predictor()
     per_seed = score_open_loop(predictors, loader, cfg.seeds, fabric.device, fabric.global_rank == 0)
     if fabric.global_rank == 0:
         meta = {**meta, "num_windows": len(loader.dataset) * fabric.world_size,
