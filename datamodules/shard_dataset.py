@@ -50,8 +50,8 @@ class SampleIndex:
             frames.append(tuple(counts))
         if not parts:
             raise ValueError(f"{split_dir}: no shards (run `make preprocess` first)")
-        if not any(n for part in frames for n in part):
-            raise ValueError(f"{split_dir}: no scene of the logs {list(logs or [])} in these shards")
+        if logs is not None and not any(n for part in frames for n in part):
+            raise ValueError(f"{split_dir}: no scene of the logs {list(logs)} in these shards")
         return cls(parts, tuple(ids), tuple(frames))
 
 
