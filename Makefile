@@ -48,6 +48,8 @@ CKPT ?= $(call latest_ckpt,lyft)
 CKPT_NUPLAN ?= $(call latest_ckpt,nuplan)
 # Scenes per dataset for make evaluate and make ablations (the first by id); "null" evaluates them all.
 EVAL_SCENES ?= 10
+# Extra evaluate.py overrides for make ablations (for instance EVAL_ARGS="render.figures=0 render.animations=0").
+EVAL_ARGS ?=
 
 evaluate: $(STAMP) ## closed- and open-loop evaluation of each sample's newest checkpoint, beside the reference policies
 	@test -n "$(CKPT)" || { echo "error: no checkpoint under outputs/train/lyft: run make train first (or CKPT=...)" >&2; exit 1; }
@@ -64,7 +66,7 @@ ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra mu
 	@sweep=$$(ls -td outputs/ablation_multirun/*/ | head -1); \
 	for ckpt in $$sweep*/checkpoints/last.ckpt; do run=$$(dirname $$(dirname $$ckpt)); \
 	  test -f $$run/closed_loop/report.json || $(PY) evaluate.py ckpt=$$ckpt num_scenes=$(EVAL_SCENES) \
-	    hydra.run.dir=$$run/closed_loop || exit 1; done; \
+	    hydra.run.dir=$$run/closed_loop $(EVAL_ARGS) || exit 1; done; \
 	$(PY) -m pipelines.tools.tables $$sweep
 
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
