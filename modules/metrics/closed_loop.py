@@ -18,7 +18,8 @@ from modules.metrics.boxes import boxes_intersect, footprint_boxes
 
 
 class _SceneRate(Metric):
-    """Percentage of scenes for which ``per_scene`` is True."""
+    """Percentage of scenes for which ``per_scene`` is True. ``update`` (torchmetrics' own, so its update
+    bookkeeping holds) keeps the batch's per-scene values in ``last_per_scene`` for the per-scene table."""
 
     full_state_update = False
 
@@ -26,23 +27,18 @@ class _SceneRate(Metric):
         super().__init__(**kwargs)
         self.add_state("failed", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("scenes", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.last_per_scene: Tensor | None = None
 
     def per_scene(self, *args: Tensor) -> Tensor:
         raise NotImplementedError
 
-    def add(self, failed: Tensor) -> None:
-        """Count per-scene failures [B] computed already (e.g. from ``CollisionRate.first_collision``)."""
+    def update(self, *args: Tensor) -> None:
+        self._count(self.per_scene(*args))
+
+    def _count(self, failed: Tensor) -> None:
         self.failed += failed.sum()
         self.scenes += failed.numel()
-
-    def update_per_scene(self, *args: Tensor) -> Tensor:
-        """Update and return the per-scene values [B], computed once."""
-        failed = self.per_scene(*args)
-        self.add(failed)
-        return failed
-
-    def update(self, *args: Tensor) -> None:
-        self.update_per_scene(*args)
+        self.last_per_scene = failed
 
     def compute(self) -> Tensor:
         return 100.0 * self.failed / self.scenes.clamp_min(1.0)
@@ -65,6 +61,12 @@ class CollisionRate(_SceneRate):
 
     def per_scene(self, pose: Tensor, agents: Tensor, agents_valid: Tensor, mask: Tensor) -> Tensor:
         return self.first_collision(pose, agents, agents_valid, mask) >= 0
+
+    def update(self, pose: Tensor, agents: Tensor, agents_valid: Tensor, mask: Tensor) -> None:
+        """Also keeps the first colliding frames in ``last_first_collision``: the scorer reports them, and
+        the overlap test is the costliest metric, so it runs once."""
+        self.last_first_collision = self.first_collision(pose, agents, agents_valid, mask)
+        self._count(self.last_first_collision >= 0)
 
 
 def distance_to_polyline(points: Tensor, polyline: Tensor, valid: Tensor) -> Tensor:
@@ -133,7 +135,8 @@ def second_difference(xy: Tensor, mask: Tensor, dt: float) -> tuple[Tensor, Tens
 
 
 class _StepMean(Metric):
-    """Mean of a per-frame quantity over every evaluated frame of every scene."""
+    """Mean of a per-frame quantity over every evaluated frame of every scene; ``update`` keeps the batch's
+    per-scene means in ``last_per_scene``."""
 
     full_state_update = False
 
@@ -141,6 +144,7 @@ class _StepMean(Metric):
         super().__init__(**kwargs)
         self.add_state("total", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("count", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.last_per_scene: Tensor | None = None
 
     def per_step(self, *args: Tensor) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
@@ -150,16 +154,13 @@ class _StepMean(Metric):
         value, valid = self.per_step(*args)
         return torch.where(valid, value, 0.0).sum(1) / valid.sum(1)
 
-    def update_per_scene(self, *args: Tensor) -> Tensor:
-        """Update and return each scene's mean [B], the per-frame values computed once."""
+    def update(self, *args: Tensor) -> None:
+        """Adds the frames of a batch; keeps each scene's mean [B] in ``last_per_scene``."""
         value, valid = self.per_step(*args)
         sums = torch.where(valid, value, 0.0).sum(1)
         self.total += sums.sum()
         self.count += valid.sum()
-        return sums / valid.sum(1)
-
-    def update(self, *args: Tensor) -> None:
-        self.update_per_scene(*args)
+        self.last_per_scene = sums / valid.sum(1)
 
     def compute(self) -> Tensor:
         return self.total / self.count.clamp_min(1.0)

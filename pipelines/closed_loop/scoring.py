@@ -81,13 +81,11 @@ class RolloutScorer:
     def update(self, rollout: Rollout) -> dict[str, np.ndarray]:
         """Add a rollout to the metrics; returns its per-scene values (rates as 0/1, means as values)."""
         args = self.arguments(rollout)
-        collision = self.metrics["collision"]
-        first = collision.first_collision(*args["collision"])  # the costliest metric: computed once
-        collision.add(first >= 0)
-        per_scene = {"collision": (first >= 0).double().cpu().numpy()}
+        per_scene = {}
         for name, metric in self.metrics.items():
-            if name != "collision":
-                per_scene[name] = metric.update_per_scene(*args[name]).double().cpu().numpy()
+            metric.update(*args[name])
+            per_scene[name] = metric.last_per_scene.double().cpu().numpy()
+        first = self.metrics["collision"].last_first_collision
         first = first.cpu().numpy()
         per_scene["first_collision_s"] = np.where(
             first >= 0, rollout.time_s[np.arange(len(first)), np.maximum(first, 0)], np.nan)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime
 import math
 import socket
+import warnings
 
 import numpy as np
 import pytest
@@ -139,6 +140,32 @@ def test_collision_pass_through():
     assert metric.first_collision(pose, agents, valid, mask).tolist() == [5]
     metric.update(pose, agents, valid, mask)
     assert metric.compute().item() == 100.0
+
+
+def test_compute_follows_every_update_without_warnings():
+    """compute() after a second update reflects both batches (torchmetrics caches compute() until its own
+    update bookkeeping runs), and no 'compute called before update' warning is raised."""
+    pose, agents, valid, mask = _pass_through_scene()
+    clear = valid.clone()
+    clear[:] = False  # no agent: no collision
+    both = lambda a, b: tuple(torch.cat([x, y]) for x, y in zip(a, b, strict=True))  # noqa: E731
+    hit, miss = (pose, agents, valid, mask), (pose, agents, clear, mask)
+    metric = CollisionRate(4.0, 2.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        metric.update(*both(hit, miss))
+        assert metric.compute().item() == 50.0
+        assert metric.last_per_scene.tolist() == [True, False]
+        assert metric.last_first_collision.tolist() == [5, -1]
+        metric.update(*both(hit, hit))
+        assert metric.compute().item() == 75.0
+        l2 = L2Error()
+        xy = torch.zeros(1, 4, 2, dtype=torch.float64)
+        l2.update(xy, xy + 1.0, torch.ones(1, 4, dtype=torch.bool))
+        assert l2.compute().item() == pytest.approx(math.sqrt(2))
+        l2.update(xy, xy + 3.0, torch.ones(1, 4, dtype=torch.bool))
+        assert l2.compute().item() == pytest.approx(2 * math.sqrt(2))
+        assert l2.last_per_scene.tolist() == pytest.approx([3 * math.sqrt(2)])
 
 
 def test_collision_ignores_invalid_agent_and_masked_frame():
