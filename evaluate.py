@@ -38,6 +38,7 @@ from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.config import hydra_entry
+from pipelines.errors import InputError, one_line_errors
 from pipelines.features import feature_config
 from pipelines.open_loop import constant_velocity_predictor, log_replay_predictor, model_predictor, score_open_loop
 from pipelines.scene import frames_per_future_step
@@ -64,11 +65,11 @@ def load_model(cfg: DictConfig, device: torch.device):
     """(the checkpoint's model or None for the reference policies, its input spec as a dict, its number of
     parameters) for ``cfg.policy``."""
     if cfg.policy not in POLICIES:
-        raise ValueError(f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
+        raise InputError(f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
     if cfg.policy != "physvarmix":
         return None, dataclasses.asdict(InputSpec()), 0
     if cfg.ckpt is None:
-        raise ValueError("policy=physvarmix needs ckpt=PATH (a checkpoint written by train.py)")
+        raise InputError("policy=physvarmix needs ckpt=PATH (a checkpoint written by train.py)")
     module = load_checkpoint(cfg.ckpt, device)
     model = module.model.to(device)
     return model, dict(module.hparams["inputs"]), sum(p.numel() for p in model.parameters())
@@ -90,25 +91,48 @@ def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch
     dataset = ShardWindowDataset(str(split_dir), fc, 0.0, features["lane_points"], features["crosswalk_points"],
                                  shuffle=False, seed=0, sample_stride=sample_stride, logs=logs)
     if len(dataset) == 0:
-        raise ValueError(f"{split_dir}: no window to evaluate (sample_stride {sample_stride})")
+        raise InputError(f"{split_dir}: no window to evaluate (sample_stride {sample_stride})")
     return DataLoader(dataset, batch_size=batch_size, collate_fn=default_collate)
 
 
 def training_run(ckpt: str | None) -> dict:
-    """The checkpoint's training run (train.py saves its config two levels up): its folder, seed and Table 2 row,
-    so that ``python -m pipelines.tools.tables`` can group evaluation reports by ablation row."""
+    """The checkpoint's training run (train.py saves its config two levels up): its folder, seed, dataset and
+    Table 2 row, so that ``python -m pipelines.tools.tables`` can group evaluation reports by ablation row."""
     config = Path(ckpt).parent.parent / "config_resolved.yaml" if ckpt else None
     if config is None or not config.is_file():
         return {}
     train_cfg = OmegaConf.load(config)
     return {"train_run": str(config.parent), "train_seed": train_cfg.get("seed"),
-            "ablation_row": train_cfg.get("ablation_row")}
+            "train_dataset": OmegaConf.select(train_cfg, "dataset.name"), "ablation_row": train_cfg.get("ablation_row")}
+
+
+def check_arguments(cfg: DictConfig) -> None:
+    """The arguments a user types, checked before anything runs (a negative ``num_scenes`` would slice off the
+    last scenes, an empty ``seeds`` would score nothing)."""
+    if cfg.mode not in MODES:
+        raise InputError(f"mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    if cfg.num_scenes is not None and (not isinstance(cfg.num_scenes, int) or cfg.num_scenes < 1):
+        raise InputError(f"num_scenes must be a positive integer or null (all scenes), got {cfg.num_scenes!r}")
+    if not OmegaConf.is_list(cfg.seeds) or len(cfg.seeds) == 0 or not all(isinstance(s, int) for s in cfg.seeds):
+        raise InputError(f"seeds must be a non-empty list of integers, for instance seeds=[0,1,2], got {cfg.seeds!r}")
+    for key in ("batch_scenes", "open_loop.sample_stride", "open_loop.batch_size"):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, int) or value < 1:
+            raise InputError(f"{key} must be a positive integer, got {value!r}")
+
+
+def dataset_warnings(meta: dict) -> list[str]:
+    """A checkpoint scored on another dataset than it was trained on runs (a transfer experiment is legitimate),
+    but the report says so."""
+    trained_on = meta.get("train_dataset")
+    if trained_on is not None and trained_on != meta["dataset"]:
+        return [f"the checkpoint was trained on {trained_on} and is evaluated on {meta['dataset']}"]
+    return []
 
 
 def evaluate(cfg: DictConfig) -> Path:
     """Evaluate as configured (``mode``); returns the run folder (``paths.run_dir``)."""
-    if cfg.mode not in MODES:
-        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    check_arguments(cfg)
     run_dir = Path(cfg.paths.run_dir)
     fabric = make_fabric(cfg.trainer)
     features = OmegaConf.to_container(cfg.features, resolve=True)
@@ -120,6 +144,10 @@ def evaluate(cfg: DictConfig) -> Path:
             "policy": cfg.policy, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": num_params,
             "world_size": fabric.world_size, "precision": str(fabric.strategy.precision.precision),
             **training_run(cfg.ckpt)}
+    meta["warnings"] = dataset_warnings(meta)
+    if fabric.global_rank == 0:
+        for warning in meta["warnings"]:
+            print(f"warning: {warning}", file=sys.stderr)
     if cfg.mode == "open_loop":
         _evaluate_open_loop(cfg, fabric, model, fc, features, split_dir, meta)
     else:
@@ -159,7 +187,7 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     scenes = load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes,
                          meta["logs"])
     if len(scenes) < world:
-        raise ValueError(f"{split_dir}: {len(scenes)} scenes cannot be split over {world} processes")
+        raise InputError(f"{split_dir}: {len(scenes)} scenes cannot be split over {world} processes")
     mine = scenes[rank::world]
     drivable = None
     if sim_cfg.offroad == "drivable":
@@ -259,11 +287,8 @@ def _log_wandb(cfg: DictConfig, run_dir: Path, summary: dict[str, float], figure
 
 @hydra_entry("evaluate")
 def main(cfg: DictConfig) -> None:
-    try:
+    with one_line_errors():
         run_dir = evaluate(cfg)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(1)
     print(run_dir)
 
 

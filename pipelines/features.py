@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from modules.geometry import rotate_into_frames, to_frames, wrap_to_pi
+from pipelines.errors import InputError
 from pipelines.scene import LightState, SceneArrays
 
 # The frame's goal lies this far beyond the scene's stored goal along the logged final heading: near the end of a
@@ -102,7 +103,7 @@ def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureC
     from the feature config (``conf/features``); an error if the shards' polyline resolution differs."""
     for key in ("lane_points", "crosswalk_points"):
         if features[key] != inputs[key]:
-            raise ValueError(f"the shards store {features[key]} {key} per polyline but the model expects "
+            raise InputError(f"the shards store {features[key]} {key} per polyline but the model expects "
                              f"{inputs[key]} (model.inputs.{key})")
     return FeatureConfig(
         history_frames=inputs["agent_history"], max_agents=inputs["num_agents"],
@@ -172,7 +173,7 @@ def _ego_features(scene, frames, origin, heading, cfg) -> np.ndarray:
         ego[:, 2] = 1.0
         return ego
     if cfg.ego_mode not in ("full", "position"):
-        raise ValueError(f"ego_mode must be goal, full or position, got {cfg.ego_mode!r}")
+        raise InputError(f"ego_mode must be goal, full or position, got {cfg.ego_mode!r}")
     xy = to_frames(scene.ego_xy[frames][:, None], origin, heading)[:, 0]
     ego[:, 0:2] = xy
     ego[:, 6] = 1.0

@@ -76,12 +76,14 @@ def markdown(summary: dict[str, float], meta: dict, figures: list[str],
     """Table 1's columns for this run beside the references, the secondary metrics, the timing and the figures;
     an open-loop run gets the open-loop columns."""
     seeds = f"{len(meta['seeds'])} seeds ({', '.join(map(str, meta['seeds']))}); mean ± std over seeds"
+    warnings = [f"> **Warning:** {w}." for w in meta.get("warnings", [])]
+    warnings += [""] if warnings else []
     if meta.get("mode") == "open_loop":
-        lines = [f"# Open-loop evaluation: {meta['policy']} on {meta['dataset']} / {meta['split']}", "",
+        lines = [f"# Open-loop evaluation: {meta['policy']} on {meta['dataset']} / {meta['split']}", "", *warnings,
                  f"{meta['num_windows']} unperturbed windows (every {meta['sample_stride']}th frame) x {seeds}. "
                  f"Checkpoint: `{meta['ckpt']}`.", "", *_rows(summary, meta, references, OPEN_LOOP)]
         return "\n".join(lines) + "\n"
-    lines = [f"# Closed-loop evaluation: {meta['policy']} on {meta['dataset']} / {meta['split']}", "",
+    lines = [f"# Closed-loop evaluation: {meta['policy']} on {meta['dataset']} / {meta['split']}", "", *warnings,
              f"{meta['num_scenes']} scenes x {seeds}. Checkpoint: `{meta['ckpt']}`.", "",
              *_rows(summary, meta, references, TABLE1), "",
              "| " + " | ".join(label for k, label in SECONDARY if k in summary) + " |",

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipelines.errors import InputError
 from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
 from pipelines.scene import SceneArrays
 
@@ -30,7 +31,7 @@ def load_scenes(split_dir: Path, lane_points: int, crosswalk_points: int, histor
     one step after ``history_frames`` of history; each simulated for ``horizon_frames`` (None: to its end).
     ``logs``: only the scenes of these logs (a log split), None: every scene."""
     if not (split_dir / "scenes").is_dir():
-        raise FileNotFoundError(f"no shards at {split_dir}: run `make preprocess` first")
+        raise InputError(f"no shards at {split_dir}: run `make preprocess` first")
     maps = load_maps(split_dir.parent, lane_points, crosswalk_points)
     scenes = []
     for name in part_names(split_dir):
@@ -42,6 +43,6 @@ def load_scenes(split_dir: Path, lane_points: int, crosswalk_points: int, histor
             scenes.append(EvalScene(scene_id, map_id, arrays, history_frames, end))
     scenes.sort(key=lambda s: s.scene_id)
     if not scenes:
-        raise ValueError(f"{split_dir}: no scene has more than {history_frames + 1} frames")
+        raise InputError(f"{split_dir}: no scene has more than {history_frames + 1} frames")
     return scenes if num_scenes is None else scenes[:num_scenes]
 

@@ -201,6 +201,10 @@ def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path
     (["policy=log_replay", "paths.shards_dir=/nonexistent"], "no shards at /nonexistent/lyft/validate"),
     (["policy=magic"], "policy must be one of"),
     ([], "policy=physvarmix needs ckpt=PATH"),
+    (["policy=log_replay", "num_scenes=-1"], "num_scenes must be a positive integer or null"),
+    (["policy=log_replay", "num_scenes=0"], "num_scenes must be a positive integer or null"),
+    (["policy=log_replay", "seeds=[]"], "seeds must be a non-empty list of integers"),
+    (["policy=log_replay", "batch_scenes=0"], "batch_scenes must be a positive integer"),
 ])
 def test_bad_input_gets_a_one_line_error(overrides, message, tmp_path):
     proc = subprocess.run([sys.executable, "evaluate.py", *overrides, f"hydra.run.dir={tmp_path}"], cwd=ROOT,
@@ -216,3 +220,15 @@ def test_a_corrupt_checkpoint_is_named(tmp_path):
     proc = subprocess.run([sys.executable, "evaluate.py", f"ckpt={bad}", f"hydra.run.dir={tmp_path / 'run'}"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and proc.stderr.startswith(f"error: {bad}: not a PhysVarMix checkpoint")
+
+
+def test_a_checkpoint_of_another_dataset_is_evaluated_with_a_warning(cfg_eval, checkpoint, tmp_path, capsys):
+    """Transfer is a legitimate experiment, so it runs, but the report and stderr say so."""
+    evaluate(cfg_eval(tmp_path, "nuplan", f"ckpt={checkpoint}", "num_scenes=1", "simulation.horizon_s=1.0"))
+    warning = "the checkpoint was trained on lyft and is evaluated on nuplan"
+    assert json.loads((tmp_path / "report.json").read_text())["warnings"] == [warning]
+    assert f"**Warning:** {warning}." in (tmp_path / "report.md").read_text()
+    assert f"warning: {warning}" in capsys.readouterr().err
+    same = tmp_path / "same"
+    evaluate(cfg_eval(same, "lyft", f"ckpt={checkpoint}", "num_scenes=1", "simulation.horizon_s=1.0"))
+    assert json.loads((same / "report.json").read_text())["warnings"] == []
