@@ -34,6 +34,16 @@ def _close_wandb() -> None:
         wandb.finish(exit_code=1, quiet=True)
 
 
+def print_error(err: InputError) -> int:
+    """Print ``error: <message>`` on one line, last (rank 0 only); returns the exit status 1. For entry points
+    that return a status (argparse mains); Hydra mains use ``one_line_errors``."""
+    _close_wandb()
+    if _is_first_rank():
+        message = " ".join(str(err).split())  # one line, whatever the message holds
+        print(f"error: {message}", file=sys.stderr, flush=True)
+    return 1
+
+
 @contextmanager
 def one_line_errors() -> Iterator[None]:
     """``with one_line_errors(): work()``: an ``InputError`` becomes ``error: <message>`` on stderr (rank 0
@@ -41,9 +51,4 @@ def one_line_errors() -> Iterator[None]:
     try:
         yield
     except InputError as err:
-        _close_wandb()
-        if _is_first_rank():
-            message = " ".join(str(err).split())  # one line, whatever the message holds
-            print(f"error: {message}", file=sys.stderr, flush=True)
-        sys.exit(1)
-
+        sys.exit(print_error(err))

@@ -25,6 +25,7 @@ from modules.physvarmix import PhysVarMixOutput
 from modules.ring_road.features import agent_feature_dim, agent_features
 from modules.ring_road.policy import PolicyMLP, RingPolicy
 from modules.ring_road.ring import DT
+from pipelines.errors import InputError
 
 
 def current_state(history: Tensor) -> Tensor:
@@ -59,7 +60,7 @@ class PhysVarMixRingPolicy(RingPolicy):
         self.mpc = MPCSmoother(**mpc)
         self.substeps = round(DT / self.mpc.config.dt)
         if abs(self.substeps * self.mpc.config.dt - DT) > 1e-9:
-            raise ValueError(f"mpc.dt must divide the ring-road step of {DT} s")
+            raise InputError(f"mpc.dt must divide the ring-road step of {DT} s")
         self.criterion = PhysVarMixLoss(**loss)
 
     def forward(

@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from modules.ring_road.policy import RingPolicy
 from pipelines.config import hydra_entry
+from pipelines.errors import one_line_errors
 from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories, summarize
 from pipelines.ring_road.report import discussion, write_outputs
 
@@ -92,7 +93,8 @@ def link_latest(run_dir: Path) -> None:
 @hydra_entry("ring_road/main")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    run(cfg, run_dir)
+    with one_line_errors():
+        run(cfg, run_dir)
     link_latest(run_dir)
     print(run_dir)
 

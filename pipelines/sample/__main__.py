@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from pipelines.errors import InputError, print_error
 from pipelines.sample.generate import SampleOptions, generate
 
 
@@ -31,9 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         opts, quiet = parse(argv)
         timings = generate(opts, progress=not quiet)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except InputError as err:
+        print_error(err)
+        return 2  # a usage error, as argparse's own
     print(f"sample written to {opts.out} ({', '.join(f'{k} {v:.1f}' for k, v in timings.items())})")
     return 0
 

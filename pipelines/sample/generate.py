@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipelines.errors import InputError
 from pipelines.sample.city import SimulatedCity
 from pipelines.sample.lyft_writer import write_lyft
 from pipelines.sample.nuplan_writer import write_nuplan
@@ -29,17 +30,17 @@ class SampleOptions:
     def validate(self) -> None:
         """Reject options that cannot give a sample, with one line naming the option."""
         if self.seed < 0:
-            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+            raise InputError(f"--seed must be >= 0, got {self.seed}")
         for name in ("lyft_train_scenes", "nuplan_logs", "nuplan_scenes_per_log"):
             if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+                raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.lyft_validate_scenes < 0:
-            raise ValueError(f"--lyft-validate-scenes must be >= 0, got {self.lyft_validate_scenes}")
+            raise InputError(f"--lyft-validate-scenes must be >= 0, got {self.lyft_validate_scenes}")
         total = self.lyft_train_scenes + self.lyft_validate_scenes
         if total > 1000 or self.nuplan_logs * self.nuplan_scenes_per_log > 1000:
-            raise ValueError("a sample is meant to be small: at most 1000 Lyft scenes and 1000 nuPlan scenes")
+            raise InputError("a sample is meant to be small: at most 1000 Lyft scenes and 1000 nuPlan scenes")
         if self.out.exists() and not self.out.is_dir():
-            raise ValueError(f"--out {self.out} exists and is not a directory")
+            raise InputError(f"--out {self.out} exists and is not a directory")
 
     def simulation(self) -> CitySimulationConfig:
         """Simulate just long enough for every host to drive its share of scenes and logs."""

@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from pipelines.atomic import atomic_path  # noqa: E402
+from pipelines.errors import InputError, one_line_errors  # noqa: E402
 
 PANELS = (("val/ade", "val ADE (m)"), ("val/min_ade", "val minADE (m)"), ("val/loss", "val loss"))
 
@@ -22,7 +23,7 @@ def validation_curves(run_dir: Path) -> pd.DataFrame:
     """One row per validation of the run: its step and every val/ column."""
     logs = sorted(run_dir.glob("csv/version_*/metrics.csv"))
     if not logs:
-        raise FileNotFoundError(f"{run_dir}: no csv/version_*/metrics.csv (train with logger=csv)")
+        raise InputError(f"{run_dir}: no csv/version_*/metrics.csv (train with logger=csv)")
     metrics = pd.read_csv(logs[-1])
     return metrics.dropna(subset=["val/ade"])[["step", *[c for c in metrics.columns if c.startswith("val/")]]]
 
@@ -58,10 +59,8 @@ def main() -> None:
     for spec in args.runs:
         path, _, label = spec.partition("=")
         runs[label or Path(path).name] = Path(path)
-    try:
+    with one_line_errors():
         plot_curves(runs, args.out, args.reference_ade)
-    except FileNotFoundError as err:
-        raise SystemExit(f"error: {err}") from None
     print(args.out)
 
 

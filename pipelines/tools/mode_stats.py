@@ -17,6 +17,7 @@ from omegaconf import OmegaConf
 
 from modules.lightning_module import load_checkpoint
 from modules.metrics.open_loop import OpenLoopMetrics
+from pipelines.errors import InputError, one_line_errors
 from pipelines.open_loop import constant_velocity_predictor
 
 
@@ -24,10 +25,10 @@ from pipelines.open_loop import constant_velocity_predictor
 def mode_stats(ckpt: Path, batches: int) -> dict[str, object]:
     """The statistics over the first ``batches`` validation batches of the checkpoint's training run."""
     if not ckpt.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {ckpt}")
+        raise InputError(f"checkpoint not found: {ckpt}")
     config = ckpt.parent.parent / "config_resolved.yaml"
     if not config.is_file():
-        raise FileNotFoundError(f"{config}: the checkpoint's training config is missing (train.py writes it)")
+        raise InputError(f"{config}: the checkpoint's training config is missing (train.py writes it)")
     cfg = OmegaConf.load(config)
     datamodule = instantiate(cfg.datamodule, _convert_="all")
     model = load_checkpoint(ckpt).model.eval()
@@ -64,10 +65,8 @@ def main() -> None:
     parser.add_argument("ckpt", type=Path, help="a train.py checkpoint (its run's config_resolved.yaml beside)")
     parser.add_argument("--batches", type=int, default=10, help="validation batches to read (default 10)")
     args = parser.parse_args()
-    try:
+    with one_line_errors():
         print(json.dumps(mode_stats(args.ckpt, args.batches)))
-    except (FileNotFoundError, ValueError) as err:
-        raise SystemExit(f"error: {err}") from None
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from pipelines.config import CONF_DIR
+from pipelines.errors import InputError, print_error
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
 FOOTPRINTS = sorted(p.stem for p in (CONF_DIR / "footprint").glob("*.yaml"))
@@ -38,18 +39,18 @@ def chosen_scenes(split: Path, args: argparse.Namespace) -> list[str]:
     frames = dict(sorted(zip(table["scene_id"], table["num_frames"], strict=True)))
     if args.scene_ids is None:
         if args.scenes < 1:
-            raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
+            raise InputError(f"--scenes must be >= 1, got {args.scenes}")
         wanted = list(frames)[: args.scenes]
     else:
         wanted = list(dict.fromkeys(args.scene_ids))
         unknown = [s for s in wanted if s not in frames]
         if unknown:
-            raise ValueError(f"unknown scene id {unknown[0]!r} in {split} (it has {len(frames)} scenes, "
+            raise InputError(f"unknown scene id {unknown[0]!r} in {split} (it has {len(frames)} scenes, "
                              f"{next(iter(frames))} .. {next(reversed(frames))})")
     for scene_id in wanted:
         bad = [t for t in args.frames if not 0 <= t < frames[scene_id]]
         if bad:
-            raise ValueError(f"frame {bad[0]} is out of range for scene {scene_id} in {split} "
+            raise InputError(f"frame {bad[0]} is out of range for scene {scene_id} in {split} "
                              f"(it has {frames[scene_id]} frames)")
     return wanted
 
@@ -59,7 +60,7 @@ def render(args: argparse.Namespace) -> list[Path]:
     split = args.shards
     manifest = split / "manifest.json"
     if not (split / "scenes").is_dir() or not manifest.is_file():
-        raise FileNotFoundError(f"no shards at {split}: run `make preprocess` first")
+        raise InputError(f"no shards at {split}: run `make preprocess` first")
     info = json.loads(manifest.read_text())
     wanted = chosen_scenes(split, args)
     # Imported once the input is checked: torch and the metrics take seconds to load, a bad input none.
@@ -103,9 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     try:
         paths = render(args)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except InputError as err:
+        return print_error(err)
     for path in paths:
         print(path)
     return 0
