@@ -12,6 +12,7 @@ validation windows, into report.json and report.md.
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
 from pipelines.closed_loop.policy import Policy
 from pipelines.closed_loop.reactive import IDMConfig
-from pipelines.closed_loop.report import rollout_table, summarise, write_report, write_rollouts
+from pipelines.closed_loop.report import rollout_table, summarise, summary_line, write_report, write_rollouts
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
@@ -278,7 +279,9 @@ def _render(run_dir: Path, cfg: DictConfig, kept, footprint: EgoFootprint) -> li
 
 def _log_wandb(cfg: DictConfig, run_dir: Path, summary: dict[str, float], figures: list[str]) -> None:
     run = wandb.init(project=cfg.wandb.project, entity=cfg.wandb.entity, mode=cfg.wandb.mode, dir=str(run_dir),
-                     job_type="evaluate", config=OmegaConf.to_container(cfg, resolve=True))
+                     job_type="evaluate", config=OmegaConf.to_container(cfg, resolve=True),
+                     settings=wandb.Settings(silent=True))  # its two dozen console lines become ours, one
+    print(f"wandb: {cfg.wandb.mode} run {run.id} in {run_dir / 'wandb'}", file=sys.stderr)
     run.log({f"closed_loop/{k}": v for k, v in summary.items()})
     run.log({f"figures/{Path(f).stem}": wandb.Image(str(run_dir / f)) if f.endswith(".png")
              else wandb.Video(str(run_dir / f)) for f in figures})
@@ -289,7 +292,10 @@ def _log_wandb(cfg: DictConfig, run_dir: Path, summary: dict[str, float], figure
 def main(cfg: DictConfig) -> None:
     with one_line_errors():
         run_dir = evaluate(cfg)
-    print(run_dir)
+    report = Path(run_dir) / "report.json"
+    if report.is_file():  # rank 0 wrote it
+        print(summary_line(json.loads(report.read_text())))
+        print(run_dir)
 
 
 if __name__ == "__main__":

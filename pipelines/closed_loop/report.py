@@ -95,6 +95,18 @@ def markdown(summary: dict[str, float], meta: dict, figures: list[str],
     return "\n".join(lines) + "\n"
 
 
+def summary_line(report: dict) -> str:
+    """One line for the terminal: the run's Table 1 (or open-loop) columns, and the first reference's."""
+    columns = OPEN_LOOP if report.get("mode") == "open_loop" else TABLE1
+    def values(summary: dict) -> str:
+        return ", ".join(f"{label} {summary[key]:.2f}" for key, label in columns if key in summary)
+    where = f"{report['mode']} {report['dataset']}/{report['split']}, {len(report['seeds'])} seed(s)"
+    line = f"{report['policy']} ({where}): {values(report)}"
+    for name, ref in list(report.get("references", {}).items())[:1]:
+        line += f" | {name}: {values(ref)}"
+    return line
+
+
 def write_report(run_dir: Path, summary: dict[str, float], meta: dict, per_scene: pd.DataFrame | None,
                  figures: list[str], references: dict[str, dict[str, float]] | None = None) -> None:
     """report.json holds the reference policies' summaries under ``references``."""
