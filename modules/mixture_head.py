@@ -75,6 +75,14 @@ def anchor_trajectory(x0: Tensor, steps: int, step_s: float, kind: str) -> Tenso
     return torch.stack([x, y, psi.expand_as(x)], dim=-1)
 
 
+def state_features(x0: Tensor) -> Tensor:
+    """[N, 7] of the MPC state x0 [N, 9] for the head's state input: position (m / 10), heading as cos / sin,
+    velocity along / across the heading (m/s / 10), yaw rate (rad/s) and acceleration along it (m/s^2 / 3),
+    each scaled to about unit size for the MLP's first linear layer."""
+    return torch.stack([x0[:, 0] / 10, x0[:, 1] / 10, torch.cos(x0[:, 2]), torch.sin(x0[:, 2]), x0[:, 3] / 10,
+                        x0[:, 5], x0[:, 6] / 3], dim=-1)
+
+
 class VariationalMixtureHead(nn.Module):
     def __init__(
         self,
@@ -89,11 +97,14 @@ class VariationalMixtureHead(nn.Module):
         anchor_at: str = "state",
         output_scale: tuple[float, ...] | None = None,
         step_s: float = 0.2,
+        state_input: bool = False,
     ) -> None:
         """``output_scale`` (one per action dimension, default 1) multiplies the mean read-out and shifts the
         log-variance read-out by 2 log(scale), so unit-sized network outputs mean scale-sized offsets;
         with an anchor other than ``none`` the offsets are along / across the current heading around it, and
-        the anchor starts at the ego's current position (``anchor_at: state``) or at the frame's origin."""
+        the anchor starts at the ego's current position (``anchor_at: state``) or at the frame's origin.
+        ``state_input`` adds an embedding of the MPC's initial state x0 to the context (not in the paper: the
+        goal-only ego input leaves the network blind to the ego's heading and speed; docs/learning.md)."""
         super().__init__()
         if anchor not in ANCHORS:
             raise ValueError(f"head.anchor must be one of {ANCHORS}, got {anchor!r}")
@@ -110,6 +121,7 @@ class VariationalMixtureHead(nn.Module):
         self.mu = nn.Linear(d_model, size)
         self.log_var = nn.Linear(d_model, size)
         self.pi = MLP(d_model, d_model, num_modes)
+        self.state = MLP(7, d_model, d_model) if state_input else None
         self.latent = (
             LatentTrajectory(d_model, latent_dim, future_steps, num_modes * act_dim, log_var_max)
             if latent
@@ -122,6 +134,10 @@ class VariationalMixtureHead(nn.Module):
         """h [N, d] (and the current MPC state x0 [N, 9] when anchored) -> mixture parameters, float32 whatever
         the autocast dtype (sampling, MPC and the losses take them from here)."""
         modes, steps, act = self.shape
+        if self.state is not None:
+            if x0 is None:
+                raise ValueError("head.state_input needs the current state x0")
+            h = h + self.state(state_features(x0).to(h.dtype))
         mu = float32(self.mu(h)).view(-1, *self.shape)
         if self.latent is not None:
             offsets = self.latent(h, generator).view(-1, steps, modes, act).transpose(1, 2)

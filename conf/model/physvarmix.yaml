@@ -48,6 +48,7 @@ head:  # modules.mixture_head.VariationalMixtureHead
   anchor: constant_velocity  # none (the paper) | pose | constant_velocity
   anchor_at: state  # state (the ego) | origin (the perturbed frame's origin: measured worse, docs/learning.md)
   output_scale: [2.0, 2.0, 0.2]
+  state_input: false  # true: an embedding of the MPC's x0 is added to the context (not in the paper; docs/learning.md)
 
 nms:  # modules.physics.TrajectorySampler
   enabled: true  # false: Table 2 "w/o NMS Sampling" (the K mode means)
