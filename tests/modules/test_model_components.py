@@ -167,6 +167,25 @@ def test_head_shapes_clamp_and_latent_sampling() -> None:
     assert plain.latent is None and plain(h).mu.shape == (4, 6, 15, 3)
 
 
+def test_head_state_input_embeds_x0_into_the_context() -> None:
+    """With state_input the means depend on x0 even without an anchor (and x0's embedding gets gradients);
+    without it, x0 only enters through the anchor."""
+    h = torch.randn(4, 32, generator=generator())
+    x0 = torch.zeros(4, 9)
+    turned = x0.clone()
+    turned[:, 2], turned[:, 3] = 0.5, 8.0  # another heading and speed
+    for state_input in (False, True):
+        torch.manual_seed(0)
+        head = VariationalMixtureHead(32, future_steps=15, latent=False, state_input=state_input).eval()
+        changed = not torch.equal(head(h, x0=x0).mu, head(h, x0=turned).mu)
+        assert changed == state_input
+    head.train()
+    head(h, x0=turned).mu.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.state.parameters())
+    with pytest.raises(ValueError, match="state_input needs the current state x0"):
+        head(h)
+
+
 # --- losses ------------------------------------------------------------------------------------------------
 def test_kl_is_zero_for_uniform_and_matches_definition() -> None:
     rows = torch.ones(3, dtype=torch.bool)
