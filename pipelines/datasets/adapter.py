@@ -14,6 +14,7 @@ from importlib import import_module
 from pathlib import Path
 from typing import Protocol
 
+from pipelines.errors import InputError
 from pipelines.scene import MapRecord, SceneRecord
 
 MAP_SPLIT = "maps"
@@ -22,7 +23,7 @@ ADAPTERS = {"lyft": "pipelines.datasets.lyft.dataset:LyftDataset",
             "nuplan": "pipelines.datasets.nuplan.dataset:NuplanDataset"}
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """A scene that cannot be converted; the message is the one-line reason recorded in the manifest."""
 
 
@@ -43,7 +44,8 @@ class DatasetAdapter(Protocol):
 
     def plan(self) -> tuple[list[Unit], list[tuple[str, str, str]]]:
         """Units (maps first, then scene units of every configured split) and (split, source, reason) for
-        sources that cannot be used."""
+        sources that cannot be used. A ``MAP_SPLIT`` entry is a note, not a failure: a map converted empty
+        under ``allow_missing_map`` (recorded in the maps manifest, never raised under ``on_error=raise``)."""
         ...
 
     def load_map(self, map_id: str) -> MapRecord:
@@ -63,7 +65,7 @@ def make_adapter(cfg: dict, features: dict) -> DatasetAdapter:
     """The adapter of the dataset config ``cfg`` (its ``name`` picks it from ``ADAPTERS``)."""
     name = cfg["name"]
     if name not in ADAPTERS:
-        raise ValueError(f"unknown dataset '{name}' (expected {' or '.join(ADAPTERS)})")
+        raise InputError(f"dataset.name: unknown dataset '{name}' (expected {' or '.join(ADAPTERS)})")
     module, cls = ADAPTERS[name].split(":")
     return getattr(import_module(module), cls)(cfg, features)
 

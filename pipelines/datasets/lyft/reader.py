@@ -67,7 +67,10 @@ class LyftZarr:
         scenes = self.group[schema.SCENES]
         if scenes.shape[0] == 0:
             return []
-        first_frames = scenes.get_basic_selection(slice(None), fields="frame_index_interval")[:, 0]
+        try:
+            first_frames = scenes.get_basic_selection(slice(None), fields="frame_index_interval")[:, 0]
+        except Exception as err:  # noqa: BLE001 - a corrupt chunk: zarr and its codecs raise several types
+            raise ValueError(f"{self.path}: unreadable scenes array ({type(err).__name__}: {err})"[:300]) from None
         chunk = self.group[schema.FRAMES].chunks[0]
         keys = first_frames // chunk
         edges = np.flatnonzero(np.diff(keys)) + 1

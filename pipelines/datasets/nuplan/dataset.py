@@ -10,6 +10,7 @@ from pathlib import Path
 from pipelines.datasets.adapter import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.datasets.nuplan.map_reader import read_map, resolve_map
 from pipelines.datasets.nuplan.reader import read_log
+from pipelines.errors import InputError
 from pipelines.scene import MapRecord, SceneRecord, min_scene_frames
 
 log = logging.getLogger(__name__)
@@ -60,21 +61,27 @@ class NuplanDataset:
                 except ValueError as err:
                     problems.append((split, str(path), str(err)))
                     continue
-                maps.setdefault(map_name, self._map_path(map_name))
+                if map_name not in maps:
+                    maps[map_name] = self._map_path(map_name, problems)
                 log_units.append(Unit(f"{split}-{path.stem}", split, str(path), quick_fingerprint(path),
                                       (map_name,)))
         map_units = [Unit(f"map-{name}", MAP_SPLIT, str(p or ""), quick_fingerprint(p) if p else "missing",
                           (name,)) for name, p in sorted(maps.items())]
         return map_units + log_units, problems
 
-    def _map_path(self, map_name: str) -> Path | None:
+    def _map_path(self, map_name: str, problems: list[tuple[str, str, str]]) -> Path | None:
+        """The map's file; None (a warning and a record in ``problems``) when it is missing and allowed."""
         try:
             return resolve_map(self.maps_root, map_name)
         except ValueError as err:
+            reason = (f"maps root {self.maps_root} does not exist (dataset.maps_root)"
+                      if not self.maps_root.is_dir() else str(err))
             if not self.cfg.get("allow_missing_map", False):
-                raise ValueError(f"missing map: {err} (set dataset.allow_missing_map=true to convert "
+                raise InputError(f"missing map: {reason} (set dataset.allow_missing_map=true to convert "
                                  "without map polylines)") from None
-            log.warning("%s: converting with empty map polylines", err)
+            log.warning("%s: converting map '%s' with empty map polylines", reason, map_name)
+            problems.append((MAP_SPLIT, map_name, f"{reason}: map '{map_name}' converted with empty map polylines "
+                             "(dataset.allow_missing_map=true)"))
             return None
 
     def load_map(self, map_id: str) -> MapRecord:
