@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import lru_cache
@@ -19,8 +21,9 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from pipelines.atomic import write_text_atomic
+from pipelines.atomic import remove_path, write_text_atomic
 from pipelines.datasets.adapter import MAP_SPLIT, DatasetAdapter, Unit, make_adapter, quick_fingerprint
+from pipelines.errors import InputError
 from pipelines.preprocess.shards import (
     MAP_TABLES,
     SCENE_TABLES,
@@ -34,8 +37,40 @@ from pipelines.preprocess.units import UnitResult, content_hash
 log = logging.getLogger("preprocess")
 
 
-class ConversionError(RuntimeError):
+class ConversionError(InputError):
     """An expected bad-input problem under ``on_error=raise``: reported as one line, no traceback."""
+
+
+# a plain name: no path separator, not '.', '..' or hidden, not empty; '_' starts the driver's own entries
+_PLAIN_NAME = re.compile(r"[^/\\\x00._][^/\\\x00]*")
+
+
+def check_name(setting: str, value) -> None:
+    """A config value used as one path component under ``out_dir`` must be a plain name, not a path."""
+    if not (isinstance(value, str) and _PLAIN_NAME.fullmatch(value)):
+        raise InputError(f"{setting}: {value!r} is not a plain name (a name, not a path: no '/' or '\\', "
+                         "not empty, not starting with '.' or '_')")
+
+
+def check_names(dataset_cfg: dict) -> None:
+    """The dataset name and its split names (folders of ``<out_dir>/<dataset>/``), before anything is written."""
+    check_name("dataset.name", dataset_cfg.get("name"))
+    splits = dataset_cfg.get("splits")
+    if not isinstance(splits, list) or not splits:
+        raise InputError(f"dataset.splits: expected a non-empty list of split names, got {splits!r}")
+    for split in splits:
+        check_name("dataset.splits", split)
+        if split == MAP_SPLIT:
+            raise InputError(f"dataset.splits: '{MAP_SPLIT}' is reserved for the maps (<out_dir>/<dataset>/maps)")
+
+
+def tables_of(split: str) -> tuple[str, ...]:
+    return MAP_TABLES if split == MAP_SPLIT else SCENE_TABLES
+
+
+def part_file(key: str) -> str:
+    """The file name of a unit's part in each of its split's tables (listed in the manifest's ``parts``)."""
+    return f"part-{key}.parquet"
 
 
 def config_hash(dataset_cfg: dict, features: dict) -> str:
@@ -45,7 +80,7 @@ def config_hash(dataset_cfg: dict, features: dict) -> str:
 
 
 def part_path(out: Path, unit: Unit, table: str) -> Path:
-    return out / unit.split / table / f"part-{unit.key}.parquet"
+    return out / unit.split / table / part_file(unit.key)
 
 
 def record_path(out: Path, key: str) -> Path:
@@ -72,9 +107,12 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
     except ValueError as err:  # a source-level problem: the whole unit is skipped with its reason
         result.skipped = [(unit.source, str(err))]
         tables = {}
-    for name, table in tables.items():
-        write_parquet(table, part_path(out_dir, unit, name))
-        result.rows[name] = table.num_rows
+    for name in tables_of(unit.split):
+        if name in tables:
+            write_parquet(tables[name], part_path(out_dir, unit, name))
+            result.rows[name] = tables[name].num_rows
+        else:  # nothing converted this time: a part left by an earlier conversion of the unit must go
+            remove_path(part_path(out_dir, unit, name))
     path = record_path(out_dir, unit.key)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, result.to_json())
@@ -86,7 +124,9 @@ def _done(out: Path, unit: Unit, fingerprint: str) -> UnitResult | None:
     if not path.is_file():
         return None
     result = UnitResult.from_json(path.read_text())
-    return result if result.fingerprint == fingerprint else None
+    if result.fingerprint != fingerprint or not all(part_path(out, unit, t).is_file() for t in result.rows):
+        return None  # a changed source or configuration, or a part removed since: convert it again
+    return result
 
 
 def run(cfg: DictConfig) -> int:
@@ -95,14 +135,19 @@ def run(cfg: DictConfig) -> int:
     features = OmegaConf.to_container(cfg.features, resolve=True)
     raise_on_error = cfg.on_error == "raise"
     if cfg.on_error not in ("skip", "raise"):
-        raise ValueError(f"on_error must be skip or raise, got {cfg.on_error}")
+        raise InputError(f"on_error must be skip or raise, got {cfg.on_error}")
     if not (0 <= cfg.shard_index < cfg.num_shards):
-        raise ValueError(f"shard_index {cfg.shard_index} outside [0, num_shards={cfg.num_shards})")
+        raise InputError(f"shard_index {cfg.shard_index} outside [0, num_shards={cfg.num_shards})")
+    check_names(dataset_cfg)
     dataset: DatasetAdapter = make_adapter(dataset_cfg, features)
     out = Path(cfg.out_dir) / dataset.name
     units, problems = dataset.plan()
-    if problems and raise_on_error:
-        raise ConversionError(problems[0][2])
+    for unit in units:
+        check_name(f"the unit of {unit.source}", unit.key)
+    failures = [p for p in problems if p[0] != MAP_SPLIT]  # MAP_SPLIT entries are notes (allow_missing_map)
+    if failures and raise_on_error:
+        raise ConversionError(failures[0][2])
+    writable_out_dir(out, cfg.out_dir)
     chash = config_hash(dataset_cfg, features)
     mine = [u for i, u in enumerate(units) if i % cfg.num_shards == cfg.shard_index]
     results = {}
@@ -117,8 +162,23 @@ def run(cfg: DictConfig) -> int:
     log.info("%s: %d units in this shard, %d already converted, %d to do", dataset.name, len(mine),
              len(results), len(pending))
     _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_error)
-    write_manifests(out, dataset, units, problems, dataset_cfg, features)
-    return _summarise(dataset.name, results, problems, out)
+    lost = write_manifests(out, dataset, units, problems, dataset_cfg, features)
+    status = _summarise(dataset.name, results, problems, out)
+    if lost:
+        raise InputError("; ".join(f"split '{split}' lost, nothing of it converted ({reason}): see "
+                                   f"{out / split / 'manifest.json'}" for split, reason in lost.items()))
+    return status
+
+
+def writable_out_dir(out: Path, setting: str) -> None:
+    """Create ``out`` and check a file can be written in it, so a read-only or impossible out_dir is one line."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as err:
+        raise InputError(f"out_dir={setting}: cannot write under {out} "
+                         f"({err.strerror or type(err).__name__})") from None
 
 
 def _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_error) -> None:
@@ -171,13 +231,22 @@ def _source_hashes(out: Path, paths: list[Path]) -> list[dict]:
 
 
 def write_manifests(out: Path, dataset: DatasetAdapter, units: list[Unit], problems, dataset_cfg: dict,
-                    features: dict) -> None:
-    """One manifest per split (and one for the maps), from every completion record present."""
+                    features: dict) -> dict[str, str]:
+    """One manifest per split (and one for the maps), from every completion record present; removes the part
+    files the manifest does not list. Returns {split: reason} for the lost splits (docs/failure-modes.md)."""
+    chash = config_hash(dataset_cfg, features)
+    lost = {}
     for split in sorted({u.split for u in units} | set(dataset_cfg.get("splits", []))):
         planned = [u for u in units if u.split == split]
-        records = [UnitResult.from_json(record_path(out, u.key).read_text())
-                   for u in planned if record_path(out, u.key).is_file()]
-        tables = MAP_TABLES if split == MAP_SPLIT else SCENE_TABLES
+        recorded = {u.key: UnitResult.from_json(record_path(out, u.key).read_text())
+                    for u in planned if record_path(out, u.key).is_file()}
+        records = list(recorded.values())
+        skipped = sorted([list(s) for r in records for s in r.skipped]
+                         + [[source, reason] for where, source, reason in problems if where == split])
+        frames = sum(r.frames for r in records)
+        if split != MAP_SPLIT and len(records) == len(planned) and frames == 0:
+            lost[split] = (skipped[0][1] if skipped else "no input planned" if not planned else "no frames")
+        parts = sorted(part_file(r.key) for r in records if r.rows)
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "dataset": dataset.name,
@@ -185,14 +254,30 @@ def write_manifests(out: Path, dataset: DatasetAdapter, units: list[Unit], probl
             "config": {"dataset": dataset_cfg, "features": features},
             "sources": _source_hashes(out, dataset.sources(split)),
             "units": {"planned": len(planned), "converted": len(records)},
-            "complete": len(records) == len(planned),
-            "frames": sum(r.frames for r in records),
-            "rows": {t: sum(r.rows.get(t, 0) for r in records) for t in tables},
-            "skipped": sorted([list(s) for r in records for s in r.skipped]
-                              + [[source, reason] for where, source, reason in problems if where == split]),
+            "complete": len(records) == len(planned) and split not in lost,
+            "lost": lost.get(split),
+            "frames": frames,
+            "rows": {t: sum(r.rows.get(t, 0) for r in records) for t in tables_of(split)},
+            "parts": parts,
+            "skipped": skipped,
         }
+        # a unit whose record is current is not being converted anywhere: its unlisted parts can go too
+        in_progress = {part_file(u.key) for u in planned
+                       if u.key not in recorded or recorded[u.key].fingerprint != f"{u.fingerprint}:{chash}"}
+        _remove_unlisted_parts(out / split, tables_of(split), set(parts) | in_progress)
         (out / split).mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / split / "manifest.json", json.dumps(manifest, sort_keys=True, indent=1))
+    return lost
+
+
+def _remove_unlisted_parts(split_dir: Path, tables: tuple[str, ...], keep: set[str]) -> None:
+    """Part files of units no longer planned (a source removed or unusable) or that converted nothing: what
+    lies on disk is what the manifest lists (and, while other shards run, the parts they are writing)."""
+    for table in tables:
+        for path in (split_dir / table).glob("part-*.parquet"):
+            if path.name not in keep:
+                log.info("removing %s: not in the manifest", path)
+                path.unlink()
 
 
 def _summarise(name: str, results: dict[str, UnitResult], problems, out: Path) -> int:

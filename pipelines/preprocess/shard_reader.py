@@ -2,17 +2,24 @@
 
 Part files of the four scene tables share their name (one unit each), so a part is read as four small
 Parquet files and split into scenes by their (sorted) scene ids: memory stays bounded by one unit.
+The parts read are those the split's ``manifest.json`` lists (``part_names``), never whatever else lies in
+the folders: every reader of the shards goes through it.
 """
 
 from __future__ import annotations
 
+import json
+import re
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipelines.errors import InputError
 from pipelines.features import index_scene
+from pipelines.preprocess.shards import MAP_TABLES, SCENE_TABLES, SCHEMAS
 from pipelines.scene import MapArrays, SceneArrays
 
 
@@ -22,9 +29,11 @@ def _points(column, width: int) -> np.ndarray:
 
 
 def load_maps(dataset_dir: Path, lane_points: int, crosswalk_points: int) -> dict[str, MapArrays]:
-    """Every map of a converted dataset (``<dataset_dir>/maps``), keyed by map id."""
-    lanes = pq.read_table(dataset_dir / "maps" / "lanes")
-    crosswalks = pq.read_table(dataset_dir / "maps" / "crosswalks")
+    """Every map of a converted dataset (``<dataset_dir>/maps``, the parts its manifest lists), keyed by map id."""
+    maps_dir = Path(dataset_dir) / "maps"
+    names = part_names(maps_dir, MAP_TABLES)
+    lanes, crosswalks = (pa.concat_tables([SCHEMAS[t].empty_table()] + [pq.read_table(maps_dir / t / n)
+                                                                        for n in names]) for t in MAP_TABLES)
     out = {}
     lane_maps = lanes.column("map_id").to_numpy(zero_copy_only=False)
     cw_maps = crosswalks.column("map_id").to_numpy(zero_copy_only=False)
@@ -41,8 +50,40 @@ def load_maps(dataset_dir: Path, lane_points: int, crosswalk_points: int) -> dic
     return out
 
 
-def part_names(split_dir: Path) -> list[str]:
-    return sorted(p.name for p in (split_dir / "frames").glob("part-*.parquet"))
+_PART_NAME = re.compile(r"part-[^/\\\x00]+\.parquet")
+
+
+def read_manifest(split_dir: Path) -> dict:
+    """A split's ``manifest.json`` (docs/shards.md); a missing, unreadable, old or lost one is an InputError."""
+    path = Path(split_dir) / "manifest.json"
+    if not path.is_file():
+        raise InputError(f"no shards at {split_dir}: no manifest.json (run `make preprocess` first)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: unreadable manifest ({type(err).__name__}: {err})") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("parts"), list):
+        raise InputError(f"{path}: the manifest lists no part files (written before they were listed): rerun "
+                         "`make preprocess`, which resumes and rewrites the manifests")
+    if manifest.get("lost"):
+        raise InputError(f"{split_dir}: preprocessing lost this split ({manifest['lost']}); fix the source "
+                         "and rerun `make preprocess`")
+    return manifest
+
+
+def part_names(split_dir: Path, tables: Sequence[str] = SCENE_TABLES) -> list[str]:
+    """The part files the split's manifest lists, each checked present in every one of ``tables``: the one list
+    of parts every reader uses (a part on disk the manifest does not list is not read)."""
+    split_dir = Path(split_dir)
+    names = [str(n) for n in read_manifest(split_dir)["parts"]]
+    for name in names:
+        if not _PART_NAME.fullmatch(name):
+            raise InputError(f"{split_dir / 'manifest.json'}: {name!r} is not a part file name")
+        for table in tables:
+            if not (split_dir / table / name).is_file():
+                raise InputError(f"{split_dir / table / name}: listed in {split_dir / 'manifest.json'} but "
+                                 "missing (rerun `make preprocess`)")
+    return names
 
 
 def read_part(split_dir: Path, name: str, maps: dict[str, MapArrays],

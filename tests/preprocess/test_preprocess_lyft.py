@@ -17,7 +17,10 @@ import pytest
 import zarr
 from preprocess_helpers import preprocess_config, tree_digest
 
+from datamodules.shard_dataset import SampleIndex
+from pipelines.errors import InputError
 from pipelines.preprocess.driver import ConversionError, run
+from pipelines.preprocess.shard_reader import part_names
 from pipelines.sample.generate import SampleOptions, generate
 from pipelines.sample.lyft_writer import EPOCH_NS
 from pipelines.sample.road_network import build_road_map
@@ -134,13 +137,16 @@ def _copy_lyft(sample: Path, tmp_path: Path) -> Path:
 
 
 def test_corrupt_chunk_skips_only_its_scenes(small_sample, tmp_path):
+    """Every scene of validate touches the chunk: validate is lost (an error), train is still converted."""
     root = _copy_lyft(small_sample, tmp_path)
     chunk = root / "scenes/validate.zarr/agents/0"
     chunk.write_bytes(chunk.read_bytes()[:100])  # truncated
     cfg = preprocess_config("dataset=lyft", f"dataset.root={root}", f"out_dir={tmp_path / 'out'}")
-    assert run(cfg) == 0
+    with pytest.raises(InputError, match="split 'validate' lost"):
+        run(cfg)
     manifest = json.loads((tmp_path / "out/lyft/validate/manifest.json").read_text())
     assert manifest["frames"] == 0 and len(manifest["skipped"]) == 2
+    assert not manifest["complete"] and "unreadable" in manifest["lost"]
     assert all("validate.zarr" in reason and "unreadable" in reason for _, reason in manifest["skipped"])
     assert json.loads((tmp_path / "out/lyft/train/manifest.json").read_text())["frames"] > 0
     with pytest.raises(ConversionError, match="unreadable"):
@@ -155,9 +161,13 @@ def test_wrong_dtype_is_reported_with_the_file(small_sample, tmp_path):
     meta["dtype"] = [f if f[0] != "timestamp" else ["timestamp", "<i4"] for f in meta["dtype"]]
     meta_path.write_text(json.dumps(meta))
     cfg = preprocess_config("dataset=lyft", f"dataset.root={root}", f"out_dir={tmp_path / 'out'}")
-    assert run(cfg) == 0  # validate still converts
-    skipped = json.loads((tmp_path / "out/lyft/train/manifest.json").read_text())["skipped"]
+    with pytest.raises(InputError, match="split 'train' lost.*train.zarr.*dtype"):
+        run(cfg)  # a whole split lost is a failure, not a success
+    manifest = json.loads((tmp_path / "out/lyft/train/manifest.json").read_text())
+    assert not manifest["complete"] and "dtype" in manifest["lost"] and manifest["parts"] == []
+    skipped = manifest["skipped"]
     assert len(skipped) == 1 and "train.zarr" in skipped[0][1] and "dtype" in skipped[0][1]
+    assert json.loads((tmp_path / "out/lyft/validate/manifest.json").read_text())["frames"] > 0  # still converts
 
 
 def test_nan_poses_and_short_scenes_are_skipped(small_sample, tmp_path):
@@ -173,7 +183,8 @@ def test_nan_poses_and_short_scenes_are_skipped(small_sample, tmp_path):
     assert [s[0] for s in skipped] == ["train/000001"] and "NaN or inf" in skipped[0][1]
     cfg = preprocess_config("dataset=lyft", f"dataset.root={root}", f"out_dir={tmp_path / 'short'}",
                             "features.history_frames=400")
-    assert run(cfg) == 1  # nothing could be converted
+    with pytest.raises(InputError, match="split 'train' lost.*split 'validate' lost"):
+        run(cfg)  # nothing could be converted
     skipped = json.loads((tmp_path / "short/lyft/validate/manifest.json").read_text())["skipped"]
     assert skipped and all("fewer than history + future" in reason for _, reason in skipped)
 
@@ -187,6 +198,9 @@ def test_missing_map(small_sample, tmp_path):
     assert run(cfg) == 0
     assert len(pd.read_parquet(tmp_path / "b/lyft/maps/lanes")) == 0
     assert len(pd.read_parquet(tmp_path / "b/lyft/train/frames")) > 0
+    skipped = json.loads((tmp_path / "b/lyft/maps/manifest.json").read_text())["skipped"]
+    assert skipped == [[str(missing), f"{missing}: no semantic map (dataset.allow_missing_map=true: converted "
+                                      "with empty map polylines)"]]  # said and recorded, not silent
 
 
 def test_command_line_errors_are_one_line(small_sample, tmp_path):
@@ -197,3 +211,42 @@ def test_command_line_errors_are_one_line(small_sample, tmp_path):
     assert proc.returncode == 1
     assert "Traceback" not in proc.stderr
     assert f"error: missing map: no semantic map at {tmp_path / 'x.pb'}" in proc.stderr
+
+
+def reader_frames(split_dir: Path) -> int:
+    """Frames the training reader sees in a split."""
+    return sum(sum(part) for part in SampleIndex.scan(split_dir).frames)
+
+
+def test_a_split_gone_bad_is_not_read_from_its_old_parts(small_sample, tmp_path):
+    """Convert, then a frames chunk of validate goes bad and preprocessing is rerun: validate is lost (an
+    error, recorded), its old parts are removed and no reader reads them; train is unchanged."""
+    root = _copy_lyft(small_sample, tmp_path)
+    cfg = preprocess_config("dataset=lyft", f"dataset.root={root}", f"out_dir={tmp_path / 'out'}")
+    assert run(cfg) == 0
+    out = tmp_path / "out/lyft"
+    assert reader_frames(out / "validate") > 0
+    chunk = root / "scenes/validate.zarr/frames/0"
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    with pytest.raises(InputError, match="split 'validate' lost.*validate.zarr: unreadable data"):
+        run(cfg)
+    manifest = json.loads((out / "validate/manifest.json").read_text())
+    assert manifest["frames"] == 0 and manifest["parts"] == [] and not manifest["complete"]
+    assert not list((out / "validate").glob("*/part-*.parquet"))  # on disk what the manifest says
+    with pytest.raises(InputError, match="preprocessing lost this split"):
+        part_names(out / "validate")
+    train = json.loads((out / "train/manifest.json").read_text())
+    assert reader_frames(out / "train") == train["frames"] > 0
+
+
+def test_corrupt_scenes_chunk_is_one_line(small_sample, tmp_path):
+    root = _copy_lyft(small_sample, tmp_path)
+    chunk = root / "scenes/train.zarr/scenes/0"
+    chunk.write_bytes(chunk.read_bytes()[:20])
+    proc = subprocess.run([sys.executable, "-m", "pipelines.preprocess", "dataset=lyft", f"dataset.root={root}",
+                           f"out_dir={tmp_path / 'out'}", "progress=false", f"hydra.sweep.dir={tmp_path / 'hydra'}"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: split 'train' lost") and f"{root / 'scenes/train.zarr'}: unreadable scenes" in last
+    assert last.endswith("(dataset=lyft)")

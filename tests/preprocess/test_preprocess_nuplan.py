@@ -12,6 +12,8 @@ import pandas as pd
 import pytest
 from preprocess_helpers import preprocess_config, tree_digest
 
+from datamodules.shard_dataset import SampleIndex
+from pipelines.errors import InputError
 from pipelines.preprocess.driver import ConversionError, run
 from pipelines.sample.generate import SampleOptions, generate
 
@@ -93,3 +95,51 @@ def test_missing_map(nuplan_sample, tmp_path):
     assert run(nuplan_config(root, tmp_path / "b", "dataset.allow_missing_map=true")) == 0
     assert len(pd.read_parquet(tmp_path / "b/nuplan/maps/lanes")) == 0
     assert len(pd.read_parquet(tmp_path / "b/nuplan/mini/frames")) > 0
+
+
+def _frames(split_dir: Path) -> tuple[int, int]:
+    """(frames the manifest records, frames the training reader sees) of a split."""
+    manifest = json.loads((split_dir / "manifest.json").read_text())
+    return manifest["frames"], sum(sum(part) for part in SampleIndex.scan(split_dir).frames)
+
+
+def test_a_corrupt_or_removed_log_is_not_read_from_its_old_part(nuplan_sample, tmp_path):
+    """Convert two logs, then one is corrupted (and later removed) and preprocessing is rerun: its old part
+    goes, and the reader reads what the manifest records."""
+    root = tmp_path / "nuplan"
+    shutil.copytree(nuplan_sample, root)
+    cfg = nuplan_config(root, tmp_path / "out")
+    assert run(cfg) == 0
+    split = tmp_path / "out/nuplan/mini"
+    both, _ = _frames(split)
+    first, second = sorted((root / "nuplan-v1.1/splits/mini").glob("*.db"))
+    first.write_bytes(b"corrupted" * 100)
+    assert run(cfg) == 0  # one log of two skipped: recorded, the split is not lost
+    manifest, read = _frames(split)
+    assert 0 < manifest < both and read == manifest
+    assert sorted(p.name for p in (split / "frames").glob("*.parquet")) == [f"part-mini-{second.stem}.parquet"]
+    first.unlink()
+    assert run(cfg) == 0
+    assert _frames(split) == (manifest, manifest)
+
+
+def test_a_split_without_logs_is_lost(nuplan_sample, tmp_path):
+    cfg = nuplan_config(nuplan_sample, tmp_path, "dataset.splits=[mini,trainval]")
+    with pytest.raises(InputError, match="split 'trainval' lost.*splits/trainval: no .db logs found"):
+        run(cfg)
+    lost = json.loads((tmp_path / "nuplan/trainval/manifest.json").read_text())
+    assert not lost["complete"] and "no .db logs found" in lost["lost"]
+    assert json.loads((tmp_path / "nuplan/mini/manifest.json").read_text())["complete"]
+
+
+def test_allowed_missing_maps_root_is_said(nuplan_sample, tmp_path, caplog):
+    missing = tmp_path / "no_maps"
+    cfg = preprocess_config("dataset=nuplan", f"dataset.root={nuplan_sample}", f"dataset.maps_root={missing}",
+                            f"out_dir={tmp_path / 'out'}", "dataset.allow_missing_map=true")
+    assert run(cfg) == 0
+    assert f"maps root {missing} does not exist" in caplog.text
+    skipped = json.loads((tmp_path / "out/nuplan/maps/manifest.json").read_text())["skipped"]
+    assert len(skipped) == 2 and all(f"maps root {missing} does not exist" in why for _, why in skipped)
+    with pytest.raises(InputError, match=f"missing map: maps root {missing} does not exist"):
+        run(preprocess_config("dataset=nuplan", f"dataset.root={nuplan_sample}", f"dataset.maps_root={missing}",
+                              f"out_dir={tmp_path / 'o2'}"))
