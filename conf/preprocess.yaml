@@ -10,7 +10,10 @@ out_dir: data/shards
 num_workers: 1
 shard_index: 0            # this process converts the inputs i with i % num_shards == shard_index
 num_shards: 1
-on_error: skip            # skip: convert everything else and report; raise: stop at the first problem
+# skip: a bad scene, block, log or file is skipped, recorded in the manifest, the rest converted; raise: stop
+# at the first. Either way a split lost whole (no frames: nothing of it planned or read) exits 1
+# (docs/failure-modes.md).
+on_error: skip
 progress: true
 
 hydra:
