@@ -67,9 +67,9 @@ class PhysVarMixRingPolicy(RingPolicy):
         self, history: Tensor, radius: Tensor, generator: torch.Generator | None = None
     ) -> PhysVarMixOutput:
         """Predictions in the current agent frame: S smoothed trajectories of `future_steps` poses each."""
-        mixture = self.head(self.encoder(agent_features(history, radius)), generator)
-        references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
         x0 = current_state(history)
+        mixture = self.head(self.encoder(agent_features(history, radius)), generator, x0)
+        references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
         references = self.sector(references, x0)
         row_mask = torch.ones_like(radius, dtype=torch.bool)
         return PhysVarMixOutput(mixture, references, probs, self.smooth(references, x0), row_mask)
