@@ -31,7 +31,7 @@ def _close_wandb() -> None:
     """Finish an open wandb run first, so its console lines come before the error line, not after it."""
     wandb = sys.modules.get("wandb")
     if wandb is not None and getattr(wandb, "run", None) is not None:
-        wandb.finish(exit_code=1, quiet=True)
+        wandb.finish(exit_code=1)  # wandb 0.31's finish takes no quiet argument
 
 
 @contextmanager
