@@ -8,6 +8,7 @@ import lightning as L
 from torch.utils.data.dataloader import default_collate
 
 from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
+from pipelines.errors import InputError
 from pipelines.features import feature_config
 from pipelines.scene import frames_per_future_step
 
@@ -38,11 +39,15 @@ class ShardDataModule(L.LightningDataModule):
         self.batch_size = global_batch_size
         self.per_position = train_aggregation == "per_position"  # the model trains every window frame
 
-    def setup(self, stage: str | None = None) -> None:
-        world = self.trainer.world_size if self.trainer is not None else 1
+    def per_device_batch(self, world: int) -> int:
+        """The per-device batch on ``world`` devices (train.py asks before any process starts)."""
         if self.global_batch_size % world:
-            raise ValueError(f"global_batch_size {self.global_batch_size} is not divisible by the world size {world}")
-        self.batch_size = self.global_batch_size // world
+            raise InputError(f"datamodule.global_batch_size={self.global_batch_size} is not divisible by the world "
+                             f"size {world} (trainer.devices x trainer.num_nodes): choose a multiple of {world}")
+        return self.global_batch_size // world
+
+    def setup(self, stage: str | None = None) -> None:
+        self.batch_size = self.per_device_batch(self.trainer.world_size if self.trainer is not None else 1)
 
     def window_dataset(self, split: str, train: bool) -> ShardWindowDataset:
         """The streaming dataset of a split: perturbed and shuffled for training, neither for validation."""
@@ -55,6 +60,9 @@ class ShardDataModule(L.LightningDataModule):
     def _loader(self, split: str, train: bool) -> EpochDataLoader:
         dataset = self.window_dataset(split, train)
         start, skip = 0, 0
+        if not train and not dataset.epoch_samples():
+            raise InputError(f"{dataset.split_dir}: no validation window (datamodule.val_sample_stride="
+                             f"{self.val_sample_stride}, val_logs={self.logs[False]})")
         if train and self.trainer is not None:
             # Resuming: global_step counts every training batch (skipped non-finite steps included), so the
             # batches already consumed in the restored epoch are the steps beyond its earlier epochs.
@@ -62,7 +70,11 @@ class ShardDataModule(L.LightningDataModule):
             dataset.set_epoch(start)
             dataset.batch_size = self.batch_size
             per_epoch = dataset.batches_per_epoch(self.num_workers)
-            skip = max(0, self.trainer.global_step - start * per_epoch) if per_epoch else 0
+            if not per_epoch:  # Lightning would loop over empty epochs for ever
+                raise InputError(f"{dataset.split_dir}: not one training batch of {self.batch_size} windows per "
+                                 f"device ({len(dataset)} windows per device with datamodule.sample_stride="
+                                 f"{self.sample_stride}): lower datamodule.global_batch_size or sample_stride")
+            skip = max(0, self.trainer.global_step - start * per_epoch)
         return EpochDataLoader(dataset, batch_size=self.batch_size, num_workers=self.num_workers,
                                collate_fn=default_collate, pin_memory=self.pin_memory, drop_last=train,
                                start_epoch=start, skip_batches=skip)

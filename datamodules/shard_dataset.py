@@ -13,14 +13,17 @@ samples are identical whatever the number of workers; only their grouping into b
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from pipelines.errors import InputError
 from pipelines.features import FeatureConfig, build_sample
 from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
 from pipelines.scene import MapArrays
@@ -41,7 +44,11 @@ class SampleIndex:
         parts = tuple(part_names(split_dir))
         ids, frames = [], []
         for name in parts:
-            table = pq.read_table(split_dir / "scenes" / name, columns=["scene_id", "num_frames"])
+            for table_name in PART_TABLES:  # a truncated file has lost its footer: found here, before training
+                with unreadable_part(split_dir / table_name / name):
+                    pq.read_metadata(split_dir / table_name / name)
+            with unreadable_part(split_dir / "scenes" / name):
+                table = pq.read_table(split_dir / "scenes" / name, columns=["scene_id", "num_frames"])
             part_ids = table.column("scene_id").to_pylist()
             counts = table.column("num_frames").to_pylist()
             if logs is not None:
@@ -49,11 +56,24 @@ class SampleIndex:
             ids.append(tuple(part_ids))
             frames.append(tuple(counts))
         if not parts:
-            raise ValueError(f"{split_dir}: no shards (run `make preprocess` first)")
+            raise InputError(f"{split_dir}: no shards (run `make preprocess` first)")
         if logs is not None and not any(n for part in frames for n in part):
-            raise ValueError(f"{split_dir}: no scene of the logs {list(logs)} in these shards")
+            raise InputError(f"{split_dir}: no scene of the logs {list(logs)} in these shards")
         return cls(parts, tuple(ids), tuple(frames))
 
+
+PART_TABLES = ("scenes", "frames", "agents", "traffic_lights")  # the tables of one part (docs/shards.md)
+
+
+@contextmanager
+def unreadable_part(path: Path) -> Iterator[None]:
+    """Reading a Parquet part: a truncated or corrupt file (pyarrow's ArrowInvalid, or an OSError) is a one-line
+    error naming it."""
+    try:
+        yield
+    except (pa.ArrowException, OSError) as err:
+        raise InputError(f"{path}: unreadable Parquet part, truncated or corrupt ({type(err).__name__}: {err}); "
+                         "restore it or convert the dataset again (make preprocess)") from None
 
 
 def distributed_slot() -> tuple[int, int]:
@@ -135,7 +155,8 @@ class ShardWindowDataset(IterableDataset):
         loaded_part, scenes = -1, []
         for part, scene, t in self.my_samples():
             if part != loaded_part:
-                scenes = [s for _, _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
+                with unreadable_part(self.split_dir / "*" / self.index.parts[part]):
+                    scenes = [s for _, _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
                 loaded_part = part
             rng = np.random.default_rng([self.seed, self.epoch, part, scene, t])
             sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng, self.per_position)
@@ -161,3 +182,12 @@ class EpochDataLoader(DataLoader):
         self._next_epoch += 1
         self._skip_batches = 0
         return super().__iter__()
+
+    # Lightning warns on a mid-epoch resume unless the training loader has this (stateful) interface. Ours resumes
+    # exactly without a stored position: the datamodule rebuilds it at the restored global step (start_epoch,
+    # skip_batches); a position counted here would run ahead, as Lightning fetches a batch in advance.
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        pass

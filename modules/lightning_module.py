@@ -4,6 +4,9 @@ metrics (ADE, FDE, minADE, minFDE, miss rate, Brier-minFDE) of validation."""
 from __future__ import annotations
 
 import math
+import pickle
+import re
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -15,6 +18,7 @@ from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
 from modules.metrics.open_loop import OpenLoopMetrics
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
+from pipelines.errors import InputError
 
 
 class PhysVarMixModule(L.LightningModule):
@@ -24,6 +28,7 @@ class PhysVarMixModule(L.LightningModule):
     def __init__(self, loss: Mapping[str, Any], optim: Mapping[str, Any], max_nonfinite_in_a_row: int = 20,
                  **model: Mapping[str, Any]) -> None:
         super().__init__()
+        check_optim(optim)
         self.save_hyperparameters()
         self.model = PhysVarMix(**model)
         self.criterion = PhysVarMixLoss(**loss)
@@ -86,10 +91,26 @@ class PhysVarMixModule(L.LightningModule):
 SCHEDULES = ("constant", "cosine")
 
 
+def check_optim(optim: Mapping[str, Any]) -> None:
+    """The optimiser settings (``model.optim``) a run can train with, checked before anything starts: a bad
+    value is a one-line error naming the setting, not AdamW's traceback at the first step."""
+    def number(key: str, default: float, ok: Callable[[float], bool], want: str) -> None:
+        value = optim.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or not ok(value):
+            raise InputError(f"model.optim.{key} must be {want}, got {value!r}")
+
+    number("lr", float("nan"), lambda v: v > 0, "a positive number")
+    number("weight_decay", 0.0, lambda v: v >= 0, "a number >= 0")
+    number("warmup_steps", 0, lambda v: v >= 0 and v == int(v), "a whole number >= 0")
+    number("min_lr_ratio", 0.0, lambda v: 0 <= v <= 1, "a number from 0 to 1")
+    if optim.get("schedule", "constant") not in SCHEDULES:
+        raise InputError(f"model.optim.schedule must be one of {SCHEDULES}, got {optim.get('schedule')!r}")
+
+
 def lr_factor(schedule: str, warmup_steps: int, total_steps: int, min_ratio: float) -> Callable[[int], float]:
     """The learning-rate multiplier of optimiser step ``step`` (0-based)."""
     if schedule not in SCHEDULES:
-        raise ValueError(f"model.optim.schedule must be one of {SCHEDULES}, got {schedule!r}")
+        raise InputError(f"model.optim.schedule must be one of {SCHEDULES}, got {schedule!r}")
 
     def factor(step: int) -> float:
         if step < warmup_steps:
@@ -102,12 +123,44 @@ def lr_factor(schedule: str, warmup_steps: int, total_steps: int, min_ratio: flo
     return factor
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> PhysVarMixModule:
-    """A train.py checkpoint the user points to; a missing or foreign file is a one-line error naming it."""
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The contents of a train.py checkpoint, read safely: ``weights_only`` unpickling admits tensors and plain
+    data only (all a checkpoint of ours holds: Lightning's loop and callback states, the model's hyper-parameters
+    as plain dicts), so a pickle that would run code is refused before anything of it runs. A missing, truncated,
+    foreign or refused file is a one-line ``InputError`` naming it. Evaluation (``load_checkpoint``) and training's
+    resume (``train.resume_from``) both read checkpoints through here."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise InputError(f"checkpoint not found: {path}")
     try:
-        return PhysVarMixModule.load_from_checkpoint(path, map_location=map_location, weights_only=False)
-    except Exception as err:  # a corrupt or foreign file: say which, not a traceback
-        raise ValueError(f"{path}: not a PhysVarMix checkpoint ({type(err).__name__}: {err})") from None
+        with warnings.catch_warnings():  # a legacy (non-zip) pickle: torch warns about its protocol, then refuses
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # whatever the file holds: say which file, not a traceback
+        raise InputError(f"{path}: not a PhysVarMix checkpoint ({_load_failure(err)})") from None
+    if not isinstance(checkpoint, dict) or not {"state_dict", "hyper_parameters", "global_step"} <= checkpoint.keys():
+        raise InputError(f"{path}: not a PhysVarMix checkpoint (no state_dict, hyper_parameters and global_step: "
+                         "not written by train.py)")
+    return checkpoint
+
+
+def _load_failure(err: Exception) -> str:
+    """Why torch.load failed, in a few words."""
+    first_line = f"{type(err).__name__}: {(str(err).splitlines() or ['(empty file)'])[0].split('. ')[0]}"
+    if isinstance(err, pickle.UnpicklingError):
+        found = re.search(r"(?:unsupported|Unsupported global:) GLOBAL (\S+)", str(err))
+        what = f" ({found.group(1)})" if found else ""
+        return f"it holds objects other than tensors and plain data{what}, refused unread: loading them could run code"
+    if isinstance(err, EOFError | RuntimeError):
+        return f"truncated or corrupt: {first_line}"
+    return first_line
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> PhysVarMixModule:
+    """A train.py checkpoint the user points to, checked by ``read_checkpoint`` (a missing, foreign or unsafe file
+    is a one-line error naming it) and loaded by Lightning with ``weights_only`` too."""
+    read_checkpoint(path)
+    try:
+        return PhysVarMixModule.load_from_checkpoint(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # e.g. the weights of another architecture
+        raise InputError(f"{path}: not a PhysVarMix checkpoint ({type(err).__name__}: {err})") from None
