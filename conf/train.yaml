@@ -10,14 +10,16 @@ defaults:
   - callbacks: default
   - paths: default
   - _self_
+  # optional: Hydra would skip a mistyped option silently; train.py makes it an error (check_choices)
   - optional size: null     # size=sample_cpu: the model family sized for a CPU (conf/size/)
   - optional experiment: null
   - optional recipe: null   # recipe=paper: the paper's training as written (conf/recipe/paper.yaml)
 
 task_name: train
 seed: 0
-ckpt_path: null           # a checkpoint to resume from
-auto_resume: true         # no ckpt_path: resume from this run folder's newest checkpoints/last.ckpt or hpc_ckpt_<n>.ckpt
+ckpt_path: null           # a checkpoint to resume from (a path with `=` in it: ckpt_path="'path/with=sign.ckpt'")
+auto_resume: true         # no ckpt_path: resume from the furthest trained of this run folder's checkpoints/last.ckpt
+                          # and hpc_ckpt_<n>.ckpt, if its config_resolved.yaml agrees on train.py's RESUME_KEYS
 
 hydra:
   run:

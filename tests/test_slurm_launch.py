@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import torch
 from omegaconf import OmegaConf
 from train_helpers import launch_overrides, two_rank_run
 
@@ -84,10 +85,10 @@ def test_a_requeued_job_resumes_from_the_newest_checkpoint_of_its_folder(tmp_pat
     assert resume_from(cfg, tmp_path) is None
     last = tmp_path / "checkpoints" / "last.ckpt"
     last.parent.mkdir()
-    last.write_bytes(b"")
+    torch.save({"state_dict": {}, "hyper_parameters": {}, "global_step": 10}, last)
     assert resume_from(cfg, tmp_path) == str(last)
     hpc = tmp_path / "hpc_ckpt_1.ckpt"  # what Lightning saves on SLURM's SIGUSR1 before requeueing
-    hpc.write_bytes(b"")
-    os.utime(hpc, (time.time() + 10, time.time() + 10))
+    torch.save({"state_dict": {}, "hyper_parameters": {}, "global_step": 12}, hpc)  # further than last.ckpt
+    os.utime(hpc, (time.time() - 10, time.time() - 10))  # the furthest trained counts, not the newest file
     assert resume_from(cfg, tmp_path) == str(hpc)
     assert resume_from(OmegaConf.create({"ckpt_path": None, "auto_resume": False}), tmp_path) is None

@@ -13,6 +13,7 @@ from hydra.utils import instantiate
 from train_helpers import TINY_MODEL, launch_overrides, train_config, two_rank_run
 
 from modules.summary import compose_model_config
+from pipelines.errors import InputError
 from train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,7 +79,7 @@ def test_a_rerun_into_the_same_folder_resumes_from_its_last_checkpoint(shards, t
     train(train_config(shards, tmp_path, *common, "trainer.max_steps=2"))
     train(train_config(shards, tmp_path, *common, "trainer.max_steps=4"))  # e.g. a requeued SLURM job
     assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 4
-    with pytest.raises(FileNotFoundError, match="checkpoint not found: /nonexistent.ckpt"):
+    with pytest.raises(InputError, match="checkpoint not found: /nonexistent.ckpt"):
         train(train_config(shards, tmp_path / "other", *common, "ckpt_path=/nonexistent.ckpt"))
 
 

@@ -4,6 +4,8 @@ command-line overrides and read-back of a multi-process train.py run."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 from pipelines.config import compose_config
@@ -14,13 +16,23 @@ TINY_MODEL = ["model.transformer.d_model=32", "model.transformer.num_heads=4", "
               "model.inputs.causal_len=3", "model.mpc.iterations=2"]
 
 
+ROOT = Path(__file__).resolve().parents[1]
+
+# The tiny model on the small sample: 2 windows a batch, 6 batches an epoch, one validation batch.
+SMALL_RUN = ["datamodule.global_batch_size=2", "datamodule.sample_stride=40", "++trainer.limit_val_batches=1",
+             # the small sample's one nuPlan log is in no log split: train and validate on every scene
+             "dataset.log_splits.train=null", "dataset.log_splits.val=null", *TINY_MODEL]
+
+
 def train_config(shards: Path, run_dir: Path, *overrides: str):
-    return compose_config("train", [
-        f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", "datamodule.global_batch_size=2",
-        "datamodule.sample_stride=40", "++trainer.limit_val_batches=1",
-        # the small sample's one nuPlan log is in no log split: train and validate on every scene
-        "dataset.log_splits.train=null", "dataset.log_splits.val=null",
-        *TINY_MODEL, *overrides])
+    return compose_config("train", [f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", *SMALL_RUN, *overrides])
+
+
+def run_train_py(shards: Path, run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
+    """``python train.py`` on the small sample into run_dir (no progress bar), its output captured."""
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), f"paths.shards_dir={shards}",
+                           f"hydra.run.dir={run_dir}", "callbacks.progress.refresh_rate=0", *SMALL_RUN, *overrides],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 
 def eval_config(shards: Path, run_dir: Path, dataset: str, *overrides: str):

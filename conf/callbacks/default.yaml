@@ -1,6 +1,11 @@
-checkpoint:  # the best weights by val/loss
+# Checkpoint names hold no `=` (Lightning's default epoch=0-step=20.ckpt breaks Hydra's override parser), and
+# no version counter: a resumed run, in a copied folder too, updates last.ckpt rather than writing last-v1.ckpt.
+checkpoint:  # the best weights by val/loss: checkpoints/step_<global step>.ckpt
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.run_dir}/checkpoints
+  filename: step_{step:06d}
+  auto_insert_metric_name: false
+  enable_version_counter: false
   monitor: val/loss
   mode: min
   save_top_k: 1
@@ -9,8 +14,12 @@ latest:  # the newest weights after every validation, and checkpoints/last.ckpt 
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.run_dir}/checkpoints
   filename: latest
+  enable_version_counter: false
   save_top_k: 1
   save_last: true
+metrics_csv:  # <run>/metrics.csv: a row per validation, its step and every val/* metric
+  _target_: pipelines.callbacks.metrics_csv.MetricsCSV
+  path: ${paths.run_dir}/metrics.csv
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

@@ -62,7 +62,7 @@ def test_mixed_precision_trains_and_validates(shards, tmp_path, monkeypatch, pre
     train(train_config(shards, tmp_path, "logger=csv", "trainer.max_steps=3", "trainer.val_check_interval=3",
                        "trainer.log_every_n_steps=1", *overrides))
     assert len(seen) >= 4 and set(seen) == {dtype}  # 3 training steps, the sanity check and the validation
-    (metrics,) = tmp_path.rglob("metrics.csv")
+    (metrics,) = tmp_path.glob("csv/version_*/metrics.csv")  # the CSV logger's (train/* too), not metrics.csv
     logged = pd.read_csv(metrics)
     for column in ("train/loss", "val/loss", "val/min_ade"):
         values = logged[column].dropna()
