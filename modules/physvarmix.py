@@ -62,6 +62,11 @@ class PhysVarMix(nn.Module):
         if causal["train_aggregation"] not in AGGREGATIONS:
             raise ValueError(f"causal.train_aggregation must be one of {AGGREGATIONS}")
         self.train_aggregation = causal["train_aggregation"]
+        # "newest" (the paper: the last hidden state at inference) | "mean" (the training aggregation at
+        # inference too, so the head sees in closed loop what it was trained on; docs/learning.md)
+        self.eval_aggregation = causal.get("eval_aggregation", "newest")
+        if self.eval_aggregation not in ("newest", "mean"):
+            raise ValueError(f"causal.eval_aggregation must be newest or mean, got {self.eval_aggregation!r}")
         self.causal_network = (
             CausalNetwork(self.transformer, causal["num_layers"], spec.causal_len)
             if causal["enabled"]
@@ -103,7 +108,7 @@ class PhysVarMix(nn.Module):
         hidden = self.causal_network(embeddings, frame_mask)
         if self.per_position:
             return hidden.flatten(0, 1), frame_mask.flatten()
-        if self.training:
+        if self.training or self.eval_aggregation == "mean":
             return mean_over_frames(hidden, frame_mask), frame_mask[:, -1]
         return hidden[:, -1], frame_mask[:, -1]
 

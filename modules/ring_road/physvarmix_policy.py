@@ -57,6 +57,8 @@ class PhysVarMixRingPolicy(RingPolicy):
         self.head = VariationalMixtureHead(d_model, future_steps, **head)
         self.sampler = TrajectorySampler(**nms)
         self.sector = SectorConstraint(**sector)
+        mpc = dict(mpc)
+        self.mpc_enabled = mpc.pop("enabled", True)  # false: Table 2's "w/o MPC Smoothing" on the ring
         self.mpc = MPCSmoother(**mpc)
         self.substeps = round(DT / self.mpc.config.dt)
         if abs(self.substeps * self.mpc.config.dt - DT) > 1e-9:
@@ -72,7 +74,8 @@ class PhysVarMixRingPolicy(RingPolicy):
         references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
         references = self.sector(references, x0)
         row_mask = torch.ones_like(radius, dtype=torch.bool)
-        return PhysVarMixOutput(mixture, references, probs, self.smooth(references, x0), row_mask)
+        states = self.smooth(references, x0) if self.mpc_enabled else None
+        return PhysVarMixOutput(mixture, references, probs, states, row_mask)
 
     def smooth(self, references: Tensor, x0: Tensor) -> Tensor:
         """MPC states [B, S, T, 9] at the 1 Hz steps of references [B, S, T, 3], tracked at the MPC's dt."""

@@ -113,10 +113,12 @@ def test_the_expert_scores_zero_radius_error_and_a_drifting_policy_does_not() ->
     assert (off["pct_beyond_threshold"] == 100.0).all()
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_each_method_trains(method: str, tmp_path: Path) -> None:
-    """A few AdamW steps on one fixed batch from the method's own data config: finite, and the loss drops."""
-    cfg = config(f"ring_road/method=[{method}]", "data.batch_size=64")
+@pytest.mark.parametrize("method, overrides", [*((m, ()) for m in METHODS),
+                                               ("physvarmix", ("methods.physvarmix.module.mpc.enabled=false",))])
+def test_each_method_trains(method: str, overrides: tuple[str, ...], tmp_path: Path) -> None:
+    """A few AdamW steps on one fixed batch from the method's own data config: finite, and the loss drops
+    (PhysVarMix also without its MPC, the ring road's "w/o MPC" row of docs/ring-road.md)."""
+    cfg = config(f"ring_road/method=[{method}]", "data.batch_size=64", *overrides)
     spec = cfg.methods[method]
     L.seed_everything(0, verbose=False)
     stream = instantiate(OmegaConf.merge(cfg.data, spec.get("data", {}))).stream
@@ -128,6 +130,9 @@ def test_each_method_trains(method: str, tmp_path: Path) -> None:
         logger=L.pytorch.loggers.CSVLogger(tmp_path, name="", version=""),
     )
     trainer.fit(module, DataLoader([batch] * 20, batch_size=None))
+    if overrides:  # no MPC: the executed trajectories are the sampled references themselves
+        output = module.eval()(batch["history"], batch["radius"])
+        assert output.states is None and torch.equal(output.trajectories, output.references)
     losses = torch.tensor(pd.read_csv(tmp_path / "metrics.csv")["train/loss"].dropna().to_numpy())
     assert len(losses) == 20 and torch.isfinite(losses).all()
     assert losses[-5:].mean() < losses[:5].mean()

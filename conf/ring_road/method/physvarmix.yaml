@@ -37,6 +37,7 @@ methods:
         r_max_per_step: 4.0
         theta_max: 0.7853981633974483  # pi / 4
       mpc:
+        enabled: true  # false: the executed step is the top reference itself (docs/ring-road.md, "w/o MPC")
         dt: 0.2  # 5 MPC steps per 1 Hz ring-road step (references interpolated)
         pos_w: 1.0
         yaw_w: 1.0
