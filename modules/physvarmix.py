@@ -17,6 +17,7 @@ from modules.mpc import MPCSmoother
 from modules.physics import SectorConstraint, TrajectorySampler
 from modules.precision import full_precision
 from modules.scene_encoder import SceneEncoder, TransformerSpec
+from pipelines.errors import InputError
 
 
 @dataclass
@@ -60,13 +61,14 @@ class PhysVarMix(nn.Module):
             **encoder,
         )
         if causal["train_aggregation"] not in AGGREGATIONS:
-            raise ValueError(f"causal.train_aggregation must be one of {AGGREGATIONS}")
+            raise InputError(f"causal.train_aggregation must be one of {AGGREGATIONS}, "
+                             f"got {causal['train_aggregation']!r}")
         self.train_aggregation = causal["train_aggregation"]
         # "newest" (the paper: the last hidden state at inference) | "mean" (the training aggregation at
         # inference too, so the head sees in closed loop what it was trained on; docs/learning.md)
         self.eval_aggregation = causal.get("eval_aggregation", "newest")
         if self.eval_aggregation not in ("newest", "mean"):
-            raise ValueError(f"causal.eval_aggregation must be newest or mean, got {self.eval_aggregation!r}")
+            raise InputError(f"causal.eval_aggregation must be newest or mean, got {self.eval_aggregation!r}")
         self.causal_network = (
             CausalNetwork(self.transformer, causal["num_layers"], spec.causal_len)
             if causal["enabled"]

@@ -36,6 +36,7 @@ causal:  # modules.causal_network.CausalNetwork
   enabled: true  # false: Table 2 "w/o Causal" (the newest frame only)
   num_layers: 6
   train_aggregation: mean  # mean (the paper) | per_position (CCIL; needs the batch's frame_* keys)
+  eval_aggregation: newest  # newest (the paper: the last hidden state at inference) | mean (as in training)
 
 head:  # modules.mixture_head.VariationalMixtureHead
   num_modes: 6  # K

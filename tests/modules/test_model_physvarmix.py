@@ -112,6 +112,26 @@ def test_incremental_inference_equals_full_recompute(interval: int, padded: int)
     assert torch.allclose(incremental.trajectories, full.trajectories, atol=1e-3)
 
 
+def test_eval_aggregation_mean_reads_the_training_context_at_inference() -> None:
+    """causal.eval_aggregation=mean: in eval mode the head gets the mean of the valid frames' hidden states,
+    computed here independently from the causal network's outputs; newest (default) gets the last one."""
+    module, spec = build("causal.eval_aggregation=mean")
+    model = module.model.eval()
+    batch = batch_for(spec, size=2)
+    batch["frame_mask"][:] = True
+    batch["frame_mask"][0, :2] = False
+    with torch.no_grad():
+        embeddings = model.encode(batch, batch["frame_mask"])
+        hidden = model.causal_network(embeddings, batch["frame_mask"])
+        h, _ = model.context(embeddings, batch["frame_mask"])
+        valid = batch["frame_mask"][..., None].float()
+        assert torch.allclose(h, (hidden * valid).sum(1) / valid.sum(1), atol=1e-6)
+        model.eval_aggregation = "newest"
+        assert torch.equal(model.context(embeddings, batch["frame_mask"])[0], hidden[:, -1])
+    with pytest.raises(Exception, match="causal.eval_aggregation must be newest or mean, got 'last'"):
+        build("causal.eval_aggregation=last")  # Hydra wraps it; train.py's build() unwraps the InputError
+
+
 def test_loss_decreases_when_training() -> None:
     module, spec = build("optim.lr=1e-3", "optim.warmup_steps=0")  # no warm-up: the full rate from step 0
     batch = batch_for(spec, size=4)
