@@ -31,7 +31,7 @@ from modules.lightning_module import load_checkpoint
 from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.policies import MODEL_POLICIES, ConstantVelocityPolicy, LogReplayPolicy
 from pipelines.closed_loop.policy import Policy
 from pipelines.closed_loop.reactive import IDMConfig
 from pipelines.closed_loop.report import rollout_table, summarise, summary_line, write_report, write_rollouts
@@ -45,9 +45,10 @@ from pipelines.open_loop import constant_velocity_predictor, log_replay_predicto
 from pipelines.scene import frames_per_future_step
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 
-POLICIES = ("physvarmix", "log_replay", "constant_velocity")
 MODES = ("closed_loop", "open_loop")
 REFERENCES = ("constant_velocity", "log_replay")  # driven on the same scenes and seeds beside every model
+# A trained model (its checkpoint says which: physvarmix, bc_perturb, ...) or a reference policy.
+POLICIES = (*MODEL_POLICIES, *REFERENCES)
 
 
 def make_fabric(trainer: DictConfig) -> Fabric:
@@ -62,27 +63,45 @@ def make_fabric(trainer: DictConfig) -> Fabric:
     return fabric
 
 
-def load_model(cfg: DictConfig, device: torch.device):
-    """(the checkpoint's model or None for the reference policies, its input spec as a dict, its number of
-    parameters) for ``cfg.policy``."""
-    if cfg.policy not in POLICIES:
-        raise InputError(f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
-    if cfg.policy != "physvarmix":
-        return None, dataclasses.asdict(InputSpec()), 0
+@dataclass
+class LoadedPolicy:
+    """The policy to evaluate: its name (a checkpoint's model or a reference), the model (None for a reference),
+    its input spec as a dict, its number of parameters."""
+
+    name: str
+    model: torch.nn.Module | None
+    inputs: dict
+    num_params: int
+
+
+def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
+    """``cfg.policy``'s: a reference, or the model of ``cfg.ckpt`` (``policy: null``, the default: whichever
+    model the checkpoint holds; a model's name: the checkpoint must hold that model)."""
+    if cfg.policy is not None and cfg.policy not in POLICIES:
+        raise InputError(f"policy must be one of {', '.join(POLICIES)} (or null: the checkpoint's), "
+                         f"got {cfg.policy!r}")
+    if cfg.policy in REFERENCES:
+        return LoadedPolicy(cfg.policy, None, dataclasses.asdict(InputSpec()), 0)
     if cfg.ckpt is None:
-        raise InputError("policy=physvarmix needs ckpt=PATH (a checkpoint written by train.py)")
+        which = f"policy={cfg.policy}" if cfg.policy else f"a model ({', '.join(MODEL_POLICIES)}: the checkpoint's)"
+        raise InputError(f"{which} needs ckpt=PATH (a checkpoint written by train.py), or choose "
+                         "policy=log_replay|constant_velocity")
     module = load_checkpoint(cfg.ckpt, device)
+    if cfg.policy is not None and cfg.policy != module.policy:
+        raise InputError(f"{cfg.ckpt} holds a {module.policy} model, not policy={cfg.policy} (leave policy out to "
+                         "evaluate the checkpoint's model)")
     model = module.model.to(device)
-    return model, dict(module.hparams["inputs"]), sum(p.numel() for p in model.parameters())
+    num_params = sum(p.numel() for p in model.parameters())
+    return LoadedPolicy(module.policy, model, dict(module.hparams["inputs"]), num_params)
 
 
 def make_policy(name: str, model, fabric: Fabric, step_s: float, frame_s: float) -> Policy:
-    """The closed-loop policy of that name (``physvarmix`` drives ``model`` under the fabric's autocast)."""
+    """The closed-loop policy of that name (a trained model's drives ``model`` under the fabric's autocast)."""
     if name == "log_replay":
         return LogReplayPolicy(frame_s)
     if name == "constant_velocity":
         return ConstantVelocityPolicy(step_s)
-    return PhysVarMixPolicy(model, step_s, fabric.device, fabric.autocast)
+    return MODEL_POLICIES[name](model, step_s, fabric.device, fabric.autocast)
 
 
 def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch_size: int,
@@ -137,12 +156,12 @@ def evaluate(cfg: DictConfig) -> Path:
     run_dir = Path(cfg.paths.run_dir)
     fabric = make_fabric(cfg.trainer)
     features = OmegaConf.to_container(cfg.features, resolve=True)
-    model, inputs, num_params = load_model(cfg, fabric.device)
-    fc = feature_config(features, inputs, frames_per_future_step(features))
+    loaded = load_model(cfg, fabric.device)
+    fc = feature_config(features, loaded.inputs, frames_per_future_step(features))
     split_dir = Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split
     logs = None if cfg.logs is None else [str(name) for name in cfg.logs]
     meta = {"mode": cfg.mode, "dataset": cfg.dataset.name, "split": cfg.split, "logs": logs,
-            "policy": cfg.policy, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": num_params,
+            "policy": loaded.name, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": loaded.num_params,
             "world_size": fabric.world_size, "precision": str(fabric.strategy.precision.precision),
             **training_run(cfg.ckpt)}
     meta["warnings"] = dataset_warnings(meta)
@@ -150,9 +169,9 @@ def evaluate(cfg: DictConfig) -> Path:
         for warning in meta["warnings"]:
             print(f"warning: {warning}", file=sys.stderr)
     if cfg.mode == "open_loop":
-        _evaluate_open_loop(cfg, fabric, model, fc, features, split_dir, meta)
+        _evaluate_open_loop(cfg, fabric, loaded.model, fc, features, split_dir, meta)
     else:
-        _evaluate_closed_loop(cfg, fabric, model, fc, features, split_dir, meta)
+        _evaluate_closed_loop(cfg, fabric, loaded.model, fc, features, split_dir, meta)
     if fabric.global_rank == 0:
         write_text_atomic(run_dir / "config_resolved.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     fabric.barrier()
@@ -164,17 +183,18 @@ def _evaluate_open_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: di
     """The policy and constant velocity on the same unperturbed validation windows."""
     loader = window_loader(split_dir, fc, features, cfg.open_loop.sample_stride, cfg.open_loop.batch_size, meta["logs"])
     step_s = features["future_step_s"]
+    policy = meta["policy"]
     predictors = {"constant_velocity": constant_velocity_predictor(step_s)}  # the reference, or the policy itself
-    if cfg.policy == "physvarmix":
-        predictors["physvarmix"] = model_predictor(model, fabric.autocast)
-    elif cfg.policy == "log_replay":
+    if policy in MODEL_POLICIES:
+        predictors[policy] = model_predictor(model, fabric.autocast)
+    elif policy == "log_replay":
         predictors["log_replay"] = log_replay_predictor()
     per_seed = score_open_loop(predictors, loader, cfg.seeds, fabric.device, fabric.global_rank == 0)
     if fabric.global_rank == 0:
         meta = {**meta, "num_windows": len(loader.dataset) * fabric.world_size,
-                "sample_stride": cfg.open_loop.sample_stride, "per_seed": per_seed[cfg.policy]}
-        references = {name: summarise(rows) for name, rows in per_seed.items() if name != cfg.policy}
-        write_report(Path(cfg.paths.run_dir), summarise(per_seed[cfg.policy]), meta, None, [], references)
+                "sample_stride": cfg.open_loop.sample_stride, "per_seed": per_seed[policy]}
+        references = {name: summarise(rows) for name, rows in per_seed.items() if name != policy}
+        write_report(Path(cfg.paths.run_dir), summarise(per_seed[policy]), meta, None, [], references)
 
 
 def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: dict, split_dir: Path,
@@ -198,11 +218,11 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
                                   footprint)
     simulator = Simulator(fc, simulation)
-    policy = make_policy(cfg.policy, model, fabric, step_s, frame_s)
+    policy = make_policy(meta["policy"], model, fabric, step_s, frame_s)
     run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
     references = {name: summarise(_simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s),
                                             mine, scorer_args, fabric.device, keep_first=False).per_seed)
-                  for name in REFERENCES if name != cfg.policy}
+                  for name in REFERENCES if name != meta["policy"]}
     write_rollouts(run.tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
     gathered = [run.rows]
     if world > 1:

@@ -1,5 +1,5 @@
 # python evaluate.py ckpt=PATH [mode=closed_loop|open_loop] [dataset=lyft|nuplan] [split=...] [num_scenes=N]
-#                    [seeds=[0,1,2]] [policy=physvarmix|log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu|ddp_4gpu]
+#                    [seeds=[0,1,2]] [policy=log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu|ddp_4gpu]
 defaults:
   - dataset: lyft
   - features: default
@@ -12,8 +12,9 @@ defaults:
 
 task_name: evaluate
 mode: closed_loop            # closed_loop (the simulator) | open_loop (the validation windows vs the logged future)
-ckpt: null                   # a checkpoint of train.py (needed by policy=physvarmix)
-policy: physvarmix           # physvarmix | log_replay (the oracle) | constant_velocity (a baseline)
+ckpt: null                   # a checkpoint of train.py: PhysVarMix's or a baseline's (it records which)
+policy: null                 # null: the checkpoint's model (physvarmix, bc_perturb; naming it checks the checkpoint
+                             # holds that model) | log_replay (the oracle) | constant_velocity (a baseline)
 split: ${dataset.val_split}
 logs: ${dataset.log_splits.val}   # only the scenes of these logs (nuPlan's held-out logs); null: every scene
 num_scenes: null             # the first N scenes by id (null: all)

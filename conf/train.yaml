@@ -12,6 +12,7 @@ defaults:
   - _self_
   # optional: Hydra would skip a mistyped option silently; train.py makes it an error (check_choices)
   - optional size: null     # size=sample_cpu: the model family sized for a CPU (conf/size/)
+  - optional size_model: ${size}_${model}  # its model-specific part, conf/size_model/<size>_<model>.yaml (if any)
   - optional experiment: null
   - optional recipe: null   # recipe=paper: the paper's training as written (conf/recipe/paper.yaml)
 

@@ -9,7 +9,7 @@ from torch.utils.data.dataloader import default_collate
 
 from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
 from pipelines.errors import InputError
-from pipelines.features import feature_config
+from pipelines.features import ego_perturbation, feature_config
 from pipelines.scene import frames_per_future_step
 
 
@@ -34,6 +34,7 @@ class ShardDataModule(L.LightningDataModule):
         self.feature_config = feature_config(features, inputs, frames_per_future_step(features))
         self.lane_points, self.crosswalk_points = features["lane_points"], features["crosswalk_points"]
         self.perturb_std = float(inputs["perturb_std"])
+        self.ego_perturbation = ego_perturbation(inputs)  # BC-perturb's (model.inputs.ego_perturb); None when off
         self.global_batch_size, self.num_workers, self.seed = global_batch_size, num_workers, seed
         self.sample_stride, self.val_sample_stride, self.pin_memory = sample_stride, val_sample_stride, pin_memory
         self.batch_size = global_batch_size
@@ -50,12 +51,14 @@ class ShardDataModule(L.LightningDataModule):
         self.batch_size = self.per_device_batch(self.trainer.world_size if self.trainer is not None else 1)
 
     def window_dataset(self, split: str, train: bool) -> ShardWindowDataset:
-        """The streaming dataset of a split: perturbed and shuffled for training, neither for validation."""
+        """The streaming dataset of a split: perturbed (origin noise, ego perturbation) and shuffled for training,
+        neither for validation."""
         return ShardWindowDataset(
             str(self.shards_dir / split), self.feature_config, self.perturb_std if train else 0.0,
             self.lane_points, self.crosswalk_points, shuffle=train, seed=self.seed,
             sample_stride=self.sample_stride if train else self.val_sample_stride, per_position=self.per_position,
-            logs=self.logs[train], max_samples=self.fixed_windows)
+            logs=self.logs[train], max_samples=self.fixed_windows,
+            ego_perturbation=self.ego_perturbation if train else None)
 
     def _loader(self, split: str, train: bool) -> EpochDataLoader:
         dataset = self.window_dataset(split, train)

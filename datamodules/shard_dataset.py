@@ -25,6 +25,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from pipelines.errors import InputError
 from pipelines.features import FeatureConfig, build_sample
+from pipelines.perturbation import EgoPerturbation
 from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
 from pipelines.scene import MapArrays
 
@@ -87,10 +88,12 @@ class ShardWindowDataset(IterableDataset):
 
     def __init__(self, split_dir: str, features: FeatureConfig, perturb_std: float, lane_points: int,
                  crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1, per_position: bool = False,
-                 logs: Sequence[str] | None = None, max_samples: int | None = None):
+                 logs: Sequence[str] | None = None, max_samples: int | None = None,
+                 ego_perturbation: EgoPerturbation | None = None):
         self.split_dir = Path(split_dir)
         self.features = features
         self.perturb_std = perturb_std
+        self.ego_perturbation = ego_perturbation  # BC-perturb's pose perturbation and refit (training only)
         self.lane_points, self.crosswalk_points = lane_points, crosswalk_points
         self.shuffle, self.seed = shuffle, seed
         self.sample_stride = sample_stride
@@ -159,7 +162,8 @@ class ShardWindowDataset(IterableDataset):
                     scenes = [s for _, _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
                 loaded_part = part
             rng = np.random.default_rng([self.seed, self.epoch, part, scene, t])
-            sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng, self.per_position)
+            sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng, self.per_position,
+                                  self.ego_perturbation)
             sample["sample_id"] = f"{self.index.scene_ids[part][scene]}@{t}"  # for checks and debugging
             yield sample
 

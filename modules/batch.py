@@ -13,8 +13,9 @@ v_y, a_y across it (x_{t+1} = x_t + v_x cos(psi) dt).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import NotRequired, TypedDict
+from typing import Any, NotRequired, TypedDict
 
 import torch
 from torch import Tensor
@@ -61,7 +62,8 @@ SCENE_KEYS = (
 @dataclass(frozen=True)
 class InputSpec:
     """What the datamodule feeds (the model config's `inputs` section). Defaults are the paper's table.
-    ego_mode and perturb_std are the datamodule's (Table 2's ego rows, "Data.Std"); the model ignores them."""
+    ego_mode, perturb_std, frame and ego_perturb are the datamodule's (Table 2's ego rows, "Data.Std"; the
+    baselines' frame and perturbation); the model ignores them."""
 
     causal_len: int = 15
     causal_interval: int = 2
@@ -69,6 +71,8 @@ class InputSpec:
     ego_dim: int = 7
     ego_mode: str = "goal"
     perturb_std: float = 2.0
+    frame: str = "goal"  # the sample frame's x-axis: towards the goal (the paper's) | along the ego's heading (l5kit)
+    ego_perturb: Mapping[str, Any] | None = None  # BC-perturb's pose perturbation (pipelines.perturbation)
     num_agents: int = 30
     agent_history: int = 12
     agent_feat_dim: int = 7

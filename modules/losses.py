@@ -88,3 +88,11 @@ class PhysVarMixLoss(nn.Module):
         }
         terms["loss"] = sum(self.weights[name] * value for name, value in terms.items())
         return terms
+
+
+def normalised_l1(trajectory: Tensor, target: Tensor, step_mask: Tensor, scale: Tensor, weights: Tensor) -> Tensor:
+    """The l5kit baselines' loss: L1 of (x, y, yaw) [N, T, 3] against target [N, T, 3], each channel in units of
+    ``scale`` [T, 3] (l5kit's target normalisation: positions relative to a scale growing with the horizon, yaw in
+    radians) and weighted by ``weights`` [3] (l5kit's weights_scaling), averaged over valid steps and channels."""
+    error = torch.cat([trajectory[..., :2] - target[..., :2], wrap_angle(trajectory[..., 2:3] - target[..., 2:3])], -1)
+    return _masked_mean(error.abs() / scale * weights, step_mask[..., None])

@@ -51,14 +51,7 @@ class PhysVarMix(nn.Module):
         self.inputs = InputSpec(**inputs)
         self.transformer = TransformerSpec(**transformer)
         spec = self.inputs
-        self.scene_encoder = SceneEncoder(
-            self.transformer,
-            spec.ego_dim,
-            spec.agent_history * spec.agent_feat_dim,
-            spec.lane_feat_dim,
-            spec.cross_feat_dim,
-            **encoder,
-        )
+        self.scene_encoder = SceneEncoder.from_spec(self.transformer, spec, **encoder)
         if causal["train_aggregation"] not in AGGREGATIONS:
             raise ValueError(f"causal.train_aggregation must be one of {AGGREGATIONS}")
         self.train_aggregation = causal["train_aggregation"]

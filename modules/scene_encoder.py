@@ -4,9 +4,13 @@ a global transformer over [ego, agents, lanes, crosswalks]; its ego token is the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from modules.batch import InputSpec
 
 
 @dataclass(frozen=True)
@@ -95,6 +99,12 @@ class SceneEncoder(nn.Module):
         self.lane = PolylineEncoder(lane_feat_dim, transformer, local_layers)
         self.crosswalk = PolylineEncoder(cross_feat_dim, transformer, local_layers)
         self.encoder = transformer.encoder(global_layers)
+
+    @classmethod
+    def from_spec(cls, transformer: TransformerSpec, inputs: InputSpec, **encoder) -> SceneEncoder:
+        """The encoder of the input widths of ``inputs`` (the model config's ``inputs``), ``encoder`` its section."""
+        return cls(transformer, inputs.ego_dim, inputs.agent_history * inputs.agent_feat_dim, inputs.lane_feat_dim,
+                   inputs.cross_feat_dim, **encoder)
 
     def _drop_ego(self, ego: Tensor, generator: torch.Generator | None) -> Tensor:
         """Ego dropout (Table 2, with explicit ego features): in training, zero a frame's ego input w.p. p."""

@@ -1,4 +1,5 @@
-"""Parameter count per component of the model config (`python -m modules.summary [hydra overrides]`).
+"""Parameter count per component of a model config (`python -m modules.summary [hydra overrides]`): PhysVarMix's
+by default, a baseline's with `experiment=baseline/<name>` (or `model=<name>`); `size=`, `recipe=` apply too.
 
 The last line is `total_params=<integer>`.
 """
@@ -14,10 +15,19 @@ from torch import nn
 
 from pipelines.config import compose_config
 
+# Overrides of these train-config groups (and of model.* keys) are passed as they are; any other is a key of the
+# model config ("encoder.local_layers=2" is model.encoder.local_layers).
+TRAIN_GROUPS = ("experiment", "model", "size", "recipe")
+
 
 def compose_model_config(overrides: Sequence[str] = ()) -> DictConfig:
-    """conf/model/physvarmix.yaml with Hydra overrides applied (e.g. "encoder.local_layers=2")."""
-    return compose_config("train", [f"model.{o}" for o in overrides]).model
+    """The train config's model (conf/model/physvarmix.yaml unless a group override picks another) with Hydra
+    overrides applied (e.g. "encoder.local_layers=2", "experiment=baseline/bc_perturb")."""
+    def qualified(override: str) -> str:
+        key = override.split("=", 1)[0].lstrip("+~")
+        return override if key in TRAIN_GROUPS or key.startswith("model.") else f"model.{override}"
+
+    return compose_config("train", [qualified(o) for o in overrides]).model
 
 
 def trainable_parameters(module: nn.Module) -> int:
@@ -45,5 +55,6 @@ def main(overrides: Sequence[str]) -> None:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(prog="python -m modules.summary", description=__doc__)
-    parser.add_argument("overrides", nargs="*", help='of conf/model/physvarmix.yaml, e.g. "encoder.local_layers=2"')
+    parser.add_argument("overrides", nargs="*", help='model config keys, e.g. "encoder.local_layers=2", or '
+                        '"experiment=baseline/bc_perturb", "size=sample_cpu"')
     main(parser.parse_args().overrides)

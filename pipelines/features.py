@@ -3,7 +3,10 @@
 Shared by training (the datamodules build samples from shards) and closed-loop simulation (the simulator
 builds the same arrays from its simulated state), so both see exactly the same input representation.
 Every window frame gets its own frame: origin = ego position + N(0, std^2) noise, x-axis towards the scene
-goal (CCIL). Features (documented in docs/shards.md):
+goal (CCIL, ``frame: goal``) or along the ego's heading (``frame: ego``, the l5kit baselines' agent frame).
+With an ego perturbation (BC-perturb, ``pipelines/perturbation.py``) the current ego pose itself moves before the
+frame is built, and the target is the kinematic refit from there back to the logged path. Features (documented in
+docs/shards.md):
 
 - ego (7), by ``ego_mode`` (Table 2's ego rows): ``goal`` (the paper's choice: no ego state, only the goal):
   goal x, goal y, 1, 0, 0, 0, 0; ``full`` (explicit ego features): x, y, cos yaw, sin yaw, vx, vy, 1;
@@ -17,12 +20,13 @@ goal (CCIL). Features (documented in docs/shards.md):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from modules.geometry import rotate_into_frames, to_frames, wrap_to_pi
 from pipelines.errors import InputError
+from pipelines.perturbation import EgoPerturbation, perturbed_future
 from pipelines.scene import LightState, SceneArrays
 
 # The frame's goal lies this far beyond the scene's stored goal along the logged final heading: near the end of a
@@ -96,6 +100,14 @@ class FeatureConfig:
     causal_len: int = 15
     causal_interval: int = 2
     ego_mode: str = "goal"  # goal (the paper's) | full (explicit ego features) | position (ego coordinate only)
+    frame: str = "goal"  # goal (x-axis towards the goal: PhysVarMix, CCIL) | ego (along the ego's heading: l5kit)
+
+    def __post_init__(self) -> None:
+        if self.frame not in FRAMES:
+            raise InputError(f"model.inputs.frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
+
+
+FRAMES = ("goal", "ego")
 
 
 def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureConfig:
@@ -111,13 +123,31 @@ def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureC
         lane_radius_m=features["lane_radius_m"], max_crosswalks=inputs["num_crosswalks"],
         crosswalk_points=features["crosswalk_points"], crosswalk_radius_m=features["crosswalk_radius_m"],
         future_steps=inputs["future_steps"], future_stride=future_stride, causal_len=inputs["causal_len"],
-        causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"])
+        causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"], frame=inputs.get("frame", "goal"))
+
+
+def ego_perturbation(inputs: dict) -> EgoPerturbation | None:
+    """The training samples' ego perturbation (``model.inputs.ego_perturb``), None when off."""
+    settings = dict(inputs.get("ego_perturb") or {})
+    try:
+        perturbation = EgoPerturbation(**settings)
+    except TypeError as err:  # an unknown key
+        raise InputError(f"model.inputs.ego_perturb: {err}") from None
+    if not 0.0 <= perturbation.prob <= 1.0:
+        raise InputError(f"model.inputs.ego_perturb.prob must be from 0 to 1, got {perturbation.prob!r}")
+    return perturbation if perturbation.prob > 0 else None
 
 
 def goal_frame(scene: SceneArrays, origin: np.ndarray) -> np.ndarray:
     """Headings (n,) of the goal-oriented frames at the origins (n, 2): x-axis towards the scene goal."""
     to_goal = scene.goal - origin
     return np.arctan2(to_goal[:, 1], to_goal[:, 0])
+
+
+def frame_headings(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """Headings (n,) of the sample frames at the origins (n, 2) of the given frames: towards the goal, or the
+    ego's heading (``cfg.frame``)."""
+    return goal_frame(scene, origin) if cfg.frame == "goal" else scene.ego_yaw[frames].astype(np.float64)
 
 
 def frame_features(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, heading: np.ndarray,
@@ -132,21 +162,28 @@ def frame_features(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, h
 
 
 def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: float,
-                 rng: np.random.Generator, per_position: bool = False) -> dict[str, np.ndarray]:
+                 rng: np.random.Generator, per_position: bool = False,
+                 ego_perturbation: EgoPerturbation | None = None) -> dict[str, np.ndarray]:
     """All arrays of the causal window ending at frame ``t`` (frames before the scene start are masked).
     ``per_position`` adds every window frame's own future in its own frame (``frame_target``,
-    ``frame_target_mask``, ``frame_ego_state0``: CCIL-style per-position training; padded frames are zeros)."""
+    ``frame_target_mask``, ``frame_ego_state0``: CCIL-style per-position training; padded frames are zeros).
+    ``ego_perturbation`` (training only) may move the ego's pose at frame ``t``: the newest frame, its inputs and
+    ``ego_state0`` then see the ego there and its target is the kinematic refit (``_perturb_ego``)."""
     window = t - cfg.causal_interval * np.arange(cfg.causal_len - 1, -1, -1)
     valid = window >= 0
     frames = np.maximum(window, 0)
-    origin = scene.ego_xy[frames] + rng.normal(0.0, perturb_std, (len(frames), 2)) * (perturb_std > 0)
-    heading = goal_frame(scene, origin)
+    noise = rng.normal(0.0, perturb_std, (len(frames), 2)) * (perturb_std > 0)
+    logged = scene
+    scene, future = _perturb_ego(scene, t, cfg, ego_perturbation, rng)
+    origin = scene.ego_xy[frames] + noise
+    heading = frame_headings(scene, frames, origin, cfg)
     out = {"frame_mask": valid, **frame_features(scene, frames, origin, heading, cfg)}
-    out.update(_targets(scene, t, origin[-1], heading[-1], cfg))
+    out.update(_targets(scene, t, origin[-1], heading[-1], cfg, future))
     for key in ("agents_mask", "lanes_mask", "crosswalks_mask"):
         out[key] &= valid[:, None]
-    if per_position:
-        frames_out = [_targets(scene, f, o, h, cfg) for f, o, h in zip(frames, origin, heading, strict=True)]
+    if per_position:  # the older frames' futures are the logged ones (they run through the logged frame t)
+        frames_out = [_targets(scene, f, o, h, cfg, future) if i == len(frames) - 1 else _targets(logged, f, o, h, cfg)
+                      for i, (f, o, h) in enumerate(zip(frames, origin, heading, strict=True))]
         for key, name in (("target", "frame_target"), ("target_mask", "frame_target_mask"),
                           ("ego_state0", "frame_ego_state0")):
             stacked = np.stack([f[key] for f in frames_out])
@@ -154,15 +191,44 @@ def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: fl
     return out
 
 
+def _perturb_ego(scene: SceneArrays, t: int, cfg: FeatureConfig, perturbation: EgoPerturbation | None,
+                 rng: np.random.Generator) -> tuple[SceneArrays, np.ndarray | None]:
+    """(the scene, the ego's future world poses (T, 3) or None for the logged ones): unchanged unless the
+    perturbation draws an offset (and the ego moves enough to drive back); then a copy whose ego at frame t is at
+    the perturbed pose (velocity and acceleration turned with it: the same speed along the new heading), and the
+    refit future. Only frame t moves: older frames keep the logged ego (BC-perturb sees no ego history)."""
+    offset = perturbation.draw(rng) if perturbation is not None else None
+    if offset is None:
+        return scene, None
+    future = t + cfg.future_stride * np.arange(1, cfg.future_steps + 1)
+    k = scene.ego_kinematics
+    speed = float(rotate_into_frames(k[t][None, None, 0:2], np.array([k[t, 4]]))[0, 0, 0])
+    refit = perturbed_future(scene.ego_xy, k[:, 4], speed, t, future, scene.timestamp_s, offset, perturbation)
+    if refit is None:
+        return scene, None
+    start, poses = refit
+    xy, yaw, kinematics = scene.ego_xy.copy(), scene.ego_yaw.copy(), k.copy()
+    c, s = np.cos(offset[2]), np.sin(offset[2])
+    turn = np.array([[c, -s], [s, c]])
+    xy[t], yaw[t] = start[:2], wrap_to_pi(start[2])
+    kinematics[t, 0:2], kinematics[t, 2:4] = turn @ k[t, 0:2], turn @ k[t, 2:4]
+    kinematics[t, 4] = start[2]
+    return replace(scene, ego_xy=xy, ego_yaw=yaw, ego_kinematics=kinematics), poses
+
+
+def sample_frame(scene: SceneArrays, t: int, cfg: FeatureConfig) -> tuple[np.ndarray, float]:
+    """(origin (2,), heading) of the unperturbed sample frame at frame ``t`` (validation, closed loop, renders)."""
+    origin = scene.ego_xy[[t]]
+    return origin[0], float(frame_headings(scene, np.array([t]), origin, cfg)[0])
+
+
 def build_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.ndarray]:
     """The closed-loop input at frame ``t``: the newest frame's scene inputs (L = 1, no perturbation, as in
     validation), ``ego_state0`` and the frame itself (``origin`` (2,), ``heading`` ()) to map plans back."""
-    frames = np.array([t])
-    origin = scene.ego_xy[frames]
-    heading = goal_frame(scene, origin)
-    out = frame_features(scene, frames, origin, heading, cfg)
-    out["ego_state0"] = ego_state(scene, t, origin[0], heading[0])
-    out["origin"], out["heading"] = origin[0], heading[0]
+    origin, heading = sample_frame(scene, t, cfg)
+    out = frame_features(scene, np.array([t]), origin[None], np.array([heading]), cfg)
+    out["ego_state0"] = ego_state(scene, t, origin, heading)
+    out["origin"], out["heading"] = origin, np.float64(heading)
     return out
 
 
@@ -273,12 +339,16 @@ def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:
             "crosswalks_point_mask": np.repeat(mask[:, :, None], q, axis=2)}
 
 
-def _targets(scene, t, origin, heading, cfg) -> dict[str, np.ndarray]:
+def _targets(scene, t, origin, heading, cfg, poses: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The future of frame t in the frame (origin, heading): the logged ego's, or ``poses`` (T, 3) world (the
+    refit of a perturbed ego); masked beyond the scene's end either way."""
     future = t + cfg.future_stride * np.arange(1, cfg.future_steps + 1)
     ok = future < scene.num_frames
     idx = np.minimum(future, scene.num_frames - 1)
-    xy = to_frames(scene.ego_xy[idx][None], origin[None], np.array([heading]))[0]
-    yaw = np.unwrap(wrap_to_pi(scene.ego_kinematics[idx, 4] - heading))
+    if poses is None:
+        poses = np.column_stack([scene.ego_xy[idx], scene.ego_kinematics[idx, 4]])
+    xy = to_frames(poses[None, :, :2], origin[None], np.array([heading]))[0]
+    yaw = np.unwrap(wrap_to_pi(poses[:, 2] - heading))
     target = np.column_stack([xy, yaw]).astype(np.float32)
     target[~ok] = 0.0
     return {"target": target, "target_mask": ok, "ego_state0": ego_state(scene, t, origin, heading)}

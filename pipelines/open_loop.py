@@ -9,13 +9,12 @@ from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from modules.metrics.open_loop import OpenLoopMetrics
 from modules.mixture_head import anchor_trajectory
-from modules.physvarmix import PhysVarMix
 
 # report.json keys of the open-loop metrics (OpenLoopMetrics names -> report names)
 REPORT_KEYS = {"ade": "ade_m", "fde": "fde_m", "min_ade": "min_ade_m", "min_fde": "min_fde_m",
@@ -25,10 +24,11 @@ REPORT_KEYS = {"ade": "ade_m", "fde": "fde_m", "min_ade": "min_ade_m", "min_fde"
 Predictor = Callable[[dict[str, Tensor], torch.Generator], tuple[Tensor, Tensor]]
 
 
-def model_predictor(model: PhysVarMix,
+def model_predictor(model: nn.Module,
                     autocast: Callable[[], AbstractContextManager] = nullcontext) -> Predictor:
-    """The model in eval mode, under ``autocast`` (the evaluation's precision): its final trajectories
-    (MPC-smoothed when on) and their probabilities."""
+    """A trained model (PhysVarMix or a baseline: any whose output has ``trajectories`` [B, S, T, 3] and
+    ``probs`` [B, S]) in eval mode, under ``autocast`` (the evaluation's precision): its final trajectories
+    (PhysVarMix: MPC-smoothed when on; BC-perturb: its one trajectory) and their probabilities."""
     model.eval()
 
     def predict(batch: dict[str, Tensor], generator: torch.Generator) -> tuple[Tensor, Tensor]:

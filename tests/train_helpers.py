@@ -18,14 +18,26 @@ TINY_MODEL = ["model.transformer.d_model=32", "model.transformer.num_heads=4", "
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# The tiny model on the small sample: 2 windows a batch, 6 batches an epoch, one validation batch.
-SMALL_RUN = ["datamodule.global_batch_size=2", "datamodule.sample_stride=40", "++trainer.limit_val_batches=1",
-             # the small sample's one nuPlan log is in no log split: train and validate on every scene
-             "dataset.log_splits.train=null", "dataset.log_splits.val=null", *TINY_MODEL]
+# The baselines' tiny models (the same widths as TINY_MODEL's encoder).
+TINY_BASELINES = {
+    "bc_perturb": ["experiment=baseline/bc_perturb", "model.transformer.d_model=32", "model.transformer.num_heads=4",
+                   "model.transformer.dim_feedforward=32", "model.encoder.local_layers=1",
+                   "model.encoder.global_layers=1", "model.head.hidden_dim=32"],
+}
+
+# The small sample: 2 windows a batch, 6 batches an epoch, one validation batch.
+SMALL_DATA = ["datamodule.global_batch_size=2", "datamodule.sample_stride=40", "++trainer.limit_val_batches=1",
+              # the small sample's one nuPlan log is in no log split: train and validate on every scene
+              "dataset.log_splits.train=null", "dataset.log_splits.val=null"]
+# The tiny model on the small sample.
+SMALL_RUN = [*SMALL_DATA, *TINY_MODEL]
 
 
-def train_config(shards: Path, run_dir: Path, *overrides: str):
-    return compose_config("train", [f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", *SMALL_RUN, *overrides])
+def train_config(shards: Path, run_dir: Path, *overrides: str, model: list[str] = TINY_MODEL):
+    """The train config on the small sample; ``model``: the tiny model's overrides (a baseline's:
+    TINY_BASELINES[name])."""
+    return compose_config("train", [f"paths.shards_dir={shards}", f"paths.run_dir={run_dir}", *SMALL_DATA, *model,
+                                    *overrides])
 
 
 def run_train_py(shards: Path, run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:

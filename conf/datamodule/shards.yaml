@@ -7,7 +7,7 @@ train_logs: ${dataset.log_splits.train}   # null: every scene of the split (nuPl
 val_logs: ${dataset.log_splits.val}
 features: ${features}
 inputs: ${model.inputs}   # causal window, ego mode and perturbation std come from the model's input spec
-train_aggregation: ${model.causal.train_aggregation}   # per_position: samples carry every frame's own targets
+train_aggregation: ${oc.select:model.causal.train_aggregation,mean}   # per_position: samples carry every frame's own targets (a model without a causal network: mean)
 global_batch_size: 8      # over all devices; the per-device batch is this / world size
 num_workers: 0
 seed: ${seed}

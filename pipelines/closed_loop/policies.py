@@ -1,6 +1,7 @@
 """The closed-loop policies, each a ``pipelines.closed_loop.policy.Policy``:
 
 - ``PhysVarMixPolicy``: the model, incrementally (its embedding cache holds the window's frames).
+- ``BCPerturbPolicy``: the BC-perturb baseline: one forward pass of the newest frame, its one trajectory executed.
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -12,7 +13,9 @@ from contextlib import AbstractContextManager, nullcontext
 
 import numpy as np
 import torch
+from torch import nn
 
+from modules.baselines.bc_perturb import BCPerturb
 from modules.batch import SCENE_KEYS
 from modules.geometry import body_to_world, to_world
 from modules.mixture_head import anchor_trajectory
@@ -21,12 +24,11 @@ from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import EvalScene
 
 
-class PhysVarMixPolicy:
-    """Encodes every frame once (``observe`` or ``plan``) and plans from the cached causal window; executes
-    the most probable trajectory (index 0), MPC-smoothed when the model's MPC is on. ``autocast`` makes the
-    context the model runs in (evaluate.py: the Fabric's, so bf16-mixed evaluates in bf16)."""
+class ModelPolicy:
+    """What the policies of trained models share: the model in eval mode on ``device``, run under ``autocast``
+    (evaluate.py: the Fabric's, so bf16-mixed evaluates in bf16), fed the step's arrays as tensors."""
 
-    def __init__(self, model: PhysVarMix, step_s: float, device: str | torch.device = "cpu",
+    def __init__(self, model: nn.Module, step_s: float, device: str | torch.device = "cpu",
                  autocast: Callable[[], AbstractContextManager] = nullcontext) -> None:
         self.model = model.eval()
         self.step_s = step_s
@@ -34,13 +36,20 @@ class PhysVarMixPolicy:
         self.autocast = autocast
         self.like = next(model.parameters())
 
-    def reset(self, scenes: list[EvalScene], seed: int) -> None:
-        self.cache = self.model.new_cache(len(scenes), self.like)
-        self.generator = torch.Generator(self.device).manual_seed(seed)
-
     def _frame(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         keys = (*SCENE_KEYS, "ego_state0")
         return {k: torch.from_numpy(inputs[k]).to(self.device, non_blocking=True) for k in keys}
+
+
+class PhysVarMixPolicy(ModelPolicy):
+    """Encodes every frame once (``observe`` or ``plan``) and plans from the cached causal window; executes
+    the most probable trajectory (index 0), MPC-smoothed when the model's MPC is on."""
+
+    model: PhysVarMix
+
+    def reset(self, scenes: list[EvalScene], seed: int) -> None:
+        self.cache = self.model.new_cache(len(scenes), self.like)
+        self.generator = torch.Generator(self.device).manual_seed(seed)
 
     @torch.no_grad()
     def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
@@ -54,22 +63,58 @@ class PhysVarMixPolicy:
         return plan_from_output(out, inputs["origin"], inputs["heading"], self.step_s)
 
 
+class BCPerturbPolicy(ModelPolicy):
+    """No memory (one frame): each plan is one forward pass of the newest frame; executes its trajectory's poses
+    (the simulator differentiates them into the ego's velocities)."""
+
+    model: BCPerturb
+
+    def reset(self, scenes: list[EvalScene], seed: int) -> None:
+        pass
+
+    def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
+        pass
+
+    @torch.no_grad()
+    def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
+        with self.autocast():
+            out = self.model(self._frame(inputs))
+        return trajectory_plan(out.trajectories, inputs["origin"], inputs["heading"], self.step_s)
+
+
+# The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
+MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy}
+
+
+def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
+    """Trajectories [B, S, T, 3] in the sample frames (origins [B, 2], headings [B]), most probable first, as a
+    world-frame Plan of the first one's poses on the step grid."""
+    poses = to_world(trajectories[:, 0].float().cpu().numpy(), origin, heading)
+    return Plan(step_s * np.arange(1, poses.shape[1] + 1), poses)
+
+
+def output_plan(out, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
+    """Any model's output as a Plan: PhysVarMix's with its modes, samples and MPC kinematics, a baseline's
+    (``trajectories``) as its poses."""
+    if isinstance(out, PhysVarMixOutput):
+        return plan_from_output(out, origin, heading, step_s)
+    return trajectory_plan(out.trajectories, origin, heading, step_s)
+
+
 def plan_from_output(out: PhysVarMixOutput, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
     """The model's output (sample frames with origins [B, 2], headings [B]) as a world-frame Plan: the most
     probable trajectory (index 0, MPC-smoothed when the MPC is on), the mode means and the NMS samples."""
-    trajectories = out.trajectories.float().cpu().numpy()
-    extras = {"modes": to_world(out.mixture.mu[..., :2].float().cpu().numpy(), origin, heading),
-              "mode_probs": out.mixture.pi.float().cpu().numpy(),
-              "samples": to_world(out.references[..., :2].float().cpu().numpy(), origin, heading),
-              "sample_probs": out.probs.float().cpu().numpy()}
-    times = step_s * np.arange(1, trajectories.shape[2] + 1)
-    poses = to_world(trajectories[:, 0], origin, heading)
-    kinematics = None
+    plan = trajectory_plan(out.trajectories, origin, heading, step_s)
+    plan.extras = {"modes": to_world(out.mixture.mu[..., :2].float().cpu().numpy(), origin, heading),
+                   "mode_probs": out.mixture.pi.float().cpu().numpy(),
+                   "samples": to_world(out.references[..., :2].float().cpu().numpy(), origin, heading),
+                   "sample_probs": out.probs.float().cpu().numpy()}
     if out.states is not None:
         state = out.states[:, 0].double().cpu().numpy()  # x, y, psi, v_x, v_y, psi_dot, a_x, a_y, psi_ddot
-        kinematics = np.concatenate([body_to_world(state[..., 3:5], poses[..., 2]),
-                                     body_to_world(state[..., 6:8], poses[..., 2]), state[..., [5, 8]]], axis=-1)
-    return Plan(times, poses, extras, kinematics)
+        yaw = plan.poses[..., 2]
+        plan.kinematics = np.concatenate([body_to_world(state[..., 3:5], yaw), body_to_world(state[..., 6:8], yaw),
+                                          state[..., [5, 8]]], axis=-1)
+    return plan
 
 
 class LogReplayPolicy:

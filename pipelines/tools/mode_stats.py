@@ -31,7 +31,10 @@ def mode_stats(ckpt: Path, batches: int) -> dict[str, object]:
         raise InputError(f"{config}: the checkpoint's training config is missing (train.py writes it)")
     cfg = OmegaConf.load(config)
     datamodule = instantiate(cfg.datamodule, _convert_="all")
-    model = load_checkpoint(ckpt).model.eval()
+    module = load_checkpoint(ckpt)
+    if module.policy != "physvarmix":
+        raise InputError(f"{ckpt}: a {module.policy} checkpoint has no mixture to describe (PhysVarMix's only)")
+    model = module.model.eval()
     constant_velocity = constant_velocity_predictor(cfg.features.future_step_s)
     metrics = {"model": OpenLoopMetrics(), "constant_velocity": OpenLoopMetrics()}
     stats: dict[str, list[float]] = {k: [] for k in ("mode_end_m", "smoothed_end_m", "logged_end_m",

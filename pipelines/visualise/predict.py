@@ -5,19 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import nn
 from torch.utils.data.dataloader import default_collate
 
-from modules.physvarmix import PhysVarMix
-from pipelines.closed_loop.policies import plan_from_output
+from pipelines.closed_loop.policies import output_plan
 from pipelines.closed_loop.policy import Plan
-from pipelines.features import FeatureConfig, build_sample, goal_frame
+from pipelines.features import FeatureConfig, build_sample, sample_frame
 from pipelines.scene import SceneArrays
 
 
 @torch.no_grad()
-def predicted_plan(model: PhysVarMix, items: list[tuple[SceneArrays, int]], features: FeatureConfig,
+def predicted_plan(model: nn.Module, items: list[tuple[SceneArrays, int]], features: FeatureConfig,
                    step_s: float) -> Plan:
-    """Row i of the Plan is the prediction at frame t of scene s for items[i] = (s, t)."""
+    """Row i of the Plan is the prediction at frame t of scene s for items[i] = (s, t), by any trained model
+    (PhysVarMix: with its modes and samples; a baseline: its trajectory)."""
     was_training = model.training
     model.eval()
     rng = np.random.default_rng(0)
@@ -25,6 +26,6 @@ def predicted_plan(model: PhysVarMix, items: list[tuple[SceneArrays, int]], feat
     device = next(model.parameters()).device
     out = model({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()})
     model.train(was_training)
-    origin = np.stack([s.ego_xy[t] for s, t in items])
-    heading = np.concatenate([goal_frame(s, s.ego_xy[t][None]) for s, t in items])
-    return plan_from_output(out, origin, heading, step_s)
+    frames = [sample_frame(s, t, features) for s, t in items]
+    origin, heading = np.stack([o for o, _ in frames]), np.array([h for _, h in frames])
+    return output_plan(out, origin, heading, step_s)
