@@ -25,7 +25,8 @@ def curve(speed: float, curvature: float, frames: int = 120, dt: float = 0.1) ->
     if curvature == 0:
         xy = np.column_stack([10 + s * np.cos(0.3), -5 + s * np.sin(0.3)])
     else:
-        xy = np.column_stack([10 + (np.sin(yaw) - np.sin(0.3)) / curvature, -5 - (np.cos(yaw) - np.cos(0.3)) / curvature])
+        xy = np.column_stack([10 + (np.sin(yaw) - np.sin(0.3)) / curvature,
+                              -5 - (np.cos(yaw) - np.cos(0.3)) / curvature])
     return xy, yaw
 
 

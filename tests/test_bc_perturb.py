@@ -1,0 +1,134 @@
+"""The BC-perturb baseline end to end: trained a few steps on both samples, its checkpoint evaluated closed loop
+and open loop through evaluate() (dispatched by the checkpoint), its closed-loop policy against an independent
+transform of the model's trajectory, the renders, its configs and Table 1's parameter count."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra.utils import instantiate
+from train_helpers import TINY_BASELINES
+
+from evaluate import evaluate
+from modules.baselines.bc_perturb import BCPerturbModule
+from modules.lightning_module import load_checkpoint, read_checkpoint
+from modules.summary import compose_model_config
+from modules.summary import main as summary
+from pipelines.closed_loop.policies import BCPerturbPolicy
+from pipelines.closed_loop.scenes import load_scenes
+from pipelines.closed_loop.simulator import Simulator
+from pipelines.config import compose_config
+from pipelines.errors import InputError
+from pipelines.features import feature_config
+from pipelines.scene import frames_per_future_step
+from pipelines.visualise.__main__ import main as visualise
+from train import check_choices, train
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+DATASETS = ("lyft", "nuplan")
+SPLITS = {"lyft": "train", "nuplan": "mini"}  # two scenes at least (the small Lyft sample validates on one)
+
+
+@pytest.fixture(scope="module")
+def bc_checkpoints(cfg_train, tmp_path_factory) -> dict[str, Path]:
+    """BC-perturb's tiny model trained 3 steps on each sample (the ego perturbation on): dataset -> last.ckpt."""
+    out = {}
+    for dataset in DATASETS:
+        run_dir = tmp_path_factory.mktemp(f"bc_perturb_{dataset}")
+        train(cfg_train(run_dir, f"dataset={dataset}", "trainer.max_steps=3", "trainer.val_check_interval=3",
+                        "logger=csv", model=TINY_BASELINES["bc_perturb"]))
+        out[dataset] = run_dir / "checkpoints" / "last.ckpt"
+    return out
+
+
+@pytest.mark.parametrize("dataset", DATASETS)
+def test_bc_perturb_trains_and_its_checkpoint_names_its_policy(bc_checkpoints, dataset):
+    ckpt = bc_checkpoints[dataset]
+    raw = read_checkpoint(ckpt)
+    assert raw["policy"] == "bc_perturb" and raw["global_step"] == 3
+    module = load_checkpoint(ckpt)
+    assert isinstance(module, BCPerturbModule) and module.hparams["inputs"]["frame"] == "ego"
+    assert all(torch.isfinite(p).all() for p in module.parameters())
+    metrics = (ckpt.parent.parent / "metrics.csv").read_text().splitlines()
+    header, last = metrics[0].split(","), metrics[-1].split(",")
+    for key in ("val/loss", "val/ade", "val/min_fde"):
+        assert math.isfinite(float(last[header.index(key)])), key
+    assert (ckpt.parent.parent / "figures" / "val_step3.png").is_file()  # the validation BEV callback drew it
+
+
+@pytest.mark.parametrize("dataset", DATASETS)
+def test_bc_perturb_evaluates_closed_and_open_loop_by_its_checkpoint(bc_checkpoints, cfg_eval, tmp_path, dataset):
+    ckpt = bc_checkpoints[dataset]
+    params = sum(p.numel() for p in load_checkpoint(ckpt).model.parameters())
+    evaluate(cfg_eval(tmp_path / "closed", dataset, f"ckpt={ckpt}", f"split={SPLITS[dataset]}", "num_scenes=2",
+                      "simulation.horizon_s=2.0"))
+    closed = json.loads((tmp_path / "closed" / "report.json").read_text())
+    assert closed["policy"] == "bc_perturb" and closed["num_params"] == params and closed["num_scenes"] == 2
+    assert set(closed["references"]) == {"constant_velocity", "log_replay"}
+    for key in ("collision_pct", "offroad_pct", "discomfort_pct"):
+        assert 0.0 <= closed[key] <= 100.0, key
+    assert closed["l2_m"] > 0.0  # not the log
+    assert "| **bc_perturb** |" in (tmp_path / "closed" / "report.md").read_text()
+    evaluate(cfg_eval(tmp_path / "open", dataset, f"ckpt={ckpt}", "mode=open_loop", "open_loop.sample_stride=40"))
+    opened = json.loads((tmp_path / "open" / "report.json").read_text())
+    assert opened["policy"] == "bc_perturb" and set(opened["references"]) == {"constant_velocity"}
+    assert opened["ade_m"] > 0.0 and opened["min_ade_m"] == pytest.approx(opened["ade_m"])  # one trajectory
+
+
+def test_naming_another_model_than_the_checkpoints_is_an_error(bc_checkpoints, cfg_eval, tmp_path):
+    with pytest.raises(InputError, match="holds a bc_perturb model, not policy=physvarmix"):
+        evaluate(cfg_eval(tmp_path, "lyft", f"ckpt={bc_checkpoints['lyft']}", "policy=physvarmix"))
+
+
+def test_the_closed_loop_policy_drives_the_models_trajectory_from_the_ego_pose(bc_checkpoints, shards):
+    module = load_checkpoint(bc_checkpoints["lyft"])
+    features = compose_config("train", []).features
+    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)
+    inputs = Simulator(fc).inputs([s.arrays for s in scenes], [30, 30])
+    plan = BCPerturbPolicy(module.model, 0.2).plan(inputs, 30)
+    with torch.no_grad():
+        local = module.model({k: torch.from_numpy(v) for k, v in inputs.items() if k != "heading"}).trajectories
+    for b, scene in enumerate(scenes):
+        x, y, yaw = *scene.arrays.ego_xy[30], scene.arrays.ego_yaw[30]  # the frame: the ego's own pose
+        np.testing.assert_allclose(inputs["ego_state0"][b, :3], 0.0, atol=1e-5)
+        px, py, pyaw = local[b, 0].double().numpy().T
+        expected = np.column_stack([x + math.cos(yaw) * px - math.sin(yaw) * py,
+                                    y + math.sin(yaw) * px + math.cos(yaw) * py, yaw + pyaw])
+        np.testing.assert_allclose(plan.poses[b], expected, atol=1e-4)
+    np.testing.assert_allclose(plan.times, 0.2 * np.arange(1, 16))
+    assert plan.kinematics is None  # poses only: the simulator differentiates them
+
+
+def test_the_bev_renders_a_bc_perturb_checkpoint(bc_checkpoints, shards, tmp_path):
+    assert visualise(["--shards", str(shards / "lyft" / "train"), "--ckpt", str(bc_checkpoints["lyft"]),
+                      "--frames", "10,30", "--out", str(tmp_path), "--quiet"]) == 0
+    assert len(list(tmp_path.glob("*.png"))) == 1
+
+
+def test_paper_size_has_table_1s_parameter_count(capsys):
+    model = instantiate(compose_model_config(["experiment=baseline/bc_perturb"]), _convert_="all").model
+    count = sum(p.numel() for p in model.parameters())
+    assert abs(count - 1.8e6) <= 0.15 * 1.8e6, count
+    summary(["experiment=baseline/bc_perturb"])
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"total_params={count}"
+
+
+def test_size_sample_cpu_sizes_the_baseline_and_still_physvarmix(tmp_path):
+    check_choices({"experiment": "baseline/bc_perturb", "size": "sample_cpu"})
+    cfg = compose_config("train", ["experiment=baseline/bc_perturb", "size=sample_cpu", f"paths.shards_dir={tmp_path}"])
+    assert cfg.model.transformer.d_model == 64 and cfg.model.encoder.global_layers == 1
+    assert cfg.model.head.hidden_dim == 64 and cfg.model.inputs.causal_len == 1 and "causal" not in cfg.model
+    assert cfg.trainer.max_steps == 1000 and cfg.datamodule.train_aggregation == "mean"
+    assert instantiate(cfg.model, _convert_="all").policy == "bc_perturb"
+    datamodule = instantiate(cfg.datamodule, _convert_="all")
+    assert datamodule.ego_perturbation.prob == 0.5 and datamodule.ego_perturbation.yaw_std == pytest.approx(math.pi / 6)
+    assert datamodule.feature_config.frame == "ego" and datamodule.perturb_std == 0.0
+    physvarmix = compose_config("train", ["size=sample_cpu"]).model
+    assert (physvarmix.inputs.causal_len, physvarmix.inputs.causal_interval, physvarmix.causal.num_layers) == (8, 4, 1)
+    assert physvarmix.transformer.d_model == 64 and "ego_perturb" not in physvarmix.inputs
