@@ -16,7 +16,7 @@ from train_helpers import TINY_BASELINES
 
 from evaluate import evaluate
 from modules.baselines.bc_perturb import BCPerturbModule
-from modules.lightning_module import load_checkpoint, read_checkpoint
+from modules.lightning_module import PhysVarMixModule, load_checkpoint, read_checkpoint
 from modules.summary import compose_model_config
 from modules.summary import main as summary
 from pipelines.closed_loop.policies import BCPerturbPolicy
@@ -132,3 +132,14 @@ def test_size_sample_cpu_sizes_the_baseline_and_still_physvarmix(tmp_path):
     physvarmix = compose_config("train", ["size=sample_cpu"]).model
     assert (physvarmix.inputs.causal_len, physvarmix.inputs.causal_interval, physvarmix.causal.num_layers) == (8, 4, 1)
     assert physvarmix.transformer.d_model == 64 and "ego_perturb" not in physvarmix.inputs
+
+
+def test_a_checkpoint_without_a_policy_name_is_physvarmixs_and_an_unknown_one_is_refused(checkpoint, tmp_path):
+    """Checkpoints written before the name was recorded load as PhysVarMix; a name this version lacks is an error."""
+    raw = read_checkpoint(checkpoint)
+    assert raw.pop("policy") == "physvarmix"
+    torch.save(raw, tmp_path / "old.ckpt")
+    assert isinstance(load_checkpoint(tmp_path / "old.ckpt"), PhysVarMixModule)
+    torch.save({**raw, "policy": "urban_driver"}, tmp_path / "future.ckpt")
+    with pytest.raises(InputError, match="a checkpoint of policy 'urban_driver', which this version does not know"):
+        load_checkpoint(tmp_path / "future.ckpt")
