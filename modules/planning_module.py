@@ -40,7 +40,8 @@ class PlanningModule(L.LightningModule):
 
     def log_terms(self, terms: Mapping[str, torch.Tensor], stage: str, batch: Mapping[str, torch.Tensor]) -> None:
         """Every loss term as ``<stage>/<name>``."""
-        self.log_dict({f"{stage}/{name}": value for name, value in terms.items()}, batch_size=len(batch["target"]))
+        self.log_dict({f"{stage}/{name}": value for name, value in terms.items()},
+                      batch_size=batch["frame_mask"].shape[0])
 
     def training_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> torch.Tensor | None:
         """A non-finite loss skips the step (returning None: no backward, no optimiser step) and is counted;
@@ -52,7 +53,7 @@ class PlanningModule(L.LightningModule):
             finite = self.trainer.strategy.reduce_boolean_decision(finite, all=True)
         self.nonfinite_total += not finite
         self.nonfinite_in_a_row = 0 if finite else self.nonfinite_in_a_row + 1
-        self.log("train/nonfinite_steps", float(self.nonfinite_total), batch_size=len(batch["target"]))
+        self.log("train/nonfinite_steps", float(self.nonfinite_total), batch_size=batch["frame_mask"].shape[0])
         if self.nonfinite_in_a_row >= self.max_nonfinite_in_a_row:
             raise FloatingPointError(f"{self.nonfinite_in_a_row} training steps in a row had a non-finite loss "
                                      f"(the last at batch {batch_idx}): lower optim.lr or check the data")
