@@ -64,6 +64,15 @@ class MPCConfig:
         return tuple(math.sqrt(w) for w in tracking + states + effort + jerk)
 
 
+def mpc_config(**overrides: object) -> MPCConfig:
+    """MPCConfig from keywords (a config section), its bounds given as lists or tuples; an unknown keyword raises
+    TypeError. The MPC smoother's and CCIL's LQR smoother's (``modules.lqr``) settings."""
+    for bound in ("u_min", "u_max"):
+        if bound in overrides:
+            overrides[bound] = tuple(overrides[bound])
+    return MPCConfig(**overrides)
+
+
 def _exclusive_cumsum(z: Tensor) -> Tensor:
     """[z_0, ..., z_T] -> [0, z_0, z_0 + z_1, ..., sum_{s<T} z_s] (same length)."""
     return torch.cat([torch.zeros_like(z[..., :1]), torch.cumsum(z[..., :-1], dim=-1)], dim=-1)
@@ -130,10 +139,7 @@ class MPCSmoother:
 
     def __init__(self, **overrides: object) -> None:
         """Keywords are MPCConfig's fields (an unknown one raises TypeError); bounds may come as lists."""
-        for bound in ("u_min", "u_max"):
-            if bound in overrides:
-                overrides[bound] = tuple(overrides[bound])
-        self.config = MPCConfig(**overrides)
+        self.config = mpc_config(**overrides)
 
     def smooth(self, reference: Tensor, x0: Tensor, solver: str = "batched") -> Tensor:
         """reference [B, T, 3], x0 [B, 9] (the state at step 0) -> states [B, T, 9] of steps 1..T."""
