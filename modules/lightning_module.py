@@ -14,6 +14,7 @@ from typing import Any
 import torch
 
 from modules.baselines.bc_perturb import BCPerturbModule
+from modules.baselines.ccil import CCILModule
 from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
@@ -83,7 +84,7 @@ def _load_failure(err: Exception) -> str:
 
 
 # The trained policies by the name their checkpoints carry (PlanningModule.policy).
-MODULES: dict[str, type[PlanningModule]] = {m.policy: m for m in (PhysVarMixModule, BCPerturbModule)}
+MODULES: dict[str, type[PlanningModule]] = {m.policy: m for m in (PhysVarMixModule, BCPerturbModule, CCILModule)}
 
 
 def checkpoint_policy(checkpoint: Mapping[str, Any], path: str | Path) -> type[PlanningModule]:

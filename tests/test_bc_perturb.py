@@ -4,21 +4,18 @@ transform of the model's trajectory, the renders, its configs and Table 1's para
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from baseline_checks import DATASETS, check_evaluates, check_paper_size, check_renders, check_trained, train_tiny
 from hydra.utils import instantiate
-from train_helpers import TINY_BASELINES
 
 from evaluate import evaluate
 from modules.baselines.bc_perturb import BCPerturbModule
 from modules.lightning_module import PhysVarMixModule, load_checkpoint, read_checkpoint
-from modules.summary import compose_model_config
-from modules.summary import main as summary
 from pipelines.closed_loop.policies import BCPerturbPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
@@ -26,58 +23,26 @@ from pipelines.config import compose_config
 from pipelines.errors import InputError
 from pipelines.features import feature_config
 from pipelines.scene import frames_per_future_step
-from pipelines.visualise.__main__ import main as visualise
-from train import check_choices, train
+from train import check_choices
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-DATASETS = ("lyft", "nuplan")
-SPLITS = {"lyft": "train", "nuplan": "mini"}  # two scenes at least (the small Lyft sample validates on one)
 
 
 @pytest.fixture(scope="module")
 def bc_checkpoints(cfg_train, tmp_path_factory) -> dict[str, Path]:
     """BC-perturb's tiny model trained 3 steps on each sample (the ego perturbation on): dataset -> last.ckpt."""
-    out = {}
-    for dataset in DATASETS:
-        run_dir = tmp_path_factory.mktemp(f"bc_perturb_{dataset}")
-        train(cfg_train(run_dir, f"dataset={dataset}", "trainer.max_steps=3", "trainer.val_check_interval=3",
-                        "logger=csv", model=TINY_BASELINES["bc_perturb"]))
-        out[dataset] = run_dir / "checkpoints" / "last.ckpt"
-    return out
+    return train_tiny(cfg_train, tmp_path_factory, "bc_perturb")
 
 
 @pytest.mark.parametrize("dataset", DATASETS)
 def test_bc_perturb_trains_and_its_checkpoint_names_its_policy(bc_checkpoints, dataset):
-    ckpt = bc_checkpoints[dataset]
-    raw = read_checkpoint(ckpt)
-    assert raw["policy"] == "bc_perturb" and raw["global_step"] == 3
-    module = load_checkpoint(ckpt)
-    assert isinstance(module, BCPerturbModule) and module.hparams["inputs"]["frame"] == "ego"
-    assert all(torch.isfinite(p).all() for p in module.parameters())
-    metrics = (ckpt.parent.parent / "metrics.csv").read_text().splitlines()
-    header, last = metrics[0].split(","), metrics[-1].split(",")
-    for key in ("val/loss", "val/ade", "val/min_fde"):
-        assert math.isfinite(float(last[header.index(key)])), key
-    assert (ckpt.parent.parent / "figures" / "val_step3.png").is_file()  # the validation BEV callback drew it
+    module = check_trained(bc_checkpoints[dataset], "bc_perturb", BCPerturbModule)
+    assert module.hparams["inputs"]["frame"] == "ego"
 
 
 @pytest.mark.parametrize("dataset", DATASETS)
 def test_bc_perturb_evaluates_closed_and_open_loop_by_its_checkpoint(bc_checkpoints, cfg_eval, tmp_path, dataset):
-    ckpt = bc_checkpoints[dataset]
-    params = sum(p.numel() for p in load_checkpoint(ckpt).model.parameters())
-    evaluate(cfg_eval(tmp_path / "closed", dataset, f"ckpt={ckpt}", f"split={SPLITS[dataset]}", "num_scenes=2",
-                      "simulation.horizon_s=2.0"))
-    closed = json.loads((tmp_path / "closed" / "report.json").read_text())
-    assert closed["policy"] == "bc_perturb" and closed["num_params"] == params and closed["num_scenes"] == 2
-    assert set(closed["references"]) == {"constant_velocity", "log_replay"}
-    for key in ("collision_pct", "offroad_pct", "discomfort_pct"):
-        assert 0.0 <= closed[key] <= 100.0, key
-    assert closed["l2_m"] > 0.0  # not the log
-    assert "| **bc_perturb** |" in (tmp_path / "closed" / "report.md").read_text()
-    evaluate(cfg_eval(tmp_path / "open", dataset, f"ckpt={ckpt}", "mode=open_loop", "open_loop.sample_stride=40"))
-    opened = json.loads((tmp_path / "open" / "report.json").read_text())
-    assert opened["policy"] == "bc_perturb" and set(opened["references"]) == {"constant_velocity"}
-    assert opened["ade_m"] > 0.0 and opened["min_ade_m"] == pytest.approx(opened["ade_m"])  # one trajectory
+    check_evaluates(bc_checkpoints[dataset], cfg_eval, tmp_path, dataset, "bc_perturb")
 
 
 def test_naming_another_model_than_the_checkpoints_is_an_error(bc_checkpoints, cfg_eval, tmp_path):
@@ -106,17 +71,11 @@ def test_the_closed_loop_policy_drives_the_models_trajectory_from_the_ego_pose(b
 
 
 def test_the_bev_renders_a_bc_perturb_checkpoint(bc_checkpoints, shards, tmp_path):
-    assert visualise(["--shards", str(shards / "lyft" / "train"), "--ckpt", str(bc_checkpoints["lyft"]),
-                      "--frames", "10,30", "--out", str(tmp_path), "--quiet"]) == 0
-    assert len(list(tmp_path.glob("*.png"))) == 1
+    check_renders(bc_checkpoints["lyft"], shards, tmp_path)
 
 
 def test_paper_size_has_table_1s_parameter_count(capsys):
-    model = instantiate(compose_model_config(["experiment=baseline/bc_perturb"]), _convert_="all").model
-    count = sum(p.numel() for p in model.parameters())
-    assert abs(count - 1.8e6) <= 0.15 * 1.8e6, count
-    summary(["experiment=baseline/bc_perturb"])
-    assert capsys.readouterr().out.strip().splitlines()[-1] == f"total_params={count}"
+    check_paper_size("baseline/bc_perturb", 1.8e6, capsys)
 
 
 def test_size_sample_cpu_sizes_the_baseline_and_still_physvarmix(tmp_path):

@@ -19,10 +19,12 @@ TINY_MODEL = ["model.transformer.d_model=32", "model.transformer.num_heads=4", "
 ROOT = Path(__file__).resolve().parents[1]
 
 # The baselines' tiny models (the same widths as TINY_MODEL's encoder).
+_TINY_ENCODER = ["model.transformer.d_model=32", "model.transformer.num_heads=4",
+                 "model.transformer.dim_feedforward=32", "model.encoder.local_layers=1",
+                 "model.encoder.global_layers=1", "model.head.hidden_dim=32"]
 TINY_BASELINES = {
-    "bc_perturb": ["experiment=baseline/bc_perturb", "model.transformer.d_model=32", "model.transformer.num_heads=4",
-                   "model.transformer.dim_feedforward=32", "model.encoder.local_layers=1",
-                   "model.encoder.global_layers=1", "model.head.hidden_dim=32"],
+    "bc_perturb": ["experiment=baseline/bc_perturb", *_TINY_ENCODER],
+    "ccil": ["experiment=baseline/ccil", *_TINY_ENCODER, "model.causal.num_layers=1", "model.inputs.causal_len=3"],
 }
 
 # The small sample: 2 windows a batch, 6 batches an epoch, one validation batch.

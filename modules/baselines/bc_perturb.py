@@ -10,7 +10,7 @@ is plain behaviour cloning; it sees no ego state (``ego_mode: position`` in the 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,6 +32,14 @@ class TrajectoryOutput:
     probs: Tensor  # [B, 1] ones
 
 
+def step_scale(steps: int, xy_scale_per_step: Sequence[float]) -> Tensor:
+    """[T, 3]: the units of a head's (x, y, yaw) read-out per step: step t's x and y in t x ``xy_scale_per_step``
+    (l5kit's target normalisation, linear in the step), yaw in radians."""
+    scale = torch.ones(steps, 3)
+    scale[:, :2] = torch.arange(1, steps + 1)[:, None] * torch.tensor(xy_scale_per_step, dtype=torch.float32)
+    return scale
+
+
 class BCPerturb(nn.Module):
     """Scene encoder -> ego token -> MLP (Linear, LayerNorm, ReLU, Linear) -> T x 3, scaled per step."""
 
@@ -46,9 +54,7 @@ class BCPerturb(nn.Module):
         self.scene_encoder = SceneEncoder.from_spec(self.transformer, self.inputs, **encoder)
         steps = self.inputs.future_steps
         self.head = MLP(self.transformer.d_model, head["hidden_dim"], steps * 3)
-        scale = torch.ones(steps, 3)  # yaw in radians, as l5kit's
-        scale[:, :2] = torch.arange(1, steps + 1)[:, None] * torch.tensor(head["xy_scale_per_step"])
-        self.register_buffer("scale", scale, persistent=False)
+        self.register_buffer("scale", step_scale(steps, head["xy_scale_per_step"]), persistent=False)
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> TrajectoryOutput:
         """The newest frame of the batch (scene keys [B, L, ...]) -> its trajectory."""

@@ -2,6 +2,7 @@
 
 - ``PhysVarMixPolicy``: the model, incrementally (its embedding cache holds the window's frames).
 - ``BCPerturbPolicy``: the BC-perturb baseline: one forward pass of the newest frame, its one trajectory executed.
+- ``CCILPolicy``: the CCIL baseline: incrementally as PhysVarMix's, its LQR-smoothed trajectory executed.
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -16,6 +17,7 @@ import torch
 from torch import nn
 
 from modules.baselines.bc_perturb import BCPerturb
+from modules.baselines.ccil import CCIL, CCILOutput
 from modules.batch import SCENE_KEYS
 from modules.geometry import body_to_world, to_world
 from modules.mixture_head import anchor_trajectory
@@ -60,7 +62,14 @@ class PhysVarMixPolicy(ModelPolicy):
     def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
         with self.autocast():
             out = self.model.step(self._frame(inputs), self.cache, self.generator)
-        return plan_from_output(out, inputs["origin"], inputs["heading"], self.step_s)
+        return output_plan(out, inputs["origin"], inputs["heading"], self.step_s)
+
+
+class CCILPolicy(PhysVarMixPolicy):
+    """CCIL on the same causal window and embedding cache as PhysVarMix (``CausalPlanner``); executes its one
+    LQR-smoothed trajectory with the LQR's velocities and accelerations (``output_plan``)."""
+
+    model: CCIL
 
 
 class BCPerturbPolicy(ModelPolicy):
@@ -83,7 +92,8 @@ class BCPerturbPolicy(ModelPolicy):
 
 
 # The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
-MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy}
+MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
+                                                "ccil": CCILPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
@@ -94,11 +104,23 @@ def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.
 
 
 def output_plan(out, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
-    """Any model's output as a Plan: PhysVarMix's with its modes, samples and MPC kinematics, a baseline's
-    (``trajectories``) as its poses."""
+    """Any model's output as a Plan: PhysVarMix's with its modes, samples and MPC kinematics, CCIL's with its LQR
+    kinematics, another baseline's (``trajectories``) as its poses."""
     if isinstance(out, PhysVarMixOutput):
         return plan_from_output(out, origin, heading, step_s)
-    return trajectory_plan(out.trajectories, origin, heading, step_s)
+    plan = trajectory_plan(out.trajectories, origin, heading, step_s)
+    if isinstance(out, CCILOutput):
+        plan.kinematics = chain_kinematics(out.states.double().cpu().numpy(), heading)
+    return plan
+
+
+def chain_kinematics(states: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """The LQR's chain-of-integrators states [B, T, 9] (x, y, psi and their first and second derivatives in the
+    sample frames of headings [B]) as a Plan's kinematics [B, T, 6]: world vx, vy, ax, ay, yaw rate, yaw
+    acceleration."""
+    frame = np.asarray(heading, np.float64)[:, None]
+    return np.concatenate([body_to_world(states[..., 3:5], frame), body_to_world(states[..., 6:8], frame),
+                           states[..., [5, 8]]], axis=-1)
 
 
 def plan_from_output(out: PhysVarMixOutput, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:

@@ -1,0 +1,91 @@
+"""What every Table 1 baseline's tests check (tests/test_bc_perturb.py, test_ccil.py, test_vector_chauffeur.py):
+its tiny model trained a few steps on both samples, the checkpoint naming its policy, closed-loop and open-loop
+evaluation through evaluate() dispatched by the checkpoint, the renders, and Table 1's parameter count."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hydra.utils import instantiate
+from train_helpers import TINY_BASELINES
+
+from evaluate import evaluate
+from modules.lightning_module import load_checkpoint, read_checkpoint
+from modules.planning_module import PlanningModule
+from modules.summary import compose_model_config
+from modules.summary import main as summary
+from pipelines.visualise.__main__ import main as visualise
+from train import train
+
+DATASETS = ("lyft", "nuplan")
+SPLITS = {"lyft": "train", "nuplan": "mini"}  # two scenes at least (the small Lyft sample validates on one)
+STEPS = 3
+
+
+def train_tiny(cfg_train, tmp_path_factory, name: str) -> dict[str, Path]:
+    """The baseline's tiny model (TINY_BASELINES) trained STEPS steps on each sample: dataset -> last.ckpt."""
+    out = {}
+    for dataset in DATASETS:
+        run_dir = tmp_path_factory.mktemp(f"{name}_{dataset}")
+        train(cfg_train(run_dir, f"dataset={dataset}", f"trainer.max_steps={STEPS}",
+                        f"trainer.val_check_interval={STEPS}", "logger=csv", model=TINY_BASELINES[name]))
+        out[dataset] = run_dir / "checkpoints" / "last.ckpt"
+    return out
+
+
+def check_trained(ckpt: Path, name: str, module_class: type[PlanningModule]) -> PlanningModule:
+    """The checkpoint names the policy and loads as its module with finite weights; the validation logged finite
+    losses and open-loop metrics and drew its BEV figure. Returns the module."""
+    raw = read_checkpoint(ckpt)
+    assert raw["policy"] == name and raw["global_step"] == STEPS
+    module = load_checkpoint(ckpt)
+    assert isinstance(module, module_class)
+    assert all(torch.isfinite(p).all() for p in module.parameters())
+    metrics = (ckpt.parent.parent / "metrics.csv").read_text().splitlines()
+    header, last = metrics[0].split(","), metrics[-1].split(",")
+    for key in ("val/loss", "val/ade", "val/min_fde"):
+        assert math.isfinite(float(last[header.index(key)])), key
+    assert (ckpt.parent.parent / "figures" / f"val_step{STEPS}.png").is_file()  # the validation BEV callback drew it
+    return module
+
+
+def check_evaluates(ckpt: Path, cfg_eval, tmp_path: Path, dataset: str, name: str) -> tuple[dict, dict]:
+    """evaluate() on the checkpoint alone (no policy named) closed loop and open loop: the reports name the policy,
+    count its parameters and carry the references. Returns (closed, open) report.json."""
+    params = sum(p.numel() for p in load_checkpoint(ckpt).model.parameters())
+    evaluate(cfg_eval(tmp_path / "closed", dataset, f"ckpt={ckpt}", f"split={SPLITS[dataset]}", "num_scenes=2",
+                      "simulation.horizon_s=2.0"))
+    closed = json.loads((tmp_path / "closed" / "report.json").read_text())
+    assert closed["policy"] == name and closed["num_params"] == params and closed["num_scenes"] == 2
+    assert set(closed["references"]) == {"constant_velocity", "log_replay"}
+    for key in ("collision_pct", "offroad_pct", "discomfort_pct"):
+        assert 0.0 <= closed[key] <= 100.0, key
+    assert closed["l2_m"] > 0.0  # not the log
+    assert f"| **{name}** |" in (tmp_path / "closed" / "report.md").read_text()
+    evaluate(cfg_eval(tmp_path / "open", dataset, f"ckpt={ckpt}", "mode=open_loop", "open_loop.sample_stride=40"))
+    opened = json.loads((tmp_path / "open" / "report.json").read_text())
+    assert opened["policy"] == name and set(opened["references"]) == {"constant_velocity"}
+    assert opened["ade_m"] > 0.0 and opened["min_ade_m"] == pytest.approx(opened["ade_m"])  # one trajectory
+    return closed, opened
+
+
+def check_renders(ckpt: Path, shards: Path, tmp_path: Path) -> None:
+    """pipelines.visualise --ckpt draws the checkpoint's plan."""
+    assert visualise(["--shards", str(shards / "lyft" / "train"), "--ckpt", str(ckpt), "--frames", "10,30",
+                      "--out", str(tmp_path), "--quiet"]) == 0
+    assert len(list(tmp_path.glob("*.png"))) == 1
+
+
+def check_paper_size(experiment: str, table_1: float, capsys) -> int:
+    """The experiment's model at paper size has Table 1's parameter count within 15 %, and modules.summary's last
+    line says the same count. Returns it."""
+    model = instantiate(compose_model_config([f"experiment={experiment}"]), _convert_="all").model
+    count = sum(p.numel() for p in model.parameters())
+    assert abs(count - table_1) <= 0.15 * table_1, count
+    summary([f"experiment={experiment}"])
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"total_params={count}"
+    return count
