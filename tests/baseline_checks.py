@@ -7,10 +7,12 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 from hydra.utils import instantiate
+from omegaconf import DictConfig
 from train_helpers import TINY_BASELINES
 
 from evaluate import evaluate
@@ -18,8 +20,9 @@ from modules.lightning_module import load_checkpoint, read_checkpoint
 from modules.planning_module import PlanningModule
 from modules.summary import compose_model_config
 from modules.summary import main as summary
+from pipelines.config import compose_config
 from pipelines.visualise.__main__ import main as visualise
-from train import train
+from train import check_choices, train
 
 DATASETS = ("lyft", "nuplan")
 SPLITS = {"lyft": "train", "nuplan": "mini"}  # two scenes at least (the small Lyft sample validates on one)
@@ -89,3 +92,14 @@ def check_paper_size(experiment: str, table_1: float, capsys) -> int:
     summary([f"experiment={experiment}"])
     assert capsys.readouterr().out.strip().splitlines()[-1] == f"total_params={count}"
     return count
+
+
+def sample_cpu_config(name: str, tmp_path: Path) -> tuple[DictConfig, Any]:
+    """``experiment=baseline/<name> size=sample_cpu``: the choices exist, the shared CPU widths and the baseline's
+    head width apply, the model is the baseline's. Returns (the train config, its datamodule)."""
+    check_choices({"experiment": f"baseline/{name}", "size": "sample_cpu"})
+    cfg = compose_config("train", [f"experiment=baseline/{name}", "size=sample_cpu", f"paths.shards_dir={tmp_path}"])
+    assert cfg.model.transformer.d_model == 64 and cfg.model.encoder.global_layers == 1
+    assert cfg.model.head.hidden_dim == 64 and cfg.trainer.max_steps == 1000
+    assert instantiate(cfg.model, _convert_="all").policy == name
+    return cfg, instantiate(cfg.datamodule, _convert_="all")

@@ -7,11 +7,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import baseline_checks as checks
 import numpy as np
 import pytest
 import torch
-from baseline_checks import DATASETS, check_evaluates, check_paper_size, check_renders, check_trained, train_tiny
-from hydra.utils import instantiate
 
 from evaluate import evaluate
 from modules.baselines.bc_perturb import BCPerturbModule
@@ -23,7 +22,6 @@ from pipelines.config import compose_config
 from pipelines.errors import InputError
 from pipelines.features import feature_config
 from pipelines.scene import frames_per_future_step
-from train import check_choices
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -31,18 +29,18 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 @pytest.fixture(scope="module")
 def bc_checkpoints(cfg_train, tmp_path_factory) -> dict[str, Path]:
     """BC-perturb's tiny model trained 3 steps on each sample (the ego perturbation on): dataset -> last.ckpt."""
-    return train_tiny(cfg_train, tmp_path_factory, "bc_perturb")
+    return checks.train_tiny(cfg_train, tmp_path_factory, "bc_perturb")
 
 
-@pytest.mark.parametrize("dataset", DATASETS)
+@pytest.mark.parametrize("dataset", checks.DATASETS)
 def test_bc_perturb_trains_and_its_checkpoint_names_its_policy(bc_checkpoints, dataset):
-    module = check_trained(bc_checkpoints[dataset], "bc_perturb", BCPerturbModule)
+    module = checks.check_trained(bc_checkpoints[dataset], "bc_perturb", BCPerturbModule)
     assert module.hparams["inputs"]["frame"] == "ego"
 
 
-@pytest.mark.parametrize("dataset", DATASETS)
+@pytest.mark.parametrize("dataset", checks.DATASETS)
 def test_bc_perturb_evaluates_closed_and_open_loop_by_its_checkpoint(bc_checkpoints, cfg_eval, tmp_path, dataset):
-    check_evaluates(bc_checkpoints[dataset], cfg_eval, tmp_path, dataset, "bc_perturb")
+    checks.check_evaluates(bc_checkpoints[dataset], cfg_eval, tmp_path, dataset, "bc_perturb")
 
 
 def test_naming_another_model_than_the_checkpoints_is_an_error(bc_checkpoints, cfg_eval, tmp_path):
@@ -71,21 +69,17 @@ def test_the_closed_loop_policy_drives_the_models_trajectory_from_the_ego_pose(b
 
 
 def test_the_bev_renders_a_bc_perturb_checkpoint(bc_checkpoints, shards, tmp_path):
-    check_renders(bc_checkpoints["lyft"], shards, tmp_path)
+    checks.check_renders(bc_checkpoints["lyft"], shards, tmp_path)
 
 
 def test_paper_size_has_table_1s_parameter_count(capsys):
-    check_paper_size("baseline/bc_perturb", 1.8e6, capsys)
+    checks.check_paper_size("baseline/bc_perturb", 1.8e6, capsys)
 
 
 def test_size_sample_cpu_sizes_the_baseline_and_still_physvarmix(tmp_path):
-    check_choices({"experiment": "baseline/bc_perturb", "size": "sample_cpu"})
-    cfg = compose_config("train", ["experiment=baseline/bc_perturb", "size=sample_cpu", f"paths.shards_dir={tmp_path}"])
-    assert cfg.model.transformer.d_model == 64 and cfg.model.encoder.global_layers == 1
-    assert cfg.model.head.hidden_dim == 64 and cfg.model.inputs.causal_len == 1 and "causal" not in cfg.model
-    assert cfg.trainer.max_steps == 1000 and cfg.datamodule.train_aggregation == "mean"
-    assert instantiate(cfg.model, _convert_="all").policy == "bc_perturb"
-    datamodule = instantiate(cfg.datamodule, _convert_="all")
+    cfg, datamodule = checks.sample_cpu_config("bc_perturb", tmp_path)
+    assert cfg.model.inputs.causal_len == 1 and "causal" not in cfg.model
+    assert cfg.datamodule.train_aggregation == "mean"
     assert datamodule.ego_perturbation.prob == 0.5 and datamodule.ego_perturbation.yaw_std == pytest.approx(math.pi / 6)
     assert datamodule.feature_config.frame == "ego" and datamodule.perturb_std == 0.0
     physvarmix = compose_config("train", ["size=sample_cpu"]).model

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import baseline_checks as checks
 import numpy as np
 import pytest
 import torch
-from baseline_checks import DATASETS, check_evaluates, check_paper_size, check_renders, check_trained, train_tiny
 from hydra.utils import instantiate
 from train_helpers import TINY_BASELINES
 
@@ -23,7 +23,6 @@ from pipelines.closed_loop.simulator import Simulator
 from pipelines.config import compose_config
 from pipelines.features import feature_config
 from pipelines.scene import frames_per_future_step
-from train import check_choices
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -31,7 +30,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 @pytest.fixture(scope="module")
 def ccil_checkpoints(cfg_train, tmp_path_factory) -> dict[str, Path]:
     """CCIL's tiny model trained 3 steps on each sample: dataset -> last.ckpt."""
-    return train_tiny(cfg_train, tmp_path_factory, "ccil")
+    return checks.train_tiny(cfg_train, tmp_path_factory, "ccil")
 
 
 def tiny_module() -> CCILModule:
@@ -39,17 +38,21 @@ def tiny_module() -> CCILModule:
     return instantiate(cfg.model, _convert_="all")
 
 
-@pytest.mark.parametrize("dataset", DATASETS)
+@pytest.mark.parametrize("dataset", checks.DATASETS)
 def test_ccil_trains_and_its_checkpoint_names_its_policy(ccil_checkpoints, dataset):
-    module = check_trained(ccil_checkpoints[dataset], "ccil", CCILModule)
+    module = checks.check_trained(ccil_checkpoints[dataset], "ccil", CCILModule)
     inputs = module.hparams["inputs"]
     assert (inputs["frame"], inputs["ego_mode"], inputs["perturb_std"]) == ("goal", "goal", 2.0)
     assert module.hparams["causal"]["train_aggregation"] == "per_position"
 
 
-@pytest.mark.parametrize("dataset", DATASETS)
+@pytest.mark.parametrize("dataset", checks.DATASETS)
 def test_ccil_evaluates_closed_and_open_loop_by_its_checkpoint(ccil_checkpoints, cfg_eval, tmp_path, dataset):
-    check_evaluates(ccil_checkpoints[dataset], cfg_eval, tmp_path, dataset, "ccil")
+    checks.check_evaluates(ccil_checkpoints[dataset], cfg_eval, tmp_path, dataset, "ccil")
+
+
+def test_paper_size_has_table_1s_parameter_count(capsys):
+    checks.check_paper_size("baseline/ccil", 1.5e6, capsys)
 
 
 @pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")  # _step's logging outside a Trainer
@@ -104,22 +107,10 @@ def test_the_closed_loop_plan_is_the_lqrs_trajectory_and_kinematics(ccil_checkpo
     assert len(policy.cache.window()[1][0]) == module.model.inputs.causal_len  # the causal window's cache
 
 
-def test_the_bev_renders_a_ccil_checkpoint(ccil_checkpoints, shards, tmp_path):
-    check_renders(ccil_checkpoints["lyft"], shards, tmp_path)
-
-
-def test_paper_size_has_table_1s_parameter_count(capsys):
-    check_paper_size("baseline/ccil", 1.5e6, capsys)
-
-
 def test_size_sample_cpu_sizes_ccil_and_its_data_is_physvarmixs(tmp_path):
-    check_choices({"experiment": "baseline/ccil", "size": "sample_cpu"})
-    cfg = compose_config("train", ["experiment=baseline/ccil", "size=sample_cpu", f"paths.shards_dir={tmp_path}"])
-    assert cfg.model.transformer.d_model == 64 and cfg.model.encoder.global_layers == 1
+    cfg, datamodule = checks.sample_cpu_config("ccil", tmp_path)
     assert (cfg.model.inputs.causal_len, cfg.model.inputs.causal_interval, cfg.model.causal.num_layers) == (8, 4, 1)
-    assert cfg.model.head.hidden_dim == 64 and cfg.datamodule.train_aggregation == "per_position"
-    assert instantiate(cfg.model, _convert_="all").policy == "ccil"
-    datamodule = instantiate(cfg.datamodule, _convert_="all")
+    assert cfg.datamodule.train_aggregation == "per_position"
     assert datamodule.ego_perturbation is None and datamodule.perturb_std == 2.0
     assert datamodule.feature_config.frame == "goal" and datamodule.feature_config.ego_mode == "goal"
     physvarmix, paper = compose_config("train", []).model, compose_config("train", ["experiment=baseline/ccil"]).model
@@ -128,3 +119,7 @@ def test_size_sample_cpu_sizes_ccil_and_its_data_is_physvarmixs(tmp_path):
     lqr, mpc = cfg.model.lqr, physvarmix.mpc
     for key in ("dt", "pos_w", "yaw_w", "acc_w", "yaw_vel_w", "yaw_acc_w", "control_w", "yaw_rate_reference"):
         assert lqr[key] == mpc[key], key  # the MPC's cost weights
+
+
+def test_the_bev_renders_a_ccil_checkpoint(ccil_checkpoints, shards, tmp_path):
+    checks.check_renders(ccil_checkpoints["lyft"], shards, tmp_path)
