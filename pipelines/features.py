@@ -10,7 +10,9 @@ docs/shards.md):
 
 - ego (7), by ``ego_mode`` (Table 2's ego rows): ``goal`` (the paper's choice: no ego state, only the goal):
   goal x, goal y, 1, 0, 0, 0, 0; ``full`` (explicit ego features): x, y, cos yaw, sin yaw, vx, vy, 1;
-  ``position`` (ego coordinate only): x, y, 0, 0, 0, 0, 1
+  ``position`` (ego coordinate only): x, y, 0, 0, 0, 0, 1; ``history`` (Vector-Chauffeur's past poses,
+  5 x ``ego_history`` wide): the ego's poses at the frame and the ``ego_history`` - 1 before it, ``future_stride``
+  frames apart, newest first, each x, y, cos yaw, sin yaw, 1 (zeros before the scene start)
 - agents (max_agents x history_frames x 7): x, y, cos yaw, sin yaw, vx, vy, category + 1 (0 = padding)
 - lanes (max_lanes x lane_points x 10): centre x, y, left x, y, right x, y, light green, yellow, red, unknown
 - crosswalks (max_crosswalks x crosswalk_points x 5): x, y, dx, dy to the next point, 1
@@ -26,7 +28,7 @@ import numpy as np
 
 from modules.geometry import rotate_into_frames, to_frames, wrap_to_pi
 from pipelines.errors import InputError
-from pipelines.perturbation import EgoPerturbation, perturbed_future
+from pipelines.perturbation import EgoPerturbation, blend_past, perturbed_future
 from pipelines.scene import LightState, SceneArrays
 
 # The frame's goal lies this far beyond the scene's stored goal along the logged final heading: near the end of a
@@ -100,14 +102,19 @@ class FeatureConfig:
     causal_len: int = 15
     causal_interval: int = 2
     ego_mode: str = "goal"  # goal (the paper's) | full (explicit ego features) | position (ego coordinate only)
+    # | history (the ego's past poses: Vector-Chauffeur)
     frame: str = "goal"  # goal (x-axis towards the goal: PhysVarMix, CCIL) | ego (along the ego's heading: l5kit)
+    ego_history: int = 0  # ego_mode history: poses in the ego vector (the frame's and the older ones)
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
             raise InputError(f"model.inputs.frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
+        if self.ego_mode == "history" and self.ego_history < 1:
+            raise InputError(f"ego_mode history needs model.inputs.ego_history >= 1, got {self.ego_history!r}")
 
 
 FRAMES = ("goal", "ego")
+EGO_POSE_DIM = 5  # ego_mode history: x, y, cos yaw, sin yaw, 1 per pose
 
 
 def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureConfig:
@@ -123,7 +130,8 @@ def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureC
         lane_radius_m=features["lane_radius_m"], max_crosswalks=inputs["num_crosswalks"],
         crosswalk_points=features["crosswalk_points"], crosswalk_radius_m=features["crosswalk_radius_m"],
         future_steps=inputs["future_steps"], future_stride=future_stride, causal_len=inputs["causal_len"],
-        causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"], frame=inputs.get("frame", "goal"))
+        causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"], frame=inputs.get("frame", "goal"),
+        ego_history=inputs.get("ego_history", 0))
 
 
 def ego_perturbation(inputs: dict) -> EgoPerturbation | None:
@@ -196,7 +204,8 @@ def _perturb_ego(scene: SceneArrays, t: int, cfg: FeatureConfig, perturbation: E
     """(the scene, the ego's future world poses (T, 3) or None for the logged ones): unchanged unless the
     perturbation draws an offset (and the ego moves enough to drive back); then a copy whose ego at frame t is at
     the perturbed pose (velocity and acceleration turned with it: the same speed along the new heading), and the
-    refit future. Only frame t moves: older frames keep the logged ego (BC-perturb sees no ego history)."""
+    refit future. Only frame t moves (BC-perturb sees no ego history), unless ``past_blend_s`` also bends the
+    poses of the frames before it (``blend_past``; their velocities stay the logged ones)."""
     offset = perturbation.draw(rng) if perturbation is not None else None
     if offset is None:
         return scene, None
@@ -208,6 +217,8 @@ def _perturb_ego(scene: SceneArrays, t: int, cfg: FeatureConfig, perturbation: E
         return scene, None
     start, poses = refit
     xy, yaw, kinematics = scene.ego_xy.copy(), scene.ego_yaw.copy(), k.copy()
+    if perturbation.past_blend_s > 0:  # the recent past bends towards the perturbed pose (Vector-Chauffeur)
+        xy, yaw = blend_past(xy, yaw, scene.timestamp_s, t, offset, perturbation.past_blend_s)
     c, s = np.cos(offset[2]), np.sin(offset[2])
     turn = np.array([[c, -s], [s, c]])
     xy[t], yaw[t] = start[:2], wrap_to_pi(start[2])
@@ -233,6 +244,8 @@ def build_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.n
 
 
 def _ego_features(scene, frames, origin, heading, cfg) -> np.ndarray:
+    if cfg.ego_mode == "history":
+        return _ego_history(scene, frames, origin, heading, cfg)
     ego = np.zeros((len(frames), 7), np.float32)
     if cfg.ego_mode == "goal":
         ego[:, 0:2] = to_frames(scene.goal[None, None], origin, heading)[:, 0]
@@ -248,6 +261,19 @@ def _ego_features(scene, frames, origin, heading, cfg) -> np.ndarray:
         ego[:, 2:6] = np.column_stack([np.cos(yaw), np.sin(yaw),
                                        rotate_into_frames(scene.ego_kinematics[frames, None, 0:2], heading)[:, 0]])
     return ego
+
+
+def _ego_history(scene, frames, origin, heading, cfg) -> np.ndarray:
+    """ego_mode history (n, 5 x ego_history): per frame the ego's poses at it and the ``ego_history`` - 1 before
+    it, ``future_stride`` frames apart (newest first), each x, y, cos yaw, sin yaw, 1 in the frame; zeros for
+    poses before the scene start."""
+    past = frames[:, None] - cfg.future_stride * np.arange(cfg.ego_history)[None]  # (n, H)
+    seen = past >= 0
+    rows = np.maximum(past, 0)
+    xy = to_frames(scene.ego_xy[rows], origin, heading)
+    yaw = scene.ego_yaw[rows] - heading[:, None]
+    poses = np.stack([xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw), np.ones_like(yaw)], axis=-1)
+    return (poses * seen[..., None]).reshape(len(frames), -1).astype(np.float32)
 
 
 def _agent_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]:

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from modules.geometry import wrap_to_pi
+
 
 @dataclass(frozen=True)
 class EgoPerturbation:
@@ -49,6 +51,9 @@ class EgoPerturbation:
     progress_gain: float = 2.0  # 1/s^2: the along-path gap to the logged ego ...
     speed_gain: float = 2.8  # 1/s: ... and the speed difference (critically damped with progress_gain 2)
     min_travel_m: float = 5.0  # a logged ego moving less over the horizon is not perturbed (it cannot drive back)
+    # The frames this many seconds before the perturbed one bend towards it (``blend_past``; ChauffeurNet refits
+    # the past too); 0: only the current pose moves (BC-perturb, whose model sees no ego history).
+    past_blend_s: float = 0.0
 
     def draw(self, rng: np.random.Generator) -> np.ndarray | None:
         """(longitudinal, lateral, yaw) offsets, or None for an unperturbed sample (probability 1 - prob). Draws
@@ -63,6 +68,22 @@ def offset_pose(pose: np.ndarray, offset: np.ndarray) -> np.ndarray:
     c, s = math.cos(pose[2]), math.sin(pose[2])
     lon, lat, yaw = offset
     return np.array([pose[0] + c * lon - s * lat, pose[1] + s * lon + c * lat, pose[2] + yaw])
+
+
+def blend_past(xy: np.ndarray, yaw: np.ndarray, times: np.ndarray, t: int, offset: np.ndarray,
+               blend_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Copies of the ego's positions (F, 2) and yaws (F,) in which every frame f < t less than ``blend_s`` seconds
+    before frame t (timestamps ``times``) is moved by the share w of the offset (``offset_pose``, in its own body
+    frame), w = 3 s^2 - 2 s^3 with s = 1 - (times[t] - times[f]) / blend_s: from 0 (the logged pose, blend_s back)
+    smoothly to 1 (the perturbed pose at t); older frames and frame t itself are unchanged (the caller moves t).
+    ChauffeurNet's perturbation fits the trajectory through the perturbed pose from the logged start; this is our
+    smooth stand-in for its past half."""
+    xy, yaw = xy.copy(), yaw.copy()
+    for f in np.flatnonzero(times[t] - times[:t] < blend_s):
+        s = 1.0 - (times[t] - times[f]) / blend_s
+        moved = offset_pose(np.array([xy[f, 0], xy[f, 1], yaw[f]]), (3 * s**2 - 2 * s**3) * offset)
+        xy[f], yaw[f] = moved[:2], wrap_to_pi(moved[2])
+    return xy, yaw
 
 
 @dataclass

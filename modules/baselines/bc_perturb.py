@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -43,12 +43,14 @@ def step_scale(steps: int, xy_scale_per_step: Sequence[float]) -> Tensor:
 class BCPerturb(nn.Module):
     """Scene encoder -> ego token -> MLP (Linear, LayerNorm, ReLU, Linear) -> T x 3, scaled per step."""
 
+    title: ClassVar[str] = "BC-perturb"  # the model's name in messages
+
     def __init__(self, inputs: Mapping[str, Any], transformer: Mapping[str, Any], encoder: Mapping[str, Any],
                  head: Mapping[str, Any]) -> None:
         super().__init__()
         self.inputs = InputSpec(**inputs)
         if self.inputs.causal_len != 1:
-            raise InputError(f"BC-perturb sees one frame: model.inputs.causal_len must be 1, got "
+            raise InputError(f"{self.title} sees one frame: model.inputs.causal_len must be 1, got "
                              f"{self.inputs.causal_len}")
         self.transformer = TransformerSpec(**transformer)
         self.scene_encoder = SceneEncoder.from_spec(self.transformer, self.inputs, **encoder)
@@ -69,13 +71,14 @@ class BCPerturbModule(PlanningModule):
     ``loss.weights`` weight the (x, y, yaw) L1, ``optim`` is `PlanningModule`'s (shared with PhysVarMix)."""
 
     policy = "bc_perturb"
+    model_class: ClassVar[type[BCPerturb]] = BCPerturb
 
     def __init__(self, inputs: Mapping[str, Any], transformer: Mapping[str, Any], encoder: Mapping[str, Any],
                  head: Mapping[str, Any], loss: Mapping[str, Any], optim: Mapping[str, Any],
                  max_nonfinite_in_a_row: int = 20) -> None:
         super().__init__(optim, max_nonfinite_in_a_row)
         self.save_hyperparameters()
-        self.model = BCPerturb(inputs, transformer, encoder, head)
+        self.model = self.model_class(inputs, transformer, encoder, head)
         self.register_buffer("loss_weights", torch.tensor(loss["weights"], dtype=torch.float32), persistent=False)
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> TrajectoryOutput:
@@ -83,9 +86,15 @@ class BCPerturbModule(PlanningModule):
 
     def _step(self, batch: PhysVarMixBatch, stage: str) -> tuple[Tensor, TrajectoryOutput]:
         output = self.model(batch)
+        terms = self.imitation_terms(output, batch)
+        self.log_terms(terms, stage, batch)
+        return terms["loss"], output
+
+    def imitation_terms(self, output: TrajectoryOutput, batch: PhysVarMixBatch) -> dict[str, Tensor]:
+        """``loss``: l5kit's L1 of (x, y, yaw) in the head's units; ``displacement_m``: the mean position error (m)
+        over the valid steps."""
         trajectory, target, mask = output.trajectories[:, 0], batch["target"], batch["target_mask"]
         loss = normalised_l1(trajectory, target, mask, self.model.scale, self.loss_weights)
         valid = mask.to(trajectory.dtype)
         displacement = ((trajectory[..., :2] - target[..., :2]).norm(dim=-1) * valid).sum() / valid.sum().clamp_min(1)
-        self.log_terms({"loss": loss, "displacement_m": displacement}, stage, batch)
-        return loss, output
+        return {"loss": loss, "displacement_m": displacement}

@@ -3,6 +3,7 @@
 - ``PhysVarMixPolicy``: the model, incrementally (its embedding cache holds the window's frames).
 - ``BCPerturbPolicy``: the BC-perturb baseline: one forward pass of the newest frame, its one trajectory executed.
 - ``CCILPolicy``: the CCIL baseline: incrementally as PhysVarMix's, its LQR-smoothed trajectory executed.
+- ``VectorChauffeurPolicy``: the Vector-Chauffeur baseline: as BC-perturb's (its past poses are in the frame's input).
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -18,6 +19,7 @@ from torch import nn
 
 from modules.baselines.bc_perturb import BCPerturb
 from modules.baselines.ccil import CCIL, CCILOutput
+from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import SCENE_KEYS
 from modules.geometry import body_to_world, to_world
 from modules.mixture_head import anchor_trajectory
@@ -91,9 +93,16 @@ class BCPerturbPolicy(ModelPolicy):
         return trajectory_plan(out.trajectories, inputs["origin"], inputs["heading"], self.step_s)
 
 
+class VectorChauffeurPolicy(BCPerturbPolicy):
+    """As BC-perturb's: one forward pass of the newest frame, whose ego input holds the simulated ego's past poses
+    (the simulator's scene carries the simulated ego, ``build_step`` reads its history there)."""
+
+    model: VectorChauffeur
+
+
 # The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
 MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
-                                                "ccil": CCILPolicy}
+                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
