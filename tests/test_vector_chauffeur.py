@@ -134,11 +134,13 @@ def test_the_auxiliary_losses_against_hand_computed_values():
     target = torch.tensor([[[2.0, 0.0, 0.0], [4.0, 0.0, 0.0], [6.0, 0.0, 0.0]]])
     trajectory = torch.tensor([[[1.0, 0.5, 0.0], [4.0, 3.0, 0.0], [9.0, 0.0, 0.0]]])
     mask = torch.tensor([[True, True, False]])
-    # speeds over 0.2 s steps: trajectory |(1, .5)|, |(3, 2.5)| / 0.2; target 10, 10 m/s
-    want_speed = (abs(math.hypot(1.0, 0.5) / 0.2 - 10) + abs(math.hypot(3.0, 2.5) / 0.2 - 10)) / 2
-    assert speed_loss(trajectory, target, mask, start, 0.2).item() == pytest.approx(want_speed, rel=1e-5)
+    # the target's speeds over its 0.2 s steps: 10, 10 m/s (the third step is masked)
+    speeds = torch.tensor([[7.0, 12.5, 30.0]])
+    assert speed_loss(speeds, target, mask, start, 0.2).item() == pytest.approx((3.0 + 2.5) / 2, rel=1e-5)
     # the path (0, 0) -> (2, 0) -> (4, 0): waypoints 0.5 and 3 m off it (the third step is masked)
-    assert geometry_loss(trajectory, target, mask, start).item() == pytest.approx((0.5 + 3.0) / 2, rel=1e-5)
+    ones, unit = torch.ones(3), torch.tensor([2.0, 4.0, 6.0])  # metres, or the head's x unit of each step
+    assert geometry_loss(trajectory, target, mask, start, ones).item() == pytest.approx((0.5 + 3.0) / 2, rel=1e-5)
+    assert geometry_loss(trajectory, target, mask, start, unit).item() == pytest.approx((0.25 + 0.75) / 2, rel=1e-5)
     # one lane along y = 0 from x = 0 to 10, half width 1.75: waypoint 2 is 1.25 m outside, the target never
     centre = torch.stack([torch.linspace(0, 10, 5), torch.zeros(5)], dim=-1)
     lanes = torch.cat([centre, centre + torch.tensor([0.0, 1.75]), centre - torch.tensor([0.0, 1.75]),
@@ -147,11 +149,11 @@ def test_the_auxiliary_losses_against_hand_computed_values():
     outside, has_lane = offroad_distances(trajectory[..., :2], lanes, lane_mask, point_mask)
     torch.testing.assert_close(outside, torch.tensor([[0.0, 1.25, 0.0]]), atol=1e-4, rtol=0)
     assert has_lane.all()
-    assert onroad_loss(trajectory, target, mask, lanes, lane_mask, point_mask).item() == pytest.approx(1.25 / 2,
-                                                                                                        rel=1e-4)
+    onroad = onroad_loss(trajectory, target, mask, lanes, lane_mask, point_mask, unit)
+    assert onroad.item() == pytest.approx(1.25 / 4 / 2, rel=1e-4)
     # no lane at all: no on-road term, and no NaN in the gradient
     trajectory.requires_grad_()
-    empty = onroad_loss(trajectory, target, mask, lanes, ~lane_mask, point_mask)
+    empty = onroad_loss(trajectory, target, mask, lanes, ~lane_mask, point_mask, ones)
     empty.backward()
     assert empty.item() == 0.0 and torch.isfinite(trajectory.grad).all()
 

@@ -50,16 +50,17 @@ encoder:  # modules.scene_encoder.SceneEncoder (depths ours: Table 1's 1.5M para
   global_layers: 5
   ego_dropout: 0.5  # past motion dropout: the whole ego vector (its past poses) zeroed for half the training examples
 
-head:  # the ego token -> MLP (Linear, LayerNorm, ReLU, Linear) -> future_steps x (x, y, yaw)
+head:  # the ego token -> MLP (Linear, LayerNorm, ReLU, Linear) -> future_steps x (x, y, yaw); a second MLP -> speeds
   hidden_dim: 128
   xy_scale_per_step: [2.0, 0.2]  # m: step t's x, y are read out in units of t x this (BC-perturb's)
+  speed_scale: 10.0  # m/s: the speed read-out's unit (2 m per 0.2 s step, the x unit of the first step)
 
 loss:  # imitation: modules.losses.normalised_l1 (waypoints, heading); the others: vector_chauffeur.py
   weights: [1.0, 1.0, 1.0]  # x, y, yaw of the imitation L1 (in the head's units)
   step_s: 0.2  # the target's step (speeds are displacements over it)
-  speed_weight: 0.1  # per m/s of the per-step speeds' L1
-  geometry_weight: 0.1  # per m of the waypoints' distance to the target's path
-  onroad_weight: 0.1  # per m outside the lanes beyond the target's own
+  speed_weight: 1.0  # per speed_scale of the speed read-out's L1 to the target's per-step speeds
+  geometry_weight: 1.0  # the waypoints' distance to the target's path, step t's in the head's x unit (t x 2 m)
+  onroad_weight: 1.0  # how far outside the lanes beyond the target's own, in the same units
 
 optim:  # PlanningModule: AdamW and the per-step learning-rate factor, as PhysVarMix's
   lr: 5.0e-4

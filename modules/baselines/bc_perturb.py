@@ -60,8 +60,15 @@ class BCPerturb(nn.Module):
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> TrajectoryOutput:
         """The newest frame of the batch (scene keys [B, L, ...]) -> its trajectory."""
+        return self.read_out(self.encode(batch, generator))
+
+    def encode(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> Tensor:
+        """The newest frame's ego token [B, d]."""
         frame = {key: batch[key][:, -1] for key in SCENE_KEYS}
-        h = self.scene_encoder(**frame, generator=generator)
+        return self.scene_encoder(**frame, generator=generator)
+
+    def read_out(self, h: Tensor) -> TrajectoryOutput:
+        """Ego tokens [B, d] -> one trajectory each, scaled per step."""
         trajectory = self.head(h).view(len(h), -1, 3) * self.scale
         return TrajectoryOutput(trajectory[:, None], trajectory.new_ones(len(h), 1))
 
