@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines.atomic import write_text_atomic
+
 # Table 2 of the paper, in its order: (row key, label, Data.Std column, Ego column).
 ROWS = (
     ("explicit_ego_features", "Explicit ego features", "--", True),
@@ -102,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(f"rows without finished runs: {', '.join(missing)}")
     out = args.out or args.runs_dir
-    (out / "table2.md").write_text(md)
-    (out / "table2.tex").write_text(latex(rows))
+    write_text_atomic(out / "table2.md", md)  # creates --out if it does not exist yet
+    write_text_atomic(out / "table2.tex", latex(rows))
     return 0
 
 

@@ -37,6 +37,12 @@ def test_rows_in_paper_order_with_mean_and_std(tmp_path, capsys):
     assert "rows without finished runs" in capsys.readouterr().out
 
 
+def test_out_folder_is_created(tmp_path):
+    prepare(tmp_path / "runs", "std_2", 0, 3.0, 1.0)
+    assert main([str(tmp_path / "runs"), "--out", str(tmp_path / "new" / "tables")]) == 0
+    assert "| Augmentation std=2 (Ours)" in (tmp_path / "new" / "tables" / "table2.md").read_text()
+
+
 def test_missing_folder_is_a_one_line_error(tmp_path, capsys):
     assert main([str(tmp_path / "nope")]) == 2
     assert capsys.readouterr().err.strip() == f"error: {tmp_path / 'nope'} is not a directory"
