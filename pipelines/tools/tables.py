@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.atomic import write_text_atomic
+from pipelines.tools.table2_figure import plot_table2
 
 # Table 2 of the paper, in its order: (row key, label, Data.Std column, Ego column).
 ROWS = (
@@ -92,7 +93,7 @@ def latex(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.tools.tables", description=__doc__)
     parser.add_argument("runs_dir", type=Path, help="folder holding the ablation run folders (searched recursively)")
-    parser.add_argument("--out", type=Path, default=None, help="write table2.md and table2.tex here")
+    parser.add_argument("--out", type=Path, default=None, help="write table2.md, table2.tex and table2.png here")
     args = parser.parse_args(argv)
     if not args.runs_dir.is_dir():
         print(f"error: {args.runs_dir} is not a directory", file=sys.stderr)
@@ -106,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or args.runs_dir
     write_text_atomic(out / "table2.md", md)  # creates --out if it does not exist yet
     write_text_atomic(out / "table2.tex", latex(rows))
+    plot_table2(rows, METRICS, out / "table2.png")
     return 0
 
 

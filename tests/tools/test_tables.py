@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from PIL import Image
+
 from pipelines.tools.tables import main
 
 
@@ -41,6 +43,8 @@ def test_out_folder_is_created(tmp_path):
     prepare(tmp_path / "runs", "std_2", 0, 3.0, 1.0)
     assert main([str(tmp_path / "runs"), "--out", str(tmp_path / "new" / "tables")]) == 0
     assert "| Augmentation std=2 (Ours)" in (tmp_path / "new" / "tables" / "table2.md").read_text()
+    with Image.open(tmp_path / "new" / "tables" / "table2.png") as png:  # the figure beside the table
+        assert png.format == "PNG" and png.height > 300
 
 
 def test_missing_folder_is_a_one_line_error(tmp_path, capsys):
