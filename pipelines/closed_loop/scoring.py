@@ -85,8 +85,7 @@ class RolloutScorer:
         for name, metric in self.metrics.items():
             metric.update(*args[name])
             per_scene[name] = metric.last_per_scene.double().cpu().numpy()
-        first = self.metrics["collision"].last_first_collision
-        first = first.cpu().numpy()
+        first = self.metrics["collision"].last_first_collision.cpu().numpy()
         per_scene["first_collision_s"] = np.where(
             first >= 0, rollout.time_s[np.arange(len(first)), np.maximum(first, 0)], np.nan)
         per_scene["offroad"] = per_scene[f"offroad_{self.offroad}"]
