@@ -9,6 +9,7 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+import wandb
 from hydra.utils import instantiate
 from train_helpers import TINY_MODEL, launch_overrides, train_config, two_rank_run
 
@@ -37,6 +38,7 @@ def test_wandb_offline_run_holds_the_metrics_and_checkpoints(shards, tmp_path):
     cfg = train_config(shards, tmp_path, "trainer.max_steps=2", "trainer.val_check_interval=2",
                        "trainer.log_every_n_steps=1")
     train(cfg)
+    wandb.teardown()  # the record log is written by wandb's service process: stop it so its buffers reach the file
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1
     (records,) = runs[0].glob("*.wandb")  # the offline run's record log (protobuf): metric keys appear verbatim
