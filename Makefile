@@ -4,11 +4,11 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road ablations gpu-wheels \
+.PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road ablations table1 gpu-wheels \
 	gpu-check
 
 help: ## list the targets
-	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
+	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON_BOOT) -m venv $(VENV)
@@ -67,7 +67,10 @@ ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra mu
 	for ckpt in $$sweep*/checkpoints/last.ckpt; do run=$$(dirname $$(dirname $$ckpt)); \
 	  test -f $$run/closed_loop/report.json || $(PY) evaluate.py ckpt=$$ckpt num_scenes=$(EVAL_SCENES) \
 	    hydra.run.dir=$$run/closed_loop $(EVAL_ARGS) || exit 1; done; \
-	$(PY) -m pipelines.tools.tables $$sweep
+	$(PY) -m pipelines.tables --table 2 $$sweep
+
+table1: $(STAMP) | $(SHARDS) ## train + evaluate every Table 1 row on the platform x seeds 0,1,2 (sample_cpu size), print Table 1 (ARGS="...")
+	$(PY) -m pipelines.tables.make_table1 $(ARGS)
 
 ring-road: $(STAMP) ## the ring-road toy experiment (paper appendix): outputs/ring_road/<timestamp>/
 	$(PY) -m pipelines.ring_road

@@ -117,7 +117,7 @@ def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch
 
 def training_run(ckpt: str | None) -> dict:
     """The checkpoint's training run (train.py saves its config two levels up): its folder, seed, dataset and
-    Table 2 row, so that ``python -m pipelines.tools.tables`` can group evaluation reports by ablation row."""
+    Table 2 row, so that ``python -m pipelines.tables`` can group evaluation reports by ablation row."""
     config = Path(ckpt).parent.parent / "config_resolved.yaml" if ckpt else None
     if config is None or not config.is_file():
         return {}

@@ -6,7 +6,7 @@ import json
 
 from PIL import Image
 
-from pipelines.tools.tables import main
+from pipelines.tables.__main__ import main
 
 
 def prepare(root, row: str | None, seed: int, collision: float, l2: float, finished: bool = True) -> None:
@@ -25,7 +25,7 @@ def test_rows_in_paper_order_with_mean_and_std(tmp_path, capsys):
     prepare(tmp_path, "wo_mpc", 0, 10.0, 1.5)
     prepare(tmp_path, "wo_mpc", 1, 12.0, 1.5, finished=False)  # a run without a report is not counted
     prepare(tmp_path, None, 0, 99.0, 9.0)  # a checkpoint outside the ablations has no row
-    assert main([str(tmp_path)]) == 0
+    assert main(["--table", "2", str(tmp_path)]) == 0
     md = (tmp_path / "table2.md").read_text().splitlines()
     labels = [line.split(" | ")[0].lstrip("| ") for line in md[2:]]
     assert labels[0] == "Explicit ego features" and labels[-1] == "w/o Auxiliary Losses" and len(labels) == 13
@@ -41,12 +41,12 @@ def test_rows_in_paper_order_with_mean_and_std(tmp_path, capsys):
 
 def test_out_folder_is_created(tmp_path):
     prepare(tmp_path / "runs", "std_2", 0, 3.0, 1.0)
-    assert main([str(tmp_path / "runs"), "--out", str(tmp_path / "new" / "tables")]) == 0
+    assert main(["--table", "2", str(tmp_path / "runs"), "--out", str(tmp_path / "new" / "tables")]) == 0
     assert "| Augmentation std=2 (Ours)" in (tmp_path / "new" / "tables" / "table2.md").read_text()
     with Image.open(tmp_path / "new" / "tables" / "table2.png") as png:  # the figure beside the table
         assert png.format == "PNG" and png.height > 300
 
 
 def test_missing_folder_is_a_one_line_error(tmp_path, capsys):
-    assert main([str(tmp_path / "nope")]) == 2
+    assert main(["--table", "2", str(tmp_path / "nope")]) == 2
     assert capsys.readouterr().err.strip() == f"error: {tmp_path / 'nope'} is not a directory"

@@ -1,6 +1,6 @@
-"""The figure of Table 2 (``table2.png`` beside ``table2.md``, written by ``python -m pipelines.tools.tables``):
-one panel per metric, a bar per row in the paper's order with its std over seeds as an error bar, so the rows
-that stand out (and the spread that makes the others level) are visible at a glance."""
+"""The figure of a results table (``table1.png`` / ``table2.png`` beside the Markdown, written by
+``python -m pipelines.tables``): one panel per metric, a bar per row in the table's order with its std over seeds
+as an error bar, so the rows that stand out (and the spread that makes the others level) are visible at a glance."""
 
 from __future__ import annotations
 
@@ -15,8 +15,9 @@ import numpy as np  # noqa: E402
 from pipelines.atomic import atomic_path  # noqa: E402
 
 
-def plot_table2(rows: list[dict], metrics: tuple[tuple[str, str], ...], out: Path) -> None:
-    """``rows`` as ``tables.summarise`` returns them; rows without runs are drawn empty and labelled so."""
+def plot_rows(rows: list[dict], metrics: tuple[tuple[str, str], ...], out: Path) -> None:
+    """``rows`` with ``label``, ``runs`` and ``cells`` (metric -> (mean, std) or None), as the tables' ``summarise``
+    return them; rows without runs are drawn empty and labelled so."""
     labels = [r["label"] + ("" if r["runs"] else " (no runs)") for r in rows]
     y = np.arange(len(rows))
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 0.38 * len(rows) + 1.6), sharey=True)

@@ -1,0 +1,127 @@
+"""``make table1`` (``python -m pipelines.tables.make_table1``): train and evaluate every Table 1 row the platform
+has, on the dataset the paper reports it for, for seeds 0, 1, 2 at this machine's size (``size=sample_cpu``),
+then print Table 1 (``pipelines.tables.table1``).
+
+Each run is a train.py process into ``<out>/<dataset>/<policy>/seed<k>/`` and an evaluate.py process into its
+``closed_loop/`` (the scenes of the dataset's evaluation split, renders off), each logging to a file beside its
+output, so the console shows one progress bar (runs done, rate, ETA) and one line per failure. A rerun resumes:
+finished evaluations are kept, finished trainings are not repeated and an interrupted one resumes from its
+checkpoint (train.py's auto-resume). A failed run does not stop the others; the command then exits 1 naming them.
+A cluster user runs the same rows at the paper's size with ``trainer=ddp_4gpu`` (``--size paper``: the rows' paper
+configs; on SLURM, scripts/slurm/train_ddp_4gpu.sbatch takes a row's experiment as its first argument).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from modules.lightning_module import read_checkpoint
+from pipelines.errors import InputError
+from pipelines.tables import table1
+from pipelines.tables.__main__ import write_table
+
+ROOT = Path(__file__).resolve().parents[2]
+SIZES = ("sample_cpu", "paper")
+
+
+def trained(run_dir: Path) -> bool:
+    """Whether the run's last checkpoint reached its configured max_steps."""
+    ckpt, config = run_dir / "checkpoints" / "last.ckpt", run_dir / "config_resolved.yaml"
+    if not (ckpt.is_file() and config.is_file()):
+        return False
+    try:
+        return read_checkpoint(ckpt)["global_step"] >= OmegaConf.load(config).trainer.max_steps
+    except InputError:  # a truncated checkpoint: train.py says what to do with it
+        return False
+
+
+def train_command(row: table1.Row, seed: int, run_dir: Path, size: str, extra: Sequence[str]) -> list[str]:
+    overrides = row.train_overrides if size == "sample_cpu" else [f"experiment={row.paper_experiment}"]
+    return [sys.executable, "train.py", *overrides, f"dataset={row.dataset}", f"seed={seed}",
+            f"hydra.run.dir={run_dir}", *extra]
+
+
+def evaluate_command(run_dir: Path, num_scenes: int | None, extra: Sequence[str]) -> list[str]:
+    scenes = "null" if num_scenes is None else str(num_scenes)
+    return [sys.executable, "evaluate.py", f"ckpt={run_dir / 'checkpoints' / 'last.ckpt'}", f"num_scenes={scenes}",
+            f"hydra.run.dir={run_dir / 'closed_loop'}", "render.figures=0", "render.animations=0", *extra]
+
+
+def run_logged(command: list[str], log: Path) -> int:
+    """The command from the project root, its output to ``log``; its exit status."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as out:
+        out.write(f"$ {' '.join(command)}\n")
+        out.flush()
+        return subprocess.run(command, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT).returncode
+
+
+def jobs(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path) -> list[tuple[table1.Row, int, Path]]:
+    return [(row, seed, out / row.dataset / row.policy / f"seed{seed}") for row in rows for seed in seeds]
+
+
+def run_all(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path, size: str, num_scenes: int | None,
+            train_args: Sequence[str], eval_args: Sequence[str]) -> list[str]:
+    """Train and evaluate every (row, seed) not finished yet; returns what failed."""
+    failed = []
+    todo = jobs(rows, seeds, out)
+    with tqdm(todo, desc="table1", unit="run", dynamic_ncols=True) as bar:
+        for row, seed, run_dir in bar:
+            bar.set_postfix_str(f"{row.policy} {row.dataset} seed {seed}")
+            if (run_dir / "closed_loop" / "report.json").is_file():
+                continue
+            name = f"{row.label} ({row.dataset}, seed {seed})"
+            if not trained(run_dir):
+                status = run_logged(train_command(row, seed, run_dir, size, train_args), run_dir / "train.log")
+                if status != 0 or not trained(run_dir):
+                    failed.append(f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
+                    tqdm.write(f"error: {failed[-1]}", file=sys.stderr)
+                    continue
+            status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), run_dir / "closed_loop.log")
+            if status != 0:
+                failed.append(f"{name}: evaluate.py exited {status}, see {run_dir / 'closed_loop.log'}")
+                tqdm.write(f"error: {failed[-1]}", file=sys.stderr)
+    return failed
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pipelines.tables.make_table1", description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("outputs/table1"), help="the runs' root folder")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--rows", nargs="+", default=None,
+                        help="only these policies (e.g. physvarmix bc_perturb); default: every row on the platform")
+    parser.add_argument("--datasets", nargs="+", choices=table1.DATASETS, default=list(table1.DATASETS))
+    parser.add_argument("--size", choices=SIZES, default="sample_cpu", help="sample_cpu (this machine) or paper")
+    parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
+    parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
+    parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
+    args = parser.parse_args(argv)
+    known = {row.policy for row in table1.ROWS}
+    unknown = sorted(set(args.rows or ()) - known)
+    if unknown:
+        print(f"error: --rows: no Table 1 row {', '.join(unknown)} (rows: {', '.join(sorted(known))})",
+              file=sys.stderr)
+        return 2
+    chosen = [row for row in table1.ROWS if row.dataset in args.datasets and (args.rows is None or
+                                                                             row.policy in args.rows)]
+    absent = [f"{row.label} ({row.dataset})" for row in chosen if not row.available]
+    if absent:
+        print(f"not on the platform yet (skipped): {', '.join(absent)}")
+    failed = run_all([row for row in chosen if row.available], args.seeds, args.out, args.size,
+                     args.num_scenes or None, args.train_arg, args.eval_arg)
+    write_table(1, args.out, args.out)
+    if failed:
+        print(f"error: {len(failed)} run(s) failed: " + "; ".join(failed), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

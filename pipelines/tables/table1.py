@@ -1,0 +1,138 @@
+"""The paper's Table 1 (closed-loop comparison with the baselines) from finished runs
+(``python -m pipelines.tables [RUNS_DIR]``; ``make table1`` trains and evaluates the runs first).
+
+A run is a training run of one Table 1 row on one dataset and seed, evaluated closed loop by evaluate.py: its
+``report.json`` names the policy (from the checkpoint), the dataset and the training seed. Rows come out in the
+paper's order (its Lyft block, then its nuPlan block) with mean +/- std over the seeds of each row, followed by
+each dataset's reference policies (constant velocity and log replay, from the same reports: same scenes). Each
+row has three parameter counts: Table 1's, ours at the paper size (the model built from the row's paper-size
+config) and the evaluated checkpoint's (the CPU size that ran). A row that is not on the platform yet or has no
+finished run is printed as such, never dropped.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+from pipelines.config import CONF_DIR
+from pipelines.tables.cells import METRICS, cell, latex_text, metric_cells, reports
+
+
+@dataclass(frozen=True)
+class Row:
+    policy: str  # the checkpoint's policy name (modules.lightning_module.MODULES)
+    label: str
+    dataset: str
+    table1_params: str  # Table 1's #Params
+
+    @property
+    def paper_experiment(self) -> str:
+        """The paper-size config of the row (``python train.py experiment=...``)."""
+        return f"paper_{self.dataset}" if self.policy == "physvarmix" else f"baseline/{self.policy}"
+
+    @property
+    def train_overrides(self) -> list[str]:
+        """train.py's overrides for the row at this machine's size (without dataset and seed)."""
+        if self.policy == "physvarmix":
+            return ["experiment=sample_cpu"]
+        return [f"experiment={self.paper_experiment}", "size=sample_cpu"]
+
+    @property
+    def available(self) -> bool:
+        """Whether the platform has the row's model (its experiment config)."""
+        return (CONF_DIR / "experiment" / f"{self.paper_experiment}.yaml").is_file()
+
+
+# Table 1 of the paper, in its order.
+ROWS = (
+    Row("raster_perturb", "Raster-perturb", "lyft", "23.6M"),
+    Row("bc_perturb", "BC-perturb", "lyft", "1.8M"),
+    Row("urban_driver", "UrbanDriver", "lyft", "1.8M"),
+    Row("td3_bc", "TD3+BC", "lyft", "2.8M"),
+    Row("vector_chauffeur", "Vector-Chauffeur", "lyft", "1.5M"),
+    Row("ccil", "CCIL", "lyft", "1.5M"),
+    Row("physvarmix", "PhysVarMix", "lyft", "2.5M"),
+    Row("lanegcn_perturb", "LaneGCN-perturb", "nuplan", "2.0M"),
+    Row("td3_bc", "TD3+BC", "nuplan", "2.8M"),
+    Row("vector_chauffeur", "Vector-Chauffeur", "nuplan", "1.5M"),
+    Row("ccil", "CCIL", "nuplan", "1.5M"),
+    Row("physvarmix", "PhysVarMix", "nuplan", "2.5M"),
+)
+DATASETS = ("lyft", "nuplan")
+REFERENCES = (("constant_velocity", "Constant velocity"), ("log_replay", "Log replay"))
+
+
+@cache
+def paper_size_params(experiment: str) -> int:
+    """Trainable parameters of the model ``experiment`` builds (its paper size)."""
+    from hydra.utils import instantiate  # the model code only when counting
+
+    from modules.summary import compose_model_config, trainable_parameters
+
+    return trainable_parameters(instantiate(compose_model_config([f"experiment={experiment}"])).model)
+
+
+def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = True) -> list[dict]:
+    """Table 1's rows in the paper's order, each dataset's references after its block. Each row: label, dataset,
+    kind (``model`` / ``reference``), status, runs, seeds, the three parameter counts, cells (metric -> (mean,
+    std) or None)."""
+    grouped: dict[tuple[str, str], list[dict]] = {}
+    for report in reports(runs_dir):
+        if report.get("train_run") is not None:
+            grouped.setdefault((report["policy"], report["dataset"]), []).append(report)
+    out = []
+    for dataset in DATASETS:
+        for row in (r for r in rows if r.dataset == dataset):
+            runs = grouped.get((row.policy, dataset), [])
+            status = "" if runs else ("no finished run" if row.available else "not on the platform yet")
+            out.append({"label": row.label, "dataset": dataset, "kind": "model", "status": status, "runs": len(runs),
+                        "seeds": sorted(r.get("train_seed") for r in runs), "table1_params": row.table1_params,
+                        "paper_params": paper_size_params(row.paper_experiment) if row.available and count_params
+                        else None,
+                        "run_params": sorted({r["num_params"] for r in runs}), "cells": metric_cells(runs)})
+        scored = [r for (_, d), reports_ in grouped.items() if d == dataset for r in reports_]
+        for key, label in REFERENCES:
+            refs = [r["references"][key] for r in scored if key in r.get("references", {})][:1]  # same scenes
+            out.append({"label": label, "dataset": dataset, "kind": "reference", "status": "" if refs else
+                        "no finished run", "runs": len(refs), "seeds": [], "table1_params": "", "paper_params": None,
+                        "run_params": [], "cells": metric_cells(refs)})
+    return out
+
+
+def _millions(count: int | None) -> str:
+    return "" if count is None else f"{count / 1e6:.2f}M"
+
+
+def _run_params(row: dict) -> str:
+    return "/".join(_millions(n) for n in row["run_params"])
+
+
+def markdown(rows: list[dict]) -> str:
+    head = ("| Model | Dataset | #Params (Table 1) | #Params (ours, paper size) | #Params (run) | "
+            + " | ".join(name for _, name in METRICS) + " | seeds |")
+    lines = [head, "|" + "---|" * (len(METRICS) + 6)]
+    for r in rows:
+        cells = " | ".join(cell(r["cells"][m], latex=False) for m, _ in METRICS)
+        seeds = ",".join(map(str, r["seeds"])) or r["status"] or "--"
+        lines.append(f"| {r['label']} | {r['dataset']} | {r['table1_params']} | {_millions(r['paper_params'])} | "
+                     f"{_run_params(r)} | {cells} | {seeds} |")
+    return "\n".join(lines) + "\n"
+
+
+def latex(rows: list[dict]) -> str:
+    lines = [r"\begin{tabular}{@{}lcccc|cccc@{}}", r"\toprule",
+             r"Model & Dataset & \#Params (Table 1) & \#Params (ours) & \#Params (run) & "
+             + " & ".join(latex_text(name) for _, name in METRICS) + r" \\", r"\midrule"]
+    previous = None
+    for r in rows:
+        if previous is not None and r["dataset"] != previous:
+            lines.append(r"\midrule")
+        previous = r["dataset"]
+        cells = " & ".join(cell(r["cells"][m], latex=True) for m, _ in METRICS)
+        lines.append(f"{latex_text(r['label'])} & {r['dataset']} & {r['table1_params']} & "
+                     f"{_millions(r['paper_params'])} & {_run_params(r)} & {cells} " + r"\\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"

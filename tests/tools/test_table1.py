@@ -1,0 +1,85 @@
+"""Table 1: the paper's rows and order from evaluation reports, the references, Table 1's parameter counts, and
+make table1's driver end to end on the small sample (train.py and evaluate.py processes, resume, a failed run)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from train_helpers import SMALL_DATA, TINY_BASELINES
+
+from pipelines.tables import table1
+from pipelines.tables.__main__ import main as tables
+from pipelines.tables.make_table1 import main as make_table1
+
+
+def report(root, policy: str, dataset: str, seed: int, collision: float, l2: float, cv_collision: float = 60.0):
+    """A training run's closed-loop report.json as evaluate.py writes it (the fields Table 1 reads)."""
+    run = root / dataset / policy / f"seed{seed}"
+    (run / "closed_loop").mkdir(parents=True)
+    metrics = {"collision_pct": collision, "offroad_pct": 10.0, "discomfort_pct": 1.0, "l2_m": l2}
+    references = {"constant_velocity": {"collision_pct": cv_collision, "offroad_pct": 50.0, "discomfort_pct": 0.0,
+                                        "l2_m": 20.0},
+                  "log_replay": {"collision_pct": 0.0, "offroad_pct": 0.0, "discomfort_pct": 0.0, "l2_m": 0.0}}
+    (run / "closed_loop" / "report.json").write_text(json.dumps({
+        "mode": "closed_loop", "policy": policy, "dataset": dataset, "train_seed": seed, "train_run": str(run),
+        "num_params": 98_733, "references": references, **metrics}))
+
+
+def test_rows_in_the_papers_order_with_mean_std_and_references(tmp_path):
+    for seed, (c, l2) in enumerate([(10.0, 1.0), (20.0, 2.0), (30.0, 6.0)]):
+        report(tmp_path, "bc_perturb", "lyft", seed, c, l2)
+    report(tmp_path, "ccil", "nuplan", 0, 5.0, 3.0, cv_collision=40.0)
+    rows = table1.summarise(tmp_path, count_params=False)
+    labels = [(r["label"], r["dataset"]) for r in rows]
+    assert labels[:3] == [("Raster-perturb", "lyft"), ("BC-perturb", "lyft"), ("UrbanDriver", "lyft")]
+    assert labels[6:9] == [("PhysVarMix", "lyft"), ("Constant velocity", "lyft"), ("Log replay", "lyft")]
+    assert labels[9] == ("LaneGCN-perturb", "nuplan") and labels[-1] == ("Log replay", "nuplan")
+    bc = rows[1]
+    # mean and population std of (10, 20, 30) and (1, 2, 6), by hand: 20 +/- 8.165, 3 +/- 2.160
+    assert bc["cells"]["collision_pct"] == pytest.approx((20.0, 8.16497), abs=1e-4)
+    assert bc["cells"]["l2_m"] == pytest.approx((3.0, 2.16025), abs=1e-4)
+    assert bc["seeds"] == [0, 1, 2] and bc["run_params"] == [98_733]
+    cv_lyft, cv_nuplan = rows[7], rows[-2]
+    assert cv_lyft["cells"]["collision_pct"] == (60.0, 0.0) and cv_nuplan["cells"]["collision_pct"] == (40.0, 0.0)
+    physvarmix_lyft = rows[6]
+    assert physvarmix_lyft["runs"] == 0 and physvarmix_lyft["status"] == "no finished run"
+    md = table1.markdown(rows)
+    assert "| BC-perturb | lyft | 1.8M |  | 0.10M | 20.00 ± 8.16 | 10.00 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 2.16 | 0,1,2 |" \
+        in md
+    tex = table1.latex(rows)
+    assert r"20.00\,$\pm$\,8.16" in tex and r"\#Params" in tex and tex.count(r"\midrule") == 2
+
+
+@pytest.mark.parametrize("row", [r for r in table1.ROWS if r.available], ids=lambda r: f"{r.policy}-{r.dataset}")
+def test_paper_size_parameter_counts_are_within_15_percent_of_table_1(row):
+    table1_count = float(row.table1_params.rstrip("M")) * 1e6
+    assert abs(table1.paper_size_params(row.paper_experiment) - table1_count) <= 0.15 * table1_count
+
+
+def test_the_tables_command_writes_markdown_latex_and_figure(tmp_path):
+    report(tmp_path, "bc_perturb", "lyft", 0, 10.0, 1.0)
+    assert tables([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    assert "| BC-perturb | lyft |" in (tmp_path / "out" / "table1.md").read_text()
+    assert (tmp_path / "out" / "table1.tex").is_file() and (tmp_path / "out" / "table1.png").stat().st_size > 10_000
+
+
+def test_make_table1_trains_evaluates_resumes_and_names_a_failed_run(shards, tmp_path, capsys):
+    tiny = [o for o in TINY_BASELINES["bc_perturb"] if not o.startswith("experiment=")]
+    train_args = [f"paths.shards_dir={shards}", *SMALL_DATA, *tiny, "trainer.max_steps=2",
+                  "trainer.val_check_interval=2", "logger=csv", "callbacks.progress.refresh_rate=0"]
+    eval_args = [f"paths.shards_dir={shards}", "wandb.enabled=false", "simulation.horizon_s=1.0"]
+    argv = ["--out", str(tmp_path), "--rows", "bc_perturb", "--num-scenes", "1",
+            *[f"--train-arg={a}" for a in train_args], *[f"--eval-arg={a}" for a in eval_args]]
+    assert make_table1([*argv, "--seeds", "0"]) == 0
+    run = tmp_path / "lyft" / "bc_perturb" / "seed0"
+    result = json.loads((run / "closed_loop" / "report.json").read_text())
+    assert result["policy"] == "bc_perturb" and result["train_seed"] == 0 and result["dataset"] == "lyft"
+    assert "| BC-perturb | lyft | 1.8M | 1.86M |" in (tmp_path / "table1.md").read_text()
+    logs = (run / "train.log").read_text(), (run / "closed_loop.log").read_text()
+    # a rerun with a bad setting: seed 0 is finished and kept, seed 1 fails and is named, the table is still written
+    assert make_table1([*argv, "--seeds", "0", "1", "--train-arg=model.optim.lr=-1"]) == 1
+    assert ((run / "train.log").read_text(), (run / "closed_loop.log").read_text()) == logs
+    failed_log = tmp_path / "lyft" / "bc_perturb" / "seed1" / "train.log"
+    assert f"BC-perturb (lyft, seed 1): train.py exited 1, see {failed_log}" in capsys.readouterr().err
+    assert "model.optim.lr must be a positive number" in failed_log.read_text()
