@@ -59,6 +59,11 @@ SCENE_KEYS = (
 )
 
 
+# With ``InputSpec.lane_graph``: bool [B, L, P, P] each, [b, l, i, j] True when lane j is lane i's successor
+# (predecessor, left neighbour, right neighbour); pipelines/lane_graph.py builds them.
+LANE_GRAPH_KEYS = ("lane_successor", "lane_predecessor", "lane_left", "lane_right")
+
+
 @dataclass(frozen=True)
 class InputSpec:
     """What the datamodule feeds (the model config's `inputs` section). Defaults are the paper's table.
@@ -74,6 +79,7 @@ class InputSpec:
     frame: str = "goal"  # the sample frame's x-axis: towards the goal (the paper's) | along the ego's heading (l5kit)
     ego_perturb: Mapping[str, Any] | None = None  # BC-perturb's pose perturbation (pipelines.perturbation)
     ego_history: int = 0  # ego_mode history (Vector-Chauffeur): the ego's past poses in the ego vector, 5 numbers each
+    lane_graph: bool = False  # the lanes' adjacency matrices (LANE_GRAPH_KEYS; LaneGCN), off for every other model
     num_agents: int = 30
     agent_history: int = 12
     agent_feat_dim: int = 7

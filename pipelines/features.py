@@ -28,6 +28,7 @@ import numpy as np
 
 from modules.geometry import rotate_into_frames, to_frames, wrap_to_pi
 from pipelines.errors import InputError
+from pipelines.lane_graph import ADJACENCY_KEYS, lane_adjacency, scene_links
 from pipelines.perturbation import EgoPerturbation, blend_past, perturbed_future
 from pipelines.scene import LightState, SceneArrays
 
@@ -39,9 +40,11 @@ GOAL_LOOKAHEAD_M = 20.0
 
 def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, agent_xy, agent_yaw,
                 agent_velocity, agent_category, agent_extent, light_frame, light_lane_index, light_state,
-                lane_geometry, lane_has_light, crosswalks, margin_m: float) -> SceneArrays:
-    """Index a scene: a dense (frame, track) table, and only the map elements within reach of its ego path;
-    the goal moved ``GOAL_LOOKAHEAD_M`` on along the logged final heading."""
+                lane_geometry, lane_has_light, crosswalks, margin_m: float,
+                lane_links: np.ndarray | None = None) -> SceneArrays:
+    """Index a scene: a dense (frame, track) table, and only the map elements within reach of its ego path
+    (with the lane graph's edges among them, ``lane_links`` over the map's lanes); the goal moved
+    ``GOAL_LOOKAHEAD_M`` on along the logged final heading."""
     tracks, track_index = np.unique(agent_track, return_inverse=True)
     slot = np.full((len(ego_xy), len(tracks)), -1, np.int32)
     slot[agent_frame, track_index] = np.arange(len(agent_frame), dtype=np.int32)
@@ -65,7 +68,9 @@ def index_scene(ego_xy, ego_yaw, timestamp_ns, goal, agent_frame, agent_track, a
     return SceneArrays(ego_xy, ego_yaw, ts, goal, slot, agent_xy, agent_yaw,
                        agent_velocity, agent_category, np.asarray(agent_extent, np.float32).reshape(-1, 2), light,
                        lane_geometry[lane_ids], crosswalks[cw_near],
-                       _ego_kinematics(ego_xy, ego_yaw, ts))
+                       _ego_kinematics(ego_xy, ego_yaw, ts),
+                       scene_links(np.zeros((0, 3), np.int32) if lane_links is None else lane_links, lane_ids,
+                                   len(lane_has_light)))
 
 
 def _ego_kinematics(ego_xy: np.ndarray, ego_yaw: np.ndarray, ts: np.ndarray) -> np.ndarray:
@@ -105,6 +110,7 @@ class FeatureConfig:
     # | history (the ego's past poses: Vector-Chauffeur)
     frame: str = "goal"  # goal (x-axis towards the goal: PhysVarMix, CCIL) | ego (along the ego's heading: l5kit)
     ego_history: int = 0  # ego_mode history: poses in the ego vector (the frame's and the older ones)
+    lane_graph: bool = False  # the selected lanes' adjacency matrices (LaneGCN: pipelines/lane_graph.py)
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
@@ -131,7 +137,7 @@ def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureC
         crosswalk_points=features["crosswalk_points"], crosswalk_radius_m=features["crosswalk_radius_m"],
         future_steps=inputs["future_steps"], future_stride=future_stride, causal_len=inputs["causal_len"],
         causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"], frame=inputs.get("frame", "goal"),
-        ego_history=inputs.get("ego_history", 0))
+        ego_history=inputs.get("ego_history", 0), lane_graph=bool(inputs.get("lane_graph", False)))
 
 
 def ego_perturbation(inputs: dict) -> EgoPerturbation | None:
@@ -189,6 +195,8 @@ def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: fl
     out.update(_targets(scene, t, origin[-1], heading[-1], cfg, future))
     for key in ("agents_mask", "lanes_mask", "crosswalks_mask"):
         out[key] &= valid[:, None]
+    for key in ADJACENCY_KEYS if cfg.lane_graph else ():  # padded frames hold no lanes, so no links
+        out[key] &= valid[:, None, None]
     if per_position:  # the older frames' futures are the logged ones (they run through the logged frame t)
         frames_out = [_targets(scene, f, o, h, cfg, future) if i == len(frames) - 1 else _targets(logged, f, o, h, cfg)
                       for i, (f, o, h) in enumerate(zip(frames, origin, heading, strict=True))]
@@ -333,10 +341,9 @@ def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]
     n, p = len(frames), cfg.lane_points
     feats = np.zeros((n, cfg.max_lanes, p, 10), np.float32)
     mask = np.zeros((n, cfg.max_lanes), bool)
-    if len(scene.lanes) == 0:
-        return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.zeros(feats.shape[:3], bool)}
-    centre = scene.lanes[:, :, 0:2]
-    order, ok = _nearest(_min_distances(centre, origin), cfg.lane_radius_m, cfg.max_lanes)
+    order, ok = np.zeros((n, 0), np.int64), np.zeros((n, 0), bool)
+    if len(scene.lanes):
+        order, ok = _nearest(_min_distances(scene.lanes[:, :, 0:2], origin), cfg.lane_radius_m, cfg.max_lanes)
     k = order.shape[1]
     chosen = scene.lanes[order].reshape(n, k, p, 3, 2)  # only the selected lanes are transformed
     picked = to_frames(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
@@ -345,7 +352,10 @@ def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]
     feats[:, :k, :, 6:] = lights[:, :, None]
     feats[:, :k][~ok] = 0.0
     mask[:, :k] = ok
-    return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.repeat(mask[:, :, None], p, axis=2)}
+    out = {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.repeat(mask[:, :, None], p, axis=2)}
+    if cfg.lane_graph:
+        out.update(lane_adjacency(scene.lane_links, order, ok, len(scene.lanes), cfg.max_lanes))
+    return out
 
 
 def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:

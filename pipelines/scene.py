@@ -72,6 +72,12 @@ class MapRecord:
     crosswalk_id: np.ndarray  # (M,) str
     crosswalk_points: np.ndarray  # (M, Q, 2) float64, the polygon ring resampled to Q points
     meta: dict = field(default_factory=dict)
+    # The lane graph (pipelines/lane_graph.py: ``attach_links``), per lane, ids of lanes of this map only; empty
+    # arrays = no links known. Successors / predecessors are tuples of ids, left / right one id or None.
+    lane_successors: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) tuple[str, ...]
+    lane_predecessors: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) tuple[str, ...]
+    lane_left_id: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) str | None
+    lane_right_id: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) str | None
 
     @classmethod
     def empty(cls, map_id: str, points: int, crosswalk_points: int) -> MapRecord:
@@ -99,6 +105,8 @@ class SceneArrays:
     lanes: np.ndarray  # (N, P, 6) float64 centre, left, right of the lanes near this scene
     crosswalks: np.ndarray  # (M, Q, 2) float64
     ego_kinematics: np.ndarray  # (F, 7) world-frame vx, vy, ax, ay, unwrapped yaw, yaw rate, yaw acceleration
+    # (E, 3) int32 rows (relation, lane, linked lane) over ``lanes``' rows (pipelines/lane_graph.py RELATIONS)
+    lane_links: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
 
     @property
     def num_frames(self) -> int:
@@ -113,6 +121,7 @@ class MapArrays:
     lane_has_light: np.ndarray  # (N,)
     lane_index: dict[str, int]
     crosswalks: np.ndarray  # (M, Q, 2)
+    lane_links: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))  # (E, 3) over the map's lanes
 
 
 def finite_difference_velocity(frame: np.ndarray, track: np.ndarray, xy: np.ndarray,

@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 
 from pipelines.errors import InputError
 from pipelines.features import index_scene
+from pipelines.lane_graph import link_edges
 from pipelines.preprocess.shards import MAP_TABLES, SCENE_TABLES, SCHEMAS
 from pipelines.scene import MapArrays, SceneArrays
 
@@ -43,10 +44,12 @@ def load_maps(dataset_dir: Path, lane_points: int, crosswalk_points: int) -> dic
         geometry = np.concatenate([_points(part.column(c), 2 * lane_points)
                                    for c in ("center_xy", "left_xy", "right_xy")], axis=-1)
         ids = part.column("lane_id").to_pylist()
+        index = {lane: i for i, lane in enumerate(ids)}
         cw = crosswalks.take(np.flatnonzero(cw_maps == map_id))
+        links = link_edges(index, *(part.column(c).to_pylist()
+                                    for c in ("successor_ids", "predecessor_ids", "left_id", "right_id")))
         out[map_id] = MapArrays(geometry, part.column("has_light").to_numpy(zero_copy_only=False).astype(bool),
-                                {lane: i for i, lane in enumerate(ids)},
-                                _points(cw.column("points_xy"), 2 * crosswalk_points))
+                                index, _points(cw.column("points_xy"), 2 * crosswalk_points), links)
     return out
 
 
@@ -109,7 +112,7 @@ def read_part(split_dir: Path, name: str, maps: dict[str, MapArrays],
             agent_category=a["category"], agent_extent=np.column_stack([a["length"], a["width"]]),
             light_frame=lt["frame_index"][keep], light_lane_index=light_lane[keep],
             light_state=lt["state"][keep], lane_geometry=m.lane_geometry, lane_has_light=m.lane_has_light,
-            crosswalks=m.crosswalks, margin_m=margin_m)
+            crosswalks=m.crosswalks, margin_m=margin_m, lane_links=m.lane_links)
 
 
 def _scene_bounds(scene_ids: np.ndarray) -> dict[str, tuple[int, int]]:

@@ -14,9 +14,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipelines.atomic import atomic_path
+from pipelines.lane_graph import record_links
 from pipelines.scene import MapRecord, SceneRecord
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the lane graph in maps/lanes (older shards convert again: the config hash holds it)
 ROW_GROUP_ROWS = 64_000  # ~1-3 MB groups: big enough for zstd, small enough to stream
 SCENE_TABLES = ("scenes", "frames", "agents", "traffic_lights")
 MAP_TABLES = ("lanes", "crosswalks")
@@ -44,6 +45,8 @@ SCHEMAS = {
         ("map_id", pa.string()), ("lane_id", pa.string()), ("has_light", pa.bool_()),
         ("center_xy", pa.list_(pa.float64())), ("left_xy", pa.list_(pa.float64())),
         ("right_xy", pa.list_(pa.float64())),
+        ("successor_ids", pa.list_(pa.string())), ("predecessor_ids", pa.list_(pa.string())),
+        ("left_id", pa.string()), ("right_id", pa.string()),
     ]),
     "crosswalks": pa.schema([
         ("map_id", pa.string()), ("crosswalk_id", pa.string()), ("points_xy", pa.list_(pa.float64())),
@@ -88,10 +91,13 @@ def scene_tables(records: list[SceneRecord], map_record: MapRecord) -> dict[str,
 
 def map_tables(record: MapRecord) -> dict[str, pa.Table]:
     n, m = len(record.lane_id), len(record.crosswalk_id)
+    successors, predecessors, left, right = record_links(record)
     lanes = pa.Table.from_arrays([
         pa.array([record.map_id] * n, pa.string()), pa.array(record.lane_id, pa.string()),
         pa.array(record.lane_has_light.tolist(), pa.bool_()), _flat_lists(record.lane_center),
         _flat_lists(record.lane_left), _flat_lists(record.lane_right),
+        pa.array(successors, pa.list_(pa.string())), pa.array(predecessors, pa.list_(pa.string())),
+        pa.array(left, pa.string()), pa.array(right, pa.string()),
     ], schema=SCHEMAS["lanes"])
     crosswalks = pa.Table.from_arrays([
         pa.array([record.map_id] * m, pa.string()), pa.array(record.crosswalk_id, pa.string()),

@@ -109,8 +109,9 @@ def write_nuplan(city: SimulatedCity, out_dir: Path, num_logs: int, scenes_per_l
         raise ValueError(
             f"not enough simulated time for {num_logs} logs of {scenes_per_log} scenes: {err}"
         ) from err
-    index = MapIndex.build(city.road_map)
-    _write_maps(city.road_map, index, Path(out_dir) / "maps")
+    road_map = nuplan_road_map(city.road_map)
+    index = MapIndex.build(road_map)
+    _write_maps(road_map, index, Path(out_dir) / "maps")
     split = Path(out_dir) / SPLIT
     split.mkdir(parents=True, exist_ok=True)
     for plan in _log_plans(city.seed, spans):
@@ -118,6 +119,41 @@ def write_nuplan(city: SimulatedCity, out_dir: Path, num_logs: int, scenes_per_l
 
 
 # ----------------------------------------------------------------------------------------------- map
+
+JOIN_PREFIX = "J_"  # the lane connectors that join consecutive lane groups of a road (``nuplan_road_map``)
+
+
+def nuplan_road_map(road_map: RoadMap) -> RoadMap:
+    """The city as a nuPlan map holds it: lanes meet only through lane connectors (the devkit's lane graph
+    alternates lanes and connectors: a lane's outgoing edges are the connectors whose ``exit_lane_fid`` it is).
+    Where the city links a lane straight to the next group's lane, that lane ends one vertex earlier (its boundaries
+    too) and a connector ``J_<lane id>`` over the cut piece (one vertex step, 2 m) joins it to its successor, in a
+    lane group connector ``J_<group id>`` per pair of groups. Intersection connectors are unchanged."""
+    lanes = dict(road_map.lanes)
+    boundaries = dict(road_map.boundaries)
+    trimmed: set[str] = set()
+    for lane in road_map.lanes.values():
+        joins = [s for s in lane.successors if not road_map.lanes[s].is_connector] if not lane.is_connector else []
+        if not joins:
+            continue
+        (successor,) = joins  # a city lane continues into at most one lane of the next group
+        cid = f"{JOIN_PREFIX}{lane.lane_id}"
+        pieces = {side: getattr(lane, side)[-2:] for side in ("centerline", "left_boundary", "right_boundary")}
+        for bid in (lane.left_boundary_id, lane.right_boundary_id):  # shared by neighbours: cut once
+            if bid not in trimmed:
+                boundaries[bid] = boundaries[bid][:-1]
+                trimmed.add(bid)
+        boundaries[f"{cid}_bl"], boundaries[f"{cid}_br"] = pieces["left_boundary"], pieces["right_boundary"]
+        lanes[cid] = Lane(cid, pieces["centerline"], pieces["left_boundary"], pieces["right_boundary"], f"{cid}_bl",
+                          f"{cid}_br", (successor,), (lane.lane_id,), None, None, lane.speed_limit_mps,
+                          f"{JOIN_PREFIX}{lane.group_id}", lane.lane_index, is_connector=True, turn="straight")
+        lanes[lane.lane_id] = replace(
+            lanes[lane.lane_id], centerline=lane.centerline[:-1], left_boundary=lane.left_boundary[:-1],
+            right_boundary=lane.right_boundary[:-1],
+            successors=tuple(cid if s == successor else s for s in lanes[lane.lane_id].successors))
+        lanes[successor] = replace(lanes[successor], predecessors=tuple(
+            cid if p == lane.lane_id else p for p in lanes[successor].predecessors))
+    return replace(road_map, lanes=lanes, boundaries=boundaries)
 
 
 @dataclass(frozen=True)
@@ -573,7 +609,7 @@ def _scenario_types(index: MapIndex, lane_at: np.ndarray, speed: np.ndarray) -> 
         lane = index.lanes[lane_i] if lane_i >= 0 else None
         if speed[i] < STATIONARY_MPS:
             types[i].append("stationary_in_traffic")
-        if lane is not None and lane.is_connector:
+        if lane is not None and index.connector_intersection.get(lane.lane_id) is not None:
             types[i].append("on_intersection")
             if lane.turn in ("left", "right") and i - entered < STARTING_TURN_S * LIDAR_HZ:
                 types[i].append(f"starting_{lane.turn}_turn")

@@ -441,13 +441,16 @@ def test_boundaries_drawn_backwards_are_aligned(map_path, tmp_path):
 
 
 def test_connectors_without_stop_lines_have_no_light(map_path, tmp_path):
+    unlit = "SELECT fid FROM lane_connectors WHERE coalesce(traffic_light_stop_line_fids, '') = ''"
+    before = {fid for (fid,) in query(map_path, unlit)}  # the joins between a road's lane groups
+
     def clear_two(geoms, columns):
-        columns["traffic_light_stop_line_fids"][:2] = ["", None]
+        lit = [i for i, fid in enumerate(columns["fid"].tolist()) if fid not in before]
+        columns["traffic_light_stop_line_fids"][lit[:2]] = ["", None]
 
     gpkg = rewrite_layer(map_path, tmp_path, "lane_connectors", clear_two)
-    fids = [fid for (fid,) in query(gpkg, "SELECT fid FROM lane_connectors WHERE "
-                                          "coalesce(traffic_light_stop_line_fids, '') = ''")]
-    assert len(fids) == 2
+    fids = [fid for (fid,) in query(gpkg, unlit)]
+    assert len(fids) == len(before) + 2
     rec = read_map(gpkg, LANE_POINTS, CROSSWALK_POINTS, "m")
     lit = dict(zip(rec.lane_id.tolist(), rec.lane_has_light.tolist(), strict=True))
     assert [name for name, on in lit.items() if name.startswith("connector_") and not on] == [

@@ -19,7 +19,7 @@ import pytest
 import shapely
 
 from pipelines.sample.city import AgentKind, Signal, SimulatedCity
-from pipelines.sample.nuplan_writer import write_nuplan
+from pipelines.sample.nuplan_writer import JOIN_PREFIX, nuplan_road_map, write_nuplan
 from pipelines.sample.scenes import Span, cut_spans
 
 MAPS = {  # name: (version, EPSG, where the city origin sits in that UTM zone)
@@ -304,10 +304,11 @@ def read_layer(path: Path, layer: str) -> tuple[np.ndarray, np.ndarray | None, d
 
 
 def city_lane_of_baseline(release: Path, name: str, city: SimulatedCity) -> dict[int, str]:
-    """Map lane / connector fid -> city lane id, matched by geometry: the centre line plus the map origin."""
+    """Map lane / connector fid -> lane id of the city as nuPlan holds it (``nuplan_road_map``), matched by
+    geometry: the centre line plus the map origin."""
     fids, lines, _ = read_layer(map_path(release, name), "baseline_paths")
     origin = np.array(MAPS[name][2])
-    lanes = list(city.road_map.lanes.values())
+    lanes = list(nuplan_road_map(city.road_map).lanes.values())
     ends = np.array([np.concatenate([lane.centerline[0], lane.centerline[-1]]) for lane in lanes])
     matched = {}
     for fid, line in zip(fids, lines, strict=True):
@@ -553,8 +554,29 @@ def test_every_map_has_every_layer_in_its_utm_zone(release: Path) -> None:
         assert values["projectedCoordSystem"] == f"EPSG:{epsg}"
 
 
+def test_nuplan_view_links_lanes_only_through_connectors(sample_city: SimulatedCity) -> None:
+    """Every city link survives, directly or through one join connector whose piece continues the lane; no lane
+    links straight to a lane (the devkit's graph alternates lanes and connectors); no geometry is lost."""
+    city, view = sample_city.road_map.lanes, nuplan_road_map(sample_city.road_map).lanes
+    assert set(city) <= set(view)
+    for lane_id, lane in view.items():
+        assert all(view[s].is_connector != lane.is_connector for s in lane.successors), lane_id
+        assert all(view[p].is_connector != lane.is_connector for p in lane.predecessors), lane_id
+    for lane_id, lane in city.items():
+        through = set()
+        for s in view[lane_id].successors:
+            through |= set(view[s].successors) if s.startswith(JOIN_PREFIX) else {s}
+        assert through == set(lane.successors), lane_id
+        joined = view[lane_id].centerline
+        for s in view[lane_id].successors:
+            if s.startswith(JOIN_PREFIX):
+                np.testing.assert_array_equal(view[s].centerline[0], joined[-1])
+                joined = np.concatenate([joined, view[s].centerline[1:]])
+        np.testing.assert_array_equal(joined, lane.centerline)
+
+
 def test_map_lanes_are_the_city_lanes_at_the_map_origin(release: Path, sample_city: SimulatedCity) -> None:
-    lanes = sample_city.road_map.lanes
+    lanes = nuplan_road_map(sample_city.road_map).lanes
     for name in MAPS:
         path = map_path(release, name)
         lane_of = city_lane_of_baseline(release, name, sample_city)

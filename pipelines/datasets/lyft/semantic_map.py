@@ -13,6 +13,7 @@ import numpy as np
 
 from pipelines.datasets import geo
 from pipelines.datasets.lyft import map_pb
+from pipelines.lane_graph import attach_links
 from pipelines.scene import LightState, MapRecord, resample_polyline
 
 FACE_COLOURS = {"signal_red_face": LightState.RED, "signal_yellow_face": LightState.YELLOW,
@@ -38,7 +39,8 @@ def _vertices(deltas_x, deltas_y, deltas_z, origin, ecef_to_world: np.ndarray) -
 
 def read_semantic_map(path: Path, world_to_ecef: np.ndarray, lane_points: int, crosswalk_points: int,
                       map_id: str = "lyft") -> LyftMap:
-    """Lanes (boundaries and the midline resampled to ``lane_points``), crosswalks and light links."""
+    """Lanes (boundaries and the midline resampled to ``lane_points``), crosswalks, light links and the lane graph
+    (successors = ``lanes_ahead``, predecessors its inverse, left / right = ``adjacent_lane_change_left/right``)."""
     try:
         fragment = map_pb.MapFragment.FromString(Path(path).read_bytes())
     except Exception as err:  # protobuf raises DecodeError, or worse on garbage
@@ -46,6 +48,7 @@ def read_semantic_map(path: Path, world_to_ecef: np.ndarray, lane_points: int, c
     ecef_to_world = np.linalg.inv(world_to_ecef)
     lanes, crosswalks = [], []
     face_light, face_colour, lane_lights, lights = {}, {}, {}, set()
+    ahead, left_of, right_of = {}, {}, {}
     for element in fragment.elements:
         eid = element.id.id.decode("utf-8", errors="replace")
         kind = element.element.WhichOneof("element")
@@ -60,6 +63,8 @@ def read_semantic_map(path: Path, world_to_ecef: np.ndarray, lane_points: int, c
                 continue
             lanes.append((eid, left, right))
             lane_lights[eid] = [c.id.decode("utf-8", errors="replace") for c in lane.traffic_controls]
+            ahead[eid] = [_text(a) for a in lane.lanes_ahead]
+            left_of[eid], right_of[eid] = _text(lane.adjacent_lane_change_left), _text(lane.adjacent_lane_change_right)
         elif kind == "traffic_control_element":
             tce = element.element.traffic_control_element
             which = tce.WhichOneof("Type")
@@ -74,8 +79,14 @@ def read_semantic_map(path: Path, world_to_ecef: np.ndarray, lane_points: int, c
             elif which in FACE_COLOURS:
                 face_colour[eid] = FACE_COLOURS[which]
     lane_lights = {k: [x for x in v if x in lights] for k, v in lane_lights.items()}
-    record = _record(map_id, lanes, crosswalks, lane_lights, lane_points, crosswalk_points)
+    record = attach_links(_record(map_id, lanes, crosswalks, lane_lights, lane_points, crosswalk_points),
+                          ahead, left_of, right_of)
     return LyftMap(record, face_light, face_colour, lane_lights)
+
+
+def _text(global_id) -> str:
+    """A GlobalId as its string key ("" when unset: proto3 leaves an absent link empty)."""
+    return global_id.id.decode("utf-8", errors="replace")
 
 
 def _record(map_id, lanes, crosswalks, lane_lights, lane_points, crosswalk_points) -> MapRecord:

@@ -18,6 +18,11 @@ Choices (the devkit's where it has one):
 - ``lane_has_light``: connectors with a non-empty ``traffic_light_stop_line_fids`` (the devkit's
   ``has_traffic_lights``); a map is read once, not per log, so status rows do not enter it. Lanes: False.
 - crosswalks: the polygon's exterior ring, closed, resampled to ``crosswalk_points``; ids ``crosswalk_<fid>``.
+- the lane graph (the devkit's edges): a connector's predecessor is its ``exit_lane_fid`` lane (the lane it leaves)
+  and its successor its ``entry_lane_fid`` lane; a lane's successors are the connectors leaving it, its
+  predecessors those entering it. Left / right: the lanes of the same ``lane_group_fid`` whose ``lane_index`` is
+  one less / one more (the map numbers lanes from the left); connectors have none. Links to lanes or connectors
+  not in the record are dropped and counted (``pipelines.lane_graph.attach_links``).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import pyogrio.raw
 import shapely
 
 from pipelines.datasets.nuplan.schema import MAPS_JSON, META_LAYER, PROJECTED_CRS_KEY
+from pipelines.lane_graph import attach_links
 from pipelines.scene import MapRecord, resample_polyline
 
 DEFAULT_LANE_WIDTH_M = 3.7  # a US lane (12 ft): only when an object has neither boundary nor polygon
@@ -181,8 +187,9 @@ def _by_fid(layer: _Layer, column: str) -> dict[int, shapely.Geometry]:
 def read_map(gpkg: Path, lane_points: int, crosswalk_points: int, map_id: str) -> MapRecord:
     """Lanes and connectors (centre + boundaries resampled to ``lane_points``) and crosswalks of one map."""
     pkg = _GeoPackage(gpkg)
-    lanes = pkg.layer("lanes_polygons", ("left_boundary_fid", "right_boundary_fid"))
-    connectors = pkg.layer("lane_connectors", ("traffic_light_stop_line_fids",), geometry=False)
+    lanes = pkg.layer("lanes_polygons", ("left_boundary_fid", "right_boundary_fid"), ("lane_group_fid", "lane_index"))
+    connectors = pkg.layer("lane_connectors", ("traffic_light_stop_line_fids",), ("exit_lane_fid", "entry_lane_fid"),
+                           geometry=False)
     widths = pkg.layer("gen_lane_connectors_scaled_width_polygons", ("lane_connector_fid",),
                        ("left_boundary_fid", "right_boundary_fid"))
     baselines = pkg.layer("baseline_paths", ("lane_fid", "lane_connector_fid"))
@@ -213,7 +220,7 @@ def read_map(gpkg: Path, lane_points: int, crosswalk_points: int, map_id: str) -
     keep = ~shapely.is_missing(rings) & ~shapely.is_empty(rings)
     cross = [resample_polyline(shapely.get_coordinates(r), crosswalk_points) for r in rings[keep]]
     shape = (-1, lane_points, 2)
-    return MapRecord(
+    record = MapRecord(
         map_id=map_id,
         lane_id=np.array(out.ids, dtype=object),
         lane_center=np.array(out.center, np.float64).reshape(shape),
@@ -225,6 +232,39 @@ def read_map(gpkg: Path, lane_points: int, crosswalk_points: int, map_id: str) -
         meta={"source": str(pkg.path), "crs": pkg.crs, "offset_boundary_sides": out.offset_sides,
               "dropped_without_baseline": out.without_baseline},
     )
+    return attach_links(record, *_lane_graph(lanes, connectors))
+
+
+def _lane_graph(lanes: _Layer, connectors: _Layer) -> tuple[dict, dict, dict, dict]:
+    """(successors, left, right, predecessors) by lane id, from the connectors' exit / entry lanes and the lane
+    groups' order (the devkit's incoming / outgoing and adjacent edges); links to any fid, kept or not."""
+    successors: dict[str, list[str]] = {}
+    predecessors: dict[str, list[str]] = {}
+    exits, entries = (connectors.columns.get(c, np.full(len(connectors.fid), None)) for c in
+                      ("exit_lane_fid", "entry_lane_fid"))
+    for fid, exit_fid, entry_fid in zip(connectors.fid.tolist(), exits, entries, strict=True):
+        connector, leaves, enters = connector_id(fid), _fid_or_none(exit_fid), _fid_or_none(entry_fid)
+        if leaves is not None:
+            successors.setdefault(lane_id(leaves), []).append(connector)
+            predecessors.setdefault(connector, []).append(lane_id(leaves))
+        if enters is not None:
+            successors.setdefault(connector, []).append(lane_id(enters))
+            predecessors.setdefault(lane_id(enters), []).append(connector)
+    left: dict[str, str] = {}
+    right: dict[str, str] = {}
+    if "lane_group_fid" in lanes.columns and "lane_index" in lanes.columns:
+        slots = {}
+        for fid, group, index in zip(lanes.fid.tolist(), lanes.columns["lane_group_fid"], lanes.columns["lane_index"],
+                                     strict=True):
+            group, index = _fid_or_none(group), _fid_or_none(index)
+            if group is not None and index is not None:
+                slots[(group, index)] = lane_id(fid)
+        for (group, index), lane in slots.items():
+            if (group, index - 1) in slots:
+                left[lane] = slots[(group, index - 1)]
+            if (group, index + 1) in slots:
+                right[lane] = slots[(group, index + 1)]
+    return successors, left, right, predecessors
 
 
 def drivable_area(gpkg: Path) -> shapely.Geometry:
