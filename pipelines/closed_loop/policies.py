@@ -4,6 +4,7 @@
 - ``BCPerturbPolicy``: the BC-perturb baseline: one forward pass of the newest frame, its one trajectory executed.
 - ``CCILPolicy``: the CCIL baseline: incrementally as PhysVarMix's, its LQR-smoothed trajectory executed.
 - ``VectorChauffeurPolicy``: the Vector-Chauffeur baseline: as BC-perturb's (its past poses are in the frame's input).
+- ``LaneGCNPolicy``: the LaneGCN-perturb baseline: as BC-perturb's, fed the lane graph's matrices too.
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -19,8 +20,9 @@ from torch import nn
 
 from modules.baselines.bc_perturb import BCPerturb
 from modules.baselines.ccil import CCIL, CCILOutput
+from modules.baselines.lanegcn import LaneGCN
 from modules.baselines.vector_chauffeur import VectorChauffeur
-from modules.batch import SCENE_KEYS
+from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS
 from modules.geometry import body_to_world, to_world
 from modules.mixture_head import anchor_trajectory
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
@@ -100,9 +102,20 @@ class VectorChauffeurPolicy(BCPerturbPolicy):
     model: VectorChauffeur
 
 
+class LaneGCNPolicy(BCPerturbPolicy):
+    """As BC-perturb's, with the step's lane-graph matrices (``build_step`` gives them: the model's inputs ask)."""
+
+    model: LaneGCN
+
+    def _frame(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        graph = {k: torch.from_numpy(inputs[k]).to(self.device, non_blocking=True) for k in LANE_GRAPH_KEYS}
+        return {**super()._frame(inputs), **graph}
+
+
 # The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
 MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
-                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy}
+                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy,
+                                                "lanegcn_perturb": LaneGCNPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
