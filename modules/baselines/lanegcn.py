@@ -53,6 +53,8 @@ class LaneGraph:
             raise InputError(f"LaneConv dilations must stay below twice the segments per lane ({2 * s}), "
                              f"got {max(dilations)}")
         self.dilations, self.segments = tuple(dilations), s
+        self.offsets = torch.arange(s, device=centres.device)[:, None] + torch.tensor(self.dilations,
+                                                                                     device=centres.device)[None]
         self.node_mask = node_mask
         lane = {key: adjacency[key].to(centres.dtype) for key in LANE_GRAPH_KEYS}
         self.chains = {name: (m, (m @ m).clamp(max=1.0)) for name, m in
@@ -72,26 +74,26 @@ class LaneGraph:
     def names(self) -> list[str]:
         return [f"{kind}{k}" for kind in ("pre", "suc") for k in self.dilations] + ["left", "right"]
 
-    def apply(self, x: Tensor) -> list[Tensor]:
-        """Every relation's sum for node features x [B, P, S, d], in ``names()`` order."""
+    def apply(self, x: Tensor) -> Tensor:
+        """Every relation's sum for node features x [B, P, S, d], side by side in ``names()`` order:
+        [B, P, S, R x d]."""
         x = x * self.node_mask[..., None]
-        out = [*self._chain(x.flip(2), "pre", flip=True), *self._chain(x, "suc", flip=False)]
         b, p, s, d = x.shape
         flat = x.reshape(b, p * s, d)
+        sides = []
         for name in ("left", "right"):
             index, has = self.sides[name]
-            picked = flat.gather(1, index.reshape(b, p * s, 1).expand(b, p * s, d)).view(b, p, s, d)
-            out.append(picked * has[:, :, None, None])
-        return out
+            picked = flat.gather(1, index.reshape(b, p * s, 1).expand(b, p * s, d)).view(b, p, s, 1, d)
+            sides.append(picked * has[:, :, None, None, None])
+        out = torch.cat([self._chain(x.flip(2), "pre").flip(2), self._chain(x, "suc"), *sides], dim=3)
+        return out.reshape(b, p, s, -1)
 
-    def _chain(self, x: Tensor, name: str, flip: bool) -> list[Tensor]:
+    def _chain(self, x: Tensor, name: str) -> Tensor:
+        """[B, P, S, K, d]: for each dilation k, the features at position s + k of [X, L X, L^2 X] (zero beyond)."""
         once, twice = self.chains[name]
-        s = self.segments
-        sequence = torch.cat([x, torch.einsum("bpq,bqsd->bpsd", once, x), torch.einsum("bpq,bqsd->bpsd", twice, x)],
-                             dim=2)
-        sequence = F.pad(sequence, (0, 0, 0, max(self.dilations)))
-        out = [sequence[:, :, k:k + s] for k in self.dilations]
-        return [o.flip(2) for o in out] if flip else out
+        sequence = torch.cat([x, torch.einsum("bpq,bqsd->bpsd", once, x), torch.einsum("bpq,bqsd->bpsd", twice, x),
+                              x.new_zeros(x.shape[0], x.shape[1], max(self.dilations), x.shape[3])], dim=2)
+        return sequence[:, :, self.offsets]  # [B, P, S, K, d]
 
 
 class LaneConv(nn.Module):
@@ -103,7 +105,7 @@ class LaneConv(nn.Module):
         self.relations = nn.Linear(width * relations, width, bias=False)  # [W_1; ...; W_R] stacked
 
     def forward(self, x: Tensor, graph: LaneGraph) -> Tensor:
-        return self.center(x) + self.relations(torch.cat(graph.apply(x), dim=-1))
+        return self.center(x) + self.relations(graph.apply(x))
 
 
 class LaneConvBlock(nn.Module):
