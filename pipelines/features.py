@@ -16,6 +16,8 @@ docs/shards.md):
 - agents (max_agents x history_frames x 7): x, y, cos yaw, sin yaw, vx, vy, category + 1 (0 = padding)
 - lanes (max_lanes x lane_points x 10): centre x, y, left x, y, right x, y, light green, yellow, red, unknown
 - crosswalks (max_crosswalks x crosswalk_points x 5): x, y, dx, dy to the next point, 1
+- raster (C x H x W uint8, only with ``raster`` set: Raster-perturb): the newest frame's BEV image in its frame
+  (``pipelines/raster.py``: agents' and the ego's boxes per drawn frame, drivable area, lanes by light, crosswalks)
 - target (future_steps x 3): future ego x, y, yaw in the newest frame's frame; ego_state0 (9): the MPC state
   (pose in that frame, velocities and accelerations in the ego's body frame).
 """
@@ -29,6 +31,7 @@ import numpy as np
 from modules.geometry import rotate_into_frames, to_frames, wrap_to_pi
 from pipelines.errors import InputError
 from pipelines.perturbation import EgoPerturbation, blend_past, perturbed_future
+from pipelines.raster import RasterConfig, raster_config, rasterise
 from pipelines.scene import LightState, SceneArrays
 
 # The frame's goal lies this far beyond the scene's stored goal along the logged final heading: near the end of a
@@ -105,6 +108,7 @@ class FeatureConfig:
     # | history (the ego's past poses: Vector-Chauffeur)
     frame: str = "goal"  # goal (x-axis towards the goal: PhysVarMix, CCIL) | ego (along the ego's heading: l5kit)
     ego_history: int = 0  # ego_mode history: poses in the ego vector (the frame's and the older ones)
+    raster: RasterConfig | None = None  # the newest frame's BEV raster too (Raster-perturb; pipelines/raster.py)
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
@@ -131,7 +135,7 @@ def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureC
         crosswalk_points=features["crosswalk_points"], crosswalk_radius_m=features["crosswalk_radius_m"],
         future_steps=inputs["future_steps"], future_stride=future_stride, causal_len=inputs["causal_len"],
         causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"], frame=inputs.get("frame", "goal"),
-        ego_history=inputs.get("ego_history", 0))
+        ego_history=inputs.get("ego_history", 0), raster=raster_config(inputs.get("raster")))
 
 
 def ego_perturbation(inputs: dict) -> EgoPerturbation | None:
@@ -161,11 +165,14 @@ def frame_headings(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, c
 def frame_features(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, heading: np.ndarray,
                    cfg: FeatureConfig) -> dict[str, np.ndarray]:
     """The scene inputs (ego, agents, lanes, crosswalks and their masks) of the given frames, each in its
-    own frame (origin (n, 2), heading (n,)); the ego is ``scene``'s (the log's, or the simulated one)."""
+    own frame (origin (n, 2), heading (n,)); the ego is ``scene``'s (the log's, or the simulated one). With
+    ``cfg.raster`` also ``raster`` (C, H, W): the newest frame's BEV image, in its frame."""
     out = {"ego": _ego_features(scene, frames, origin, heading, cfg)}
     out.update(_agent_features(scene, frames, origin, heading, cfg))
     out.update(_lane_features(scene, frames, origin, heading, cfg))
     out.update(_crosswalk_features(scene, origin, heading, cfg))
+    if cfg.raster is not None:
+        out["raster"] = rasterise(scene, int(frames[-1]), origin[-1], float(heading[-1]), cfg.raster)
     return out
 
 
