@@ -44,6 +44,7 @@ class PhysVarMixBatch(TypedDict):
     frame_target: NotRequired[Tensor]  # [B, L, T, 3]
     frame_target_mask: NotRequired[Tensor]  # bool [B, L, T]
     frame_ego_state0: NotRequired[Tensor]  # [B, L, 9]
+    raster: NotRequired[Tensor]  # uint8 [B, C, H, W] the newest frame's BEV raster (model.inputs.raster set)
 
 
 SCENE_KEYS = (
@@ -74,6 +75,7 @@ class InputSpec:
     frame: str = "goal"  # the sample frame's x-axis: towards the goal (the paper's) | along the ego's heading (l5kit)
     ego_perturb: Mapping[str, Any] | None = None  # BC-perturb's pose perturbation (pipelines.perturbation)
     ego_history: int = 0  # ego_mode history (Vector-Chauffeur): the ego's past poses in the ego vector, 5 numbers each
+    raster: Mapping[str, Any] | None = None  # the newest frame's BEV raster (Raster-perturb; pipelines.raster)
     num_agents: int = 30
     agent_history: int = 12
     agent_feat_dim: int = 7

@@ -26,6 +26,9 @@ TINY_BASELINES = {
     "bc_perturb": ["experiment=baseline/bc_perturb", *_TINY_ENCODER],
     "ccil": ["experiment=baseline/ccil", *_TINY_ENCODER, "model.causal.num_layers=1", "model.inputs.causal_len=3"],
     "vector_chauffeur": ["experiment=baseline/vector_chauffeur", *_TINY_ENCODER],
+    "raster_perturb": ["experiment=baseline/raster_perturb", "model.inputs.raster.size_px=32",
+                       "model.inputs.raster.pixel_m=2.0", "model.inputs.raster.history_frames=1",
+                       "model.backbone.blocks=[1,1,1,1]", "model.backbone.width=4"],
 }
 
 # The small sample: 2 windows a batch, 6 batches an epoch, one validation batch.

@@ -1,16 +1,10 @@
 # @package _global_
 # The model family sized for a 2-core CPU (size=sample_cpu; experiment=sample_cpu is this plus a training run):
 # every part of the model is on; only widths, depths and the run length are smaller. The model's own parts of the
-# size (PhysVarMix: the causal window and network) are conf/size_model/sample_cpu_<model>.yaml, which train.yaml
+# size (PhysVarMix: the causal window and network; the vector encoder's widths, shared by the models built on it:
+# conf/size_model/sample_cpu_vector_encoder.yaml) are conf/size_model/sample_cpu_<model>.yaml, which train.yaml
 # adds for the chosen model.
 model:
-  transformer:
-    d_model: 64            # paper 128
-    num_heads: 4           # paper 8
-    dim_feedforward: 64    # paper 128
-  encoder:
-    local_layers: 1        # paper 6
-    global_layers: 1       # paper 6
   optim:
     lr: 1.0e-3             # paper size: 5e-4
     warmup_steps: 50       # paper size: 500

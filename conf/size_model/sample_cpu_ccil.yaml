@@ -1,6 +1,10 @@
 # @package _global_
-# size=sample_cpu's CCIL part (conf/size/sample_cpu.yaml has the encoder's widths and depths, the run): the
+# size=sample_cpu's CCIL part
+# (conf/size/sample_cpu.yaml has the run, sample_cpu_vector_encoder.yaml the encoder's widths and depths): the
 # causal window and network as PhysVarMix's sample_cpu (conf/size_model/sample_cpu_physvarmix.yaml).
+defaults:
+  - sample_cpu_vector_encoder  # the encoder's widths and depths
+  - _self_
 model:
   inputs:
     causal_len: 8          # paper 15

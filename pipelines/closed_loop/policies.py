@@ -4,6 +4,7 @@
 - ``BCPerturbPolicy``: the BC-perturb baseline: one forward pass of the newest frame, its one trajectory executed.
 - ``CCILPolicy``: the CCIL baseline: incrementally as PhysVarMix's, its LQR-smoothed trajectory executed.
 - ``VectorChauffeurPolicy``: the Vector-Chauffeur baseline: as BC-perturb's (its past poses are in the frame's input).
+- ``RasterPerturbPolicy``: the Raster-perturb baseline: as BC-perturb's, on the raster of the simulated state.
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -19,6 +20,7 @@ from torch import nn
 
 from modules.baselines.bc_perturb import BCPerturb
 from modules.baselines.ccil import CCIL, CCILOutput
+from modules.baselines.raster_perturb import RasterPerturb
 from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import SCENE_KEYS
 from modules.geometry import body_to_world, to_world
@@ -100,9 +102,20 @@ class VectorChauffeurPolicy(BCPerturbPolicy):
     model: VectorChauffeur
 
 
+class RasterPerturbPolicy(BCPerturbPolicy):
+    """As BC-perturb's: one forward pass per plan, on the raster ``build_step`` draws of the simulated state (the
+    loader's rasteriser: ``pipelines.features.frame_features``)."""
+
+    model: RasterPerturb
+
+    def _frame(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {**super()._frame(inputs), "raster": torch.from_numpy(inputs["raster"]).to(self.device)}
+
+
 # The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
 MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
-                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy}
+                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy,
+                                                "raster_perturb": RasterPerturbPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
