@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from hydra.utils import instantiate
@@ -20,7 +21,11 @@ from modules.lightning_module import load_checkpoint, read_checkpoint
 from modules.planning_module import PlanningModule
 from modules.summary import compose_model_config
 from modules.summary import main as summary
+from pipelines.closed_loop.scenes import load_scenes
+from pipelines.closed_loop.simulator import Simulator
 from pipelines.config import compose_config
+from pipelines.features import feature_config
+from pipelines.scene import frames_per_future_step
 from pipelines.visualise.__main__ import main as visualise
 from train import check_choices, train
 
@@ -74,6 +79,28 @@ def check_evaluates(ckpt: Path, cfg_eval, tmp_path: Path, dataset: str, name: st
     assert opened["policy"] == name and set(opened["references"]) == {"constant_velocity"}
     assert opened["ade_m"] > 0.0 and opened["min_ade_m"] == pytest.approx(opened["ade_m"])  # one trajectory
     return closed, opened
+
+
+def simulator_step(ckpt: Path, shards: Path, t: int = 30) -> tuple[PlanningModule, list, dict]:
+    """(the checkpoint's module, the Lyft sample's first two scenes, the simulator's inputs of both at frame t)."""
+    module = load_checkpoint(ckpt)
+    features = compose_config("train", []).features
+    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)
+    return module, scenes, Simulator(fc).inputs([s.arrays for s in scenes], [t, t])
+
+
+def check_plan_is_the_trajectory_from_the_ego_pose(plan, local: torch.Tensor, scenes: list, t: int = 30) -> None:
+    """The plan's poses are the model's trajectories [B, S, T, 3] (the first of each row) mapped from the ego's own
+    frame at t to the world by hand; poses only, on the 0.2 s grid."""
+    for b, scene in enumerate(scenes):
+        x, y, yaw = *scene.arrays.ego_xy[t], scene.arrays.ego_yaw[t]
+        px, py, pyaw = local[b, 0].double().numpy().T
+        expected = np.column_stack([x + math.cos(yaw) * px - math.sin(yaw) * py,
+                                    y + math.sin(yaw) * px + math.cos(yaw) * py, yaw + pyaw])
+        np.testing.assert_allclose(plan.poses[b], expected, atol=1e-4)
+    np.testing.assert_allclose(plan.times, 0.2 * np.arange(1, 16))
+    assert plan.kinematics is None  # poses only: the simulator differentiates them
 
 
 def check_renders(ckpt: Path, shards: Path, tmp_path: Path) -> None:

@@ -16,12 +16,8 @@ from evaluate import evaluate
 from modules.baselines.bc_perturb import BCPerturbModule
 from modules.lightning_module import PhysVarMixModule, load_checkpoint, read_checkpoint
 from pipelines.closed_loop.policies import BCPerturbPolicy
-from pipelines.closed_loop.scenes import load_scenes
-from pipelines.closed_loop.simulator import Simulator
 from pipelines.config import compose_config
 from pipelines.errors import InputError
-from pipelines.features import feature_config
-from pipelines.scene import frames_per_future_step
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -49,23 +45,12 @@ def test_naming_another_model_than_the_checkpoints_is_an_error(bc_checkpoints, c
 
 
 def test_the_closed_loop_policy_drives_the_models_trajectory_from_the_ego_pose(bc_checkpoints, shards):
-    module = load_checkpoint(bc_checkpoints["lyft"])
-    features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
-    scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)
-    inputs = Simulator(fc).inputs([s.arrays for s in scenes], [30, 30])
+    module, scenes, inputs = checks.simulator_step(bc_checkpoints["lyft"], shards)
+    np.testing.assert_allclose(inputs["ego_state0"][:, :3], 0.0, atol=1e-5)  # the frame: the ego's own pose
     plan = BCPerturbPolicy(module.model, 0.2).plan(inputs, 30)
     with torch.no_grad():
         local = module.model({k: torch.from_numpy(v) for k, v in inputs.items() if k != "heading"}).trajectories
-    for b, scene in enumerate(scenes):
-        x, y, yaw = *scene.arrays.ego_xy[30], scene.arrays.ego_yaw[30]  # the frame: the ego's own pose
-        np.testing.assert_allclose(inputs["ego_state0"][b, :3], 0.0, atol=1e-5)
-        px, py, pyaw = local[b, 0].double().numpy().T
-        expected = np.column_stack([x + math.cos(yaw) * px - math.sin(yaw) * py,
-                                    y + math.sin(yaw) * px + math.cos(yaw) * py, yaw + pyaw])
-        np.testing.assert_allclose(plan.poses[b], expected, atol=1e-4)
-    np.testing.assert_allclose(plan.times, 0.2 * np.arange(1, 16))
-    assert plan.kinematics is None  # poses only: the simulator differentiates them
+    checks.check_plan_is_the_trajectory_from_the_ego_pose(plan, local, scenes)
 
 
 def test_the_bev_renders_a_bc_perturb_checkpoint(bc_checkpoints, shards, tmp_path):

@@ -254,3 +254,14 @@ def test_the_raster_figure_is_drawn(tmp_path, raster_features):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(InputError, match="does not match its config"):
         save_raster_figure(np.zeros((3, 96, 96), np.uint8), cfg, tmp_path / "bad.png")
+
+
+def test_the_raster_benchmark_reports_both_sizes_beside_the_vector_builder(shards, tmp_path):
+    from pipelines.tools.bench import bench_raster
+
+    (tmp_path / "shards").symlink_to(shards)
+    out = bench_raster(tmp_path, seconds=0.2)
+    assert (out["paper"]["size_px"], out["paper"]["channels"], out["sample_cpu"]["size_px"]) == (224, 13, 112)
+    for size in out.values():
+        assert min(size["rasters_per_s_per_worker"], size["raster_samples_per_s_per_worker"],
+                   size["vector_samples_per_s_per_worker"]) > 0

@@ -4,8 +4,6 @@ closed-loop policy on the simulator's raster, the renders, the configs and Table
 
 from __future__ import annotations
 
-import math
-
 import baseline_checks as checks
 import numpy as np
 import pytest
@@ -14,15 +12,10 @@ from hydra.utils import instantiate
 from torch import nn
 
 from modules.baselines.raster_perturb import RasterPerturb, RasterPerturbModule
-from modules.lightning_module import load_checkpoint
 from modules.resnet import ResNet
 from pipelines.closed_loop.policies import RasterPerturbPolicy
-from pipelines.closed_loop.scenes import load_scenes
-from pipelines.closed_loop.simulator import Simulator
 from pipelines.config import compose_config
 from pipelines.errors import InputError
-from pipelines.features import feature_config
-from pipelines.scene import frames_per_future_step
 from train import check_choices
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -70,25 +63,16 @@ def test_raster_perturb_evaluates_closed_and_open_loop_by_its_checkpoint(raster_
 
 
 def test_the_closed_loop_policy_drives_the_models_trajectory_on_the_simulators_raster(raster_checkpoints, shards):
-    module = load_checkpoint(raster_checkpoints["lyft"])
-    features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
-    scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)
-    inputs = Simulator(fc).inputs([s.arrays for s in scenes], [30, 30])
-    assert inputs["raster"].shape == (2, fc.raster.num_channels, 32, 32) and inputs["raster"].dtype == np.uint8
+    module, scenes, inputs = checks.simulator_step(raster_checkpoints["lyft"], shards)
+    assert inputs["raster"].shape == (2, module.model.raster.num_channels, 32, 32)
+    assert inputs["raster"].dtype == np.uint8
     plan = RasterPerturbPolicy(module.model, 0.2).plan(inputs, 30)
+    raster = torch.from_numpy(inputs["raster"])
     with torch.no_grad():
-        local = module.model({"raster": torch.from_numpy(inputs["raster"])}).trajectories
-    for b, scene in enumerate(scenes):
-        x, y, yaw = *scene.arrays.ego_xy[30], scene.arrays.ego_yaw[30]  # the frame: the ego's own pose
-        px, py, pyaw = local[b, 0].double().numpy().T
-        expected = np.column_stack([x + math.cos(yaw) * px - math.sin(yaw) * py,
-                                    y + math.sin(yaw) * px + math.cos(yaw) * py, yaw + pyaw])
-        np.testing.assert_allclose(plan.poses[b], expected, atol=1e-4)
-    assert plan.kinematics is None
-    with torch.no_grad():  # the plan depends on the raster: another raster, another plan
-        blank = module.model({"raster": torch.zeros_like(torch.from_numpy(inputs["raster"]))}).trajectories
-    assert not torch.allclose(blank, local)
+        local = module.model({"raster": raster}).trajectories
+        blank = module.model({"raster": torch.zeros_like(raster)}).trajectories
+    checks.check_plan_is_the_trajectory_from_the_ego_pose(plan, local, scenes)
+    assert not torch.allclose(blank, local)  # the plan depends on the raster
 
 
 def test_the_bev_renders_a_raster_perturb_checkpoint(raster_checkpoints, shards, tmp_path):

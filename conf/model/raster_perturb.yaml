@@ -17,7 +17,7 @@ inputs:  # modules.batch.InputSpec: what the datamodule feeds
     size_px: 224
     pixel_m: 0.5
     ego_center: [0.25, 0.5]
-    history_frames: 5  # agents' boxes at t and 5 older frames (l5kit's planning config: history_num_frames 5)
+    history_frames: 5  # agents' boxes at t and 5 older frames (l5kit's history_num_frames 5; docs/baselines.md)
     history_stride: 1  # 0.1 s apart
     ego_history: false  # the ego's box at t only (l5kit's render_ego_history: False)
     ego_length: ${footprint.length}  # the dataset's ego box (conf/footprint/)

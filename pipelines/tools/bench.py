@@ -86,6 +86,53 @@ def bench_preprocess(work: Path) -> dict:
     return out
 
 
+def bench_raster(work: Path, seconds: float = 3.0) -> dict:
+    """Raster-perturb's loader in one process (one worker): rasters/s of the rasteriser alone and samples/s of
+    the feature builder with the raster (paper size 224 px at 0.5 m; sample_cpu 112 px at 1 m) beside the same
+    builder's vector samples/s without it, on the converted Lyft sample."""
+    from dataclasses import replace
+
+    from modules.summary import compose_model_config
+    from pipelines.config import compose_config
+    from pipelines.features import build_sample, feature_config, sample_frame
+    from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
+    from pipelines.raster import rasterise
+    from pipelines.scene import frames_per_future_step
+
+    features = OmegaConf.to_container(compose_config("preprocess").features, resolve=True)
+    split = work / "shards" / "lyft" / "train"
+    maps = load_maps(split.parent, features["lane_points"], features["crosswalk_points"])
+    scenes = [s for n in part_names(split) for _, _, s in read_part(split, n, maps)]
+
+    def rate(work_one) -> float:
+        rng, start, done = np.random.default_rng(0), time.perf_counter(), 0
+        while time.perf_counter() - start < seconds:
+            scene = scenes[done % len(scenes)]
+            work_one(scene, int(rng.integers(scene.num_frames)), rng)
+            done += 1
+        return round(done / (time.perf_counter() - start), 1)
+
+    out = {}
+    for size, overrides in (("paper", []), ("sample_cpu", ["size=sample_cpu"])):
+        inputs = OmegaConf.to_container(compose_model_config(["experiment=baseline/raster_perturb", *overrides]).inputs,
+                                        resolve=True)
+        fc = feature_config(features, inputs, frames_per_future_step(features))
+        vector = replace(fc, raster=None)
+
+        def raster_only(scene, t, rng, fc=fc) -> None:
+            origin, heading = sample_frame(scene, t, fc)
+            rasterise(scene, t, origin, heading, fc.raster)
+
+        with_raster = rate(lambda scene, t, rng, fc=fc: build_sample(scene, t, fc, 0.0, rng))
+        without = rate(lambda scene, t, rng, fc=vector: build_sample(scene, t, fc, 0.0, rng))
+        out[size] = {"size_px": fc.raster.size_px, "pixel_m": fc.raster.pixel_m, "channels": fc.raster.num_channels,
+                     "rasters_per_s_per_worker": rate(raster_only),
+                     "raster_samples_per_s_per_worker": with_raster,
+                     "vector_samples_per_s_per_worker": without,
+                     "raster_sample_cost_vs_vector": round(without / with_raster, 2)}
+    return out
+
+
 def matmul_peak_flops(size: int = 1024, seconds: float = 2.0, device="cpu", dtype=None) -> float:
     """This machine's achievable matmul rate (float32 unless ``dtype``), measured now: the denominator of a FLOP
     fraction. On a GPU the queue is drained before the clock stops (kernels run asynchronously)."""
@@ -198,8 +245,8 @@ def bench_closed_loop(work: Path) -> dict:
             "batched_speedup": round(steps / wall / single_rate, 2)}
 
 
-BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "training": bench_training, "mpc": bench_mpc,
-              "closed_loop": bench_closed_loop}
+BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "raster": bench_raster,
+              "training": bench_training, "mpc": bench_mpc, "closed_loop": bench_closed_loop}
 
 
 def main(argv: list[str] | None = None) -> int:
