@@ -197,15 +197,15 @@ def _map_layers(scene: SceneArrays, t: int, origin: np.ndarray, heading: float, 
     """bool (map channels, H, W): drivable area, centre lines by light state, crosswalks."""
     size = cfg.size_px
     shape = (len(MAP_CHANNELS), size, size)
-    lanes = to_pixels(scene.lanes.reshape(len(scene.lanes), -1, 2), origin, heading, cfg).reshape(scene.lanes.shape)
-    seen = np.flatnonzero(_in_view(lanes.reshape(len(lanes), -1, 2), size))
+    count, points = scene.lanes.shape[:2]
+    lanes = to_pixels(scene.lanes.reshape(count, points * 3, 2), origin, heading, cfg).reshape(scene.lanes.shape)
+    seen = np.flatnonzero(_in_view(lanes.reshape(count, points * 3, 2), size))
     lanes = lanes[seen]
     area = np.concatenate([lanes[:, :, 2:4], lanes[:, ::-1, 4:6]], axis=1)  # left, then right reversed
-    light = scene.light_onehot[t][seen] if len(seen) else np.zeros((0, 4))
+    light = scene.light_onehot[t][seen]
     line_layer = np.select([light[:, 0] > 0, light[:, 1] > 0, light[:, 2] > 0], [2, 3, 4], 1)  # MAP_CHANNELS
     crosswalks = to_pixels(scene.crosswalks, origin, heading, cfg)
-    if len(crosswalks):
-        crosswalks = crosswalks[_in_view(crosswalks, size)]
+    crosswalks = crosswalks[_in_view(crosswalks, size)]
     out = draw_polylines(lanes[:, :, 0:2], line_layer, shape)
     out[0] = fill_polygons(area, np.zeros(len(area), np.int64), (1, size, size))[0]
     out[MAP_CHANNELS.index("crosswalks")] = fill_polygons(crosswalks, np.zeros(len(crosswalks), np.int64),

@@ -265,3 +265,13 @@ def test_the_raster_benchmark_reports_both_sizes_beside_the_vector_builder(shard
     for size in out.values():
         assert min(size["rasters_per_s_per_worker"], size["raster_samples_per_s_per_worker"],
                    size["vector_samples_per_s_per_worker"]) > 0
+
+
+def test_a_scene_without_map_or_agents_draws_only_the_ego():
+    """A scene converted without its map (allow_missing_map: no lanes, no crosswalks) and with no agent at all."""
+    scene = hand_scene(agent_frames=[])
+    bare = replace(scene, lanes=np.zeros((0, 20, 6)), light_onehot=np.zeros((F, 0, 4), np.float32),
+                   crosswalks=np.zeros((0, 13, 2)))
+    raster = raster_at(bare, 20)
+    lit = [name for name, image in zip(CFG.channel_names, raster, strict=True) if image.any()]
+    assert lit == ["ego_t-0"]
