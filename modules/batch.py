@@ -44,6 +44,7 @@ class PhysVarMixBatch(TypedDict):
     frame_target: NotRequired[Tensor]  # [B, L, T, 3]
     frame_target_mask: NotRequired[Tensor]  # bool [B, L, T]
     frame_ego_state0: NotRequired[Tensor]  # [B, L, 9]
+    raster: NotRequired[Tensor]  # uint8 [B, C, H, W] the newest frame's BEV raster (model.inputs.raster set)
 
 
 SCENE_KEYS = (
@@ -80,6 +81,7 @@ class InputSpec:
     ego_perturb: Mapping[str, Any] | None = None  # BC-perturb's pose perturbation (pipelines.perturbation)
     ego_history: int = 0  # ego_mode history (Vector-Chauffeur): the ego's past poses in the ego vector, 5 numbers each
     lane_graph: bool = False  # the lanes' adjacency matrices (LANE_GRAPH_KEYS; LaneGCN), off for every other model
+    raster: Mapping[str, Any] | None = None  # the newest frame's BEV raster (Raster-perturb; pipelines.raster)
     num_agents: int = 30
     agent_history: int = 12
     agent_feat_dim: int = 7
