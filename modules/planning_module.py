@@ -44,20 +44,30 @@ class PlanningModule(L.LightningModule):
                       batch_size=batch["frame_mask"].shape[0])
 
     def training_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> torch.Tensor | None:
-        """A non-finite loss skips the step (returning None: no backward, no optimiser step) and is counted;
-        ``max_nonfinite_in_a_row`` of them in a row stop the run with a clear message."""
+        """A non-finite loss skips the step (returning None: no backward, no optimiser step) and is counted
+        (``count_step``)."""
         loss, _ = self._step(batch, "train")
+        finite = self.finite_everywhere(loss)
+        self.count_step(finite, batch, batch_idx)
+        return loss if finite else None
+
+    def finite_everywhere(self, loss: torch.Tensor) -> bool:
+        """Whether the loss is finite on every rank: every rank must skip together, since one rank without a
+        backward pass would hang DDP's all-reduce."""
         finite = bool(torch.isfinite(loss))
         if self._trainer is not None and self.trainer.world_size > 1:
-            # Every rank must skip together: one rank without a backward pass would hang DDP's all-reduce.
             finite = self.trainer.strategy.reduce_boolean_decision(finite, all=True)
+        return finite
+
+    def count_step(self, finite: bool, batch: Mapping[str, torch.Tensor], batch_idx: int) -> None:
+        """Counts a skipped (non-finite) step; ``max_nonfinite_in_a_row`` of them in a row stop the run with a
+        clear message."""
         self.nonfinite_total += not finite
         self.nonfinite_in_a_row = 0 if finite else self.nonfinite_in_a_row + 1
         self.log("train/nonfinite_steps", float(self.nonfinite_total), batch_size=batch["frame_mask"].shape[0])
         if self.nonfinite_in_a_row >= self.max_nonfinite_in_a_row:
             raise FloatingPointError(f"{self.nonfinite_in_a_row} training steps in a row had a non-finite loss "
                                      f"(the last at batch {batch_idx}): lower optim.lr or check the data")
-        return loss if finite else None
 
     def validation_step(self, batch: Mapping[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         loss, output = self._step(batch, "val")
