@@ -1,0 +1,67 @@
+# TD3+BC (Table 1; docs/baselines.md): offline RL (Fujimoto and Gu 2021) on the shards' transitions, on
+# PhysVarMix's scene encoder (python train.py experiment=baseline/td3_bc). Each section is the constructor of the
+# part of the same name in modules/baselines/td3_bc.py (the reward: td3_reward.py); `inputs` is shared with the
+# datamodule.
+_target_: modules.baselines.td3_bc.TD3BCModule
+max_nonfinite_in_a_row: 20  # non-finite losses skip their update; this many in a row stop the run
+
+inputs:  # modules.batch.InputSpec: what the datamodule feeds
+  causal_len: 2  # a transition: frame 0 is s, frame 1 is s' (with per-frame targets: the experiment's datamodule)
+  causal_interval: 2  # the stored frames per 0.2 s plan step (features' future stride at 10 Hz): s' is one step on
+  future_steps: 15  # the platform's horizon, 3 s at 5 Hz: the action is the 15-step plan
+  ego_dim: 7
+  ego_mode: full  # an RL state carries the ego's velocity: x, y, cos yaw, sin yaw, vx, vy, 1 in its own frame
+  frame: ego  # the sample frame is the ego pose, x-axis along its heading (BC-perturb's)
+  perturb_std: 0.0  # no origin noise, no ego perturbation: the transitions are the log's
+  num_agents: 30  # the platform's features, as PhysVarMix's
+  agent_history: 12
+  agent_feat_dim: 7
+  num_lanes: 30
+  lane_points: 20
+  lane_feat_dim: 10
+  num_crosswalks: 12
+  crosswalk_points: 13
+  cross_feat_dim: 5
+
+transformer:  # modules.scene_encoder.TransformerSpec: PhysVarMix's
+  d_model: 128
+  num_heads: 8
+  dim_feedforward: 128
+  dropout: 0.1
+
+encoder:  # modules.scene_encoder.SceneEncoder, one for the actor and one for the critics (Table 1's 2.8M)
+  local_layers: 4
+  global_layers: 4
+  ego_dropout: 0.0
+
+head:  # the actor: BC-perturb's ego token -> MLP (Linear, LayerNorm, ReLU, Linear) -> future_steps x (x, y, yaw)
+  hidden_dim: 128
+  xy_scale_per_step: [2.0, 0.2]  # m: the action's units, step t's x, y in t x this (BC-perturb's)
+
+critic:  # twin Q MLPs on [the critic encoder's ego token, the action]: TD3's 256-256
+  hidden_dim: 256
+
+td3:  # modules.baselines.td3_bc.TD3Config: TD3's and TD3+BC's defaults
+  discount: 0.99
+  tau: 0.005
+  policy_noise: 0.2  # in the action's normalised units
+  noise_clip: 0.5
+  policy_freq: 2
+  alpha: 2.5
+
+reward:  # modules.baselines.td3_reward.RewardConfig: ours (docs/baselines.md), over the action's first 0.2 s step
+  collision_penalty: 10.0  # the ego footprint overlaps a logged agent's box (terminal)
+  offroute_penalty: 2.0  # the first-step position is more than offroute_m from the logged path
+  offroute_m: 2.0  # the platform's lateral off-road distance (docs/evaluation.md)
+  agent_sizes: [[4.5, 1.9], [0.6, 0.6], [1.8, 0.7]]  # length, width (m): vehicle, pedestrian, cyclist (no extents in the batch)
+footprint: ${footprint}  # the dataset's ego box (conf/footprint)
+
+normalise:  # StateNormaliser: mean / std per feature channel estimated at fit start
+  batches: 20  # training batches of the estimate
+
+optim:  # both Adams (critics, actor) and PlanningModule's per-step learning-rate factor: TD3's constant 3e-4
+  lr: 3.0e-4
+  weight_decay: 0.0
+  schedule: constant
+  warmup_steps: 0
+  min_lr_ratio: 0.0

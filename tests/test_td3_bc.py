@@ -1,0 +1,386 @@
+"""The TD3+BC baseline: the actor loss, the critic target and the soft update against independent transcriptions,
+the delayed actor update in a real Lightning loop, the reward on hand-built cases (collisions against shapely),
+the transitions of a real sample against the log, the state normalisation against numpy; trained a few steps on
+both samples, its checkpoint evaluated closed and open loop, the renders, its configs and Table 1's count."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import baseline_checks as checks
+import lightning as L
+import numpy as np
+import pytest
+import shapely
+import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+from torch.utils.data import DataLoader
+from torch.utils.data.dataloader import default_collate
+from train_helpers import TINY_BASELINES
+
+from modules.baselines.td3_bc import (
+    StateNormaliser,
+    TD3BCModule,
+    actor_objective,
+    critic_target,
+    policy_action,
+    smoothed_action,
+    soft_update,
+)
+from modules.baselines.td3_reward import RewardConfig, action_reward, transitions
+from modules.batch import SCENE_KEYS, random_batch
+from modules.lightning_module import read_checkpoint
+from pipelines.closed_loop.scenes import load_scenes
+from pipelines.config import compose_config
+from pipelines.errors import InputError
+from pipelines.features import build_sample, feature_config
+from pipelines.scene import frames_per_future_step
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+LYFT = RewardConfig(ego_length=4.87, ego_width=1.85)
+
+
+@pytest.fixture(scope="module")
+def td3_checkpoints(cfg_train, tmp_path_factory) -> dict[str, Path]:
+    """TD3+BC's tiny model trained 3 steps on each sample: dataset -> last.ckpt."""
+    return checks.train_tiny(cfg_train, tmp_path_factory, "td3_bc")
+
+
+def tiny_module(*overrides: str) -> TD3BCModule:
+    return instantiate(compose_config("train", [*TINY_BASELINES["td3_bc"], *overrides]).model, _convert_="all")
+
+
+def full_batch(module: TD3BCModule, size: int, seed: int) -> dict[str, torch.Tensor]:
+    """A random two-frame batch whose transitions are all valid."""
+    batch = random_batch(module.model.inputs, size, torch.Generator().manual_seed(seed), per_position=True)
+    for key in ("frame_mask", "frame_target_mask", "target_mask"):
+        batch[key][:] = True
+    return batch
+
+
+# --- the TD3+BC losses ---------------------------------------------------------------------------------------------
+def test_the_actor_loss_is_td3_bc_s_formula_and_lambda_carries_no_gradient():
+    rng = np.random.default_rng(0)
+    n, steps = 5, 4
+    valid = np.array([True, True, False, True, True])
+    pi, action = rng.normal(size=(n, steps, 3)), rng.normal(size=(n, steps, 3))
+    w = rng.normal(size=steps * 3)  # a linear critic Q1(s, a) = w . a + c
+    q = pi.reshape(n, -1) @ w + np.array([3.0, -1.0, 50.0, 2.0, 0.5])
+    rows = valid.sum()
+    lam = 2.5 / np.abs(q[valid]).mean()
+    expected = -lam * q[valid].mean() + ((pi - action) ** 2)[valid].mean()
+    pi_t = torch.tensor(pi, requires_grad=True)
+    q_t = pi_t.flatten(1) @ torch.tensor(w) + torch.tensor(q - pi.reshape(n, -1) @ w)
+    terms = actor_objective(q_t, pi_t, torch.tensor(action), torch.tensor(valid), alpha=2.5)
+    assert float(terms["actor_loss"].detach()) == pytest.approx(expected, rel=1e-12)
+    assert float(terms["lambda"]) == pytest.approx(lam, rel=1e-12)
+    terms["actor_loss"].backward()
+    # d/d pi: -lambda w / rows (lambda held constant) + 2 (pi - a) / (rows x T x 3), on the valid rows only
+    grad = (-lam * w / rows)[None].reshape(1, steps, 3) + 2 * (pi - action) / (rows * steps * 3)
+    np.testing.assert_allclose(pi_t.grad.numpy()[valid], grad[valid], rtol=1e-10)
+    np.testing.assert_allclose(pi_t.grad.numpy()[~valid], 0.0)
+
+
+def test_the_critic_target_is_clipped_double_q_with_the_discount_and_done():
+    r, done = np.array([1.0, -10.0, 2.0]), np.array([0.0, 1.0, 0.0])
+    q1, q2 = np.array([5.0, 7.0, -1.0]), np.array([6.0, 3.0, -4.0])
+    expected = [1.0 + 0.99 * 5.0, -10.0, 2.0 + 0.99 * -4.0]
+    got = critic_target(*(torch.tensor(v) for v in (r, done, q1, q2)), discount=0.99)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
+
+
+def test_target_policy_smoothing_is_gaussian_noise_clipped():
+    torch.manual_seed(0)
+    noise = smoothed_action(torch.zeros(200_000), 0.2, 0.5)
+    assert float(noise.abs().max()) == 0.5
+    assert float((noise.abs() == 0.5).float().mean()) == pytest.approx(math.erfc(2.5 / math.sqrt(2)), abs=1e-3)
+    inner = noise[noise.abs() < 0.5]  # N(0, 0.2^2) truncated at +-2.5 sigma: std 0.2 sqrt(1 - 2 c phi(c) / (2 Phi(c) - 1))
+    c = 2.5
+    phi, mass = math.exp(-c * c / 2) / math.sqrt(2 * math.pi), math.erf(c / math.sqrt(2))
+    assert float(inner.std()) == pytest.approx(0.2 * math.sqrt(1 - 2 * c * phi / mass), rel=0.01)
+
+
+def test_the_critics_regress_on_the_target_networks_value_of_s_prime():
+    """critic_terms: y from the target actor and critics on s' (policy noise 0), the loss (Q1 - y)^2 + (Q2 - y)^2;
+    the online networks do not enter y."""
+    module = tiny_module("model.td3.policy_noise=0.0").eval()
+    batch = full_batch(module, 6, 0)
+    tr = transitions(batch, module.reward)
+    tr.done[:2] = 1.0
+    state = module.model.normaliser(tr.state)
+    with torch.no_grad():
+        for p in module.target_critic.parameters():  # targets that differ from the online critic
+            p.add_(0.05 * torch.randn_like(p))
+        terms = module.critic_terms(tr, state)
+        nxt = module.model.normaliser(tr.next_state)
+        q1n, q2n = module.target_critic.values(module.target_critic.embed(nxt), policy_action(module.target_actor, nxt))
+        y = tr.reward.numpy() + 0.99 * (1 - tr.done.numpy()) * np.minimum(q1n.numpy(), q2n.numpy())
+        q1, q2 = module.model.critic.values(module.model.critic.embed(state), tr.action / module.model.scale)
+    assert float(terms["target_q"]) == pytest.approx(y.mean(), rel=1e-5)
+    expected = ((q1.numpy() - y) ** 2).mean() + ((q2.numpy() - y) ** 2).mean()
+    assert float(terms["critic_loss"]) == pytest.approx(expected, rel=1e-5)
+
+
+def test_the_soft_update_is_polyak_averaging():
+    torch.manual_seed(0)
+    source, target = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    before = [p.detach().clone().numpy() for p in target.parameters()]
+    soft_update(target, source, 0.005)
+    for b, s, t in zip(before, source.parameters(), target.parameters(), strict=True):
+        np.testing.assert_allclose(t.detach().numpy(), 0.005 * s.detach().numpy() + 0.995 * b, rtol=1e-6)
+
+
+class _Batches(L.LightningDataModule):
+    def __init__(self, batches: list[dict]) -> None:
+        super().__init__()
+        self.batches = batches
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(self.batches, batch_size=None)
+
+
+class _Snapshots(L.Callback):
+    """The flat weights of the actor, the critics and the target actor after every training batch."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        def flat(m):
+            return torch.cat([p.detach().flatten() for p in m.parameters()]).clone()
+        self.rows.append({"actor": flat(module.model.actor), "critic": flat(module.model.critic),
+                          "target_actor": flat(module.target_actor), "target_critic": flat(module.target_critic),
+                          "targets_eval": not module.target_actor.training and not module.target_critic.training,
+                          "global_step": trainer.global_step})
+
+
+def test_the_actor_and_the_targets_update_every_second_critic_update_and_global_step_counts_batches():
+    module = tiny_module()
+    initial = {"actor": torch.cat([p.detach().flatten() for p in module.model.actor.parameters()]).clone()}
+    snapshots = _Snapshots()
+    trainer = L.Trainer(accelerator="cpu", max_steps=4, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+                        callbacks=[snapshots])
+    trainer.fit(module, datamodule=_Batches([full_batch(module, 4, seed) for seed in range(4)]))
+    rows = snapshots.rows
+    assert [r["global_step"] for r in rows] == [1, 2, 3, 4] and trainer.global_step == 4
+    assert int(module.critic_updates) == 4 and all(r["targets_eval"] for r in rows)
+    previous = {**initial, "critic": None, "target_actor": initial["actor"], "target_critic": None}
+    for i, row in enumerate(rows):
+        actor_step = i % 2 == 1
+        assert (not torch.equal(row["actor"], previous["actor"])) == actor_step, i
+        assert (not torch.equal(row["target_actor"], previous["target_actor"])) == actor_step, i
+        if previous["critic"] is not None:
+            assert not torch.equal(row["critic"], previous["critic"]), i
+            assert (not torch.equal(row["target_critic"], previous["target_critic"])) == actor_step, i
+        previous = row
+    assert bool(module.model.normaliser.fitted)
+
+
+def test_a_non_finite_critic_loss_skips_the_batch_and_is_counted_but_the_step_still_counts():
+    module = tiny_module()
+    batches = [full_batch(module, 4, seed) for seed in range(3)]
+    batches[1]["frame_target"][:, 0] = float("nan")  # the action, hence Q(s, a), is NaN
+    snapshots = _Snapshots()
+    trainer = L.Trainer(accelerator="cpu", max_steps=3, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+                        callbacks=[snapshots])
+    trainer.fit(module, datamodule=_Batches(batches))
+    assert trainer.global_step == 3 and module.nonfinite_total == 1 and int(module.critic_updates) == 2
+    assert torch.equal(snapshots.rows[1]["critic"], snapshots.rows[0]["critic"])  # batch 1 changed nothing
+    assert not torch.equal(snapshots.rows[2]["actor"], snapshots.rows[1]["actor"])  # the 2nd update's actor step
+
+
+# --- the reward ----------------------------------------------------------------------------------------------------
+def agents_at(boxes: list[tuple[float, float, float, int]], count: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Agents [1, count, 2, 7] seen now at (x, y, yaw, category) in the next state's frame, and their mask."""
+    agents, mask = torch.zeros(1, count, 2, 7), torch.zeros(1, count, dtype=torch.bool)
+    for i, (x, y, yaw, category) in enumerate(boxes):
+        agents[0, i, -1] = torch.tensor([x, y, math.cos(yaw), math.sin(yaw), 0.0, 0.0, category + 1.0])
+        mask[0, i] = True
+    return agents, mask
+
+
+def reward_of(first: tuple[float, float, float], path: list[tuple[float, float]], next_frame, boxes=(), cfg=LYFT):
+    action = torch.zeros(1, 3, 3)
+    action[0, 0] = torch.tensor(first)
+    agents, mask = agents_at(list(boxes))
+    reward, collided, terms = action_reward(action.double(), torch.zeros(1, 2, dtype=torch.float64),
+                                            torch.tensor([path], dtype=torch.float64),
+                                            torch.tensor([next_frame], dtype=torch.float64), agents.double(),
+                                            mask, cfg)
+    return float(reward[0]), bool(collided[0]), {k: float(v[0]) for k, v in terms.items()}
+
+
+STRAIGHT = [(2.0, 0.0), (4.0, 0.0), (6.0, 0.0)]
+
+
+def test_the_logged_step_earns_its_progress():
+    assert reward_of((2.0, 0.0, 0.0), STRAIGHT, (2.0, 0.0, 0.0))[0] == pytest.approx(2.0)
+
+
+def test_progress_is_the_projection_on_the_route_and_off_route_beyond_2_m_is_penalised():
+    reward, _, terms = reward_of((1.5, 1.9, 0.0), STRAIGHT, (2.0, 0.0, 0.0))
+    assert (terms["progress_m"], terms["offroute"], reward) == (pytest.approx(1.5), 0.0, pytest.approx(1.5))
+    reward, _, terms = reward_of((1.5, -2.1, 0.0), STRAIGHT, (2.0, 0.0, 0.0))
+    assert (terms["progress_m"], terms["offroute"], reward) == (pytest.approx(1.5), 1.0, pytest.approx(1.5 - 2.0))
+    corner = [(2.0, 0.0), (2.0, 2.0), (2.0, 4.0)]  # a left turn: the point beside the second segment
+    reward, _, terms = reward_of((2.5, 1.0, 0.0), corner, (2.0, 0.0, 0.0))
+    assert terms["progress_m"] == pytest.approx(3.0) and terms["offroute"] == 0.0
+    assert reward_of((-1.0, 0.0, 0.0), STRAIGHT, (2.0, 0.0, 0.0))[2]["progress_m"] == 0.0  # backwards: none
+
+
+def shapely_box(x: float, y: float, yaw: float, length: float, width: float):
+    """An oriented box as a shapely polygon, built from its corners independently of modules.metrics.boxes."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = [(x + c * dx - s * dy, y + s * dx + c * dy) for dx, dy in
+               ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2), (length / 2, -width / 2))]
+    return shapely.Polygon(corners)
+
+
+NUPLAN = RewardConfig(ego_length=5.18, ego_width=2.3, centre_offset=1.461)
+
+
+@pytest.mark.parametrize("first, next_frame, agent, cfg, hit", [
+    ((2.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.5, 0.0, 0.0, 0), LYFT, True),  # a car just ahead
+    ((2.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.0, 1.85, 0.0, 0), LYFT, True),  # beside: 1.85 < 0.925 + 0.95
+    ((2.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.0, 1.9, 0.0, 0), LYFT, False),  # 1.9 > 1.875: clear
+    ((2.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.0, 1.2, 0.0, 1), LYFT, True),  # a pedestrian (0.6 m): 1.2 < 1.225
+    ((2.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.0, 1.3, 0.0, 1), LYFT, False),  # and at 1.3: clear
+    ((2.0, 1.0, 0.0), (2.0, 0.0, math.pi / 2), (1.0, 0.0, 0.0, 0), LYFT, True),  # a turned next frame: (2, 1) in s
+    ((2.0, 1.0, 0.0), (2.0, 0.0, math.pi / 2), (1.0, -3.5, 0.0, 0), LYFT, False),  # (5.5, 1) across x: 4.55 > 4.435
+    ((2.0, 0.0, 0.0), (2.0, 0.0, 0.0), (3.2, 0.0, math.pi / 2, 2), NUPLAN, True),  # the box centre 1.461 m ahead
+    ((2.0, 0.0, 0.4), (2.0, 0.0, 0.0), (2.6, 2.1, 0.0, 0), LYFT, True),  # the yawed ego's front corner reaches it
+])
+def test_a_collision_with_a_logged_agent_is_penalised_and_terminal(first, next_frame, agent, cfg, hit):
+    reward, collided, terms = reward_of(first, STRAIGHT, next_frame, [agent], cfg)
+    # independently, in the state's frame: the agent box moved out of the next frame, the ego's at its pose
+    fx, fy, fyaw = next_frame
+    ax, ay, ayaw, category = agent
+    world = (fx + math.cos(fyaw) * ax - math.sin(fyaw) * ay, fy + math.sin(fyaw) * ax + math.cos(fyaw) * ay)
+    x, y, yaw = first
+    ego = shapely_box(x + cfg.centre_offset * math.cos(yaw), y + cfg.centre_offset * math.sin(yaw), yaw,
+                      cfg.ego_length, cfg.ego_width)
+    assert ego.intersects(shapely_box(*world, ayaw + fyaw, *cfg.agent_sizes[category])) == hit
+    assert collided == hit
+    assert reward == pytest.approx(terms["progress_m"] - 10.0 * hit - 2.0 * terms["offroute"])
+    no_offset = RewardConfig(ego_length=cfg.ego_length, ego_width=cfg.ego_width)
+    if cfg is NUPLAN:  # without the offset the box would stop short of the cyclist
+        assert not reward_of(first, STRAIGHT, next_frame, [agent], no_offset)[1]
+
+
+# --- the transitions of a real sample ------------------------------------------------------------------------------
+def test_the_transitions_of_a_sample_are_the_logs_steps(shards):
+    """A two-frame window one plan step apart: the action is the logged future from s in s's frame, s' is the ego
+    one step on (the origin of its own frame), the logged step is rewarded its distance, no collision."""
+    module = tiny_module()
+    features = compose_config("train", []).features
+    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    assert fc.causal_interval == fc.future_stride == 2
+    scene = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 1)[0].arrays
+    t = 40
+    batch = default_collate([build_sample(scene, t, fc, 0.0, np.random.default_rng(0), per_position=True)])
+    tr = transitions(batch, module.reward)
+    s = t - 2
+    c, sn = math.cos(scene.ego_yaw[s]), math.sin(scene.ego_yaw[s])
+    future = scene.ego_xy[s + 2 * np.arange(1, 16)] - scene.ego_xy[s]
+    local = np.column_stack([c * future[:, 0] + sn * future[:, 1], -sn * future[:, 0] + c * future[:, 1]])
+    np.testing.assert_allclose(tr.action[0, :, :2].numpy(), local, atol=1e-4)
+    assert bool(tr.valid[0]) and float(tr.done[0]) == 0.0
+    step = np.linalg.norm(scene.ego_xy[t] - scene.ego_xy[s])
+    assert float(tr.terms["progress_m"][0]) == pytest.approx(step, abs=1e-4) and step > 0.5
+    assert float(tr.reward[0]) == pytest.approx(step, abs=1e-4)
+    for frame in (tr.state, tr.next_state):  # ego_mode full in its own frame: at the origin, along x
+        np.testing.assert_allclose(frame["ego"][0, :4].numpy(), [0.0, 0.0, 1.0, 0.0], atol=1e-5)
+    speed = np.linalg.norm(scene.ego_kinematics[t, 0:2])
+    assert float(tr.next_state["ego"][0, 4]) == pytest.approx(speed, rel=1e-4)
+
+
+def test_a_batch_without_transitions_is_a_one_line_error():
+    module = tiny_module()
+    batch = random_batch(module.model.inputs, 2)  # no per-frame targets
+    with pytest.raises(InputError, match="per-frame targets"):
+        transitions(batch, module.reward)
+    def build(*overrides: str) -> TD3BCModule:  # the constructor itself (Hydra would wrap its error)
+        cfg = OmegaConf.to_container(compose_config("train", [*TINY_BASELINES["td3_bc"], *overrides]).model,
+                                     resolve=True)
+        return TD3BCModule(**{k: v for k, v in cfg.items() if k != "_target_"})
+
+    with pytest.raises(InputError, match="causal_len must be 2"):
+        build("model.inputs.causal_len=1")
+    with pytest.raises(InputError, match="model.reward: .*unexpected keyword"):
+        build("+model.reward.bonus=1")
+    with pytest.raises(InputError, match="model.td3: .*unexpected keyword"):
+        build("+model.td3.gamma=0.9")
+
+
+# --- the state normalisation ---------------------------------------------------------------------------------------
+def test_the_state_normalisation_uses_the_valid_entries_and_leaves_padding_and_constants():
+    module = tiny_module()
+    batch = random_batch(module.model.inputs, 4, torch.Generator().manual_seed(3), per_position=True)
+    batch["frame_mask"][0, 0] = False
+    batch["ego"][..., 6] = 1.0  # a constant flag
+    normaliser = StateNormaliser(module.model.inputs)
+    halves = [{k: v[i:i + 2] for k, v in batch.items()} for i in (0, 2)]
+    stats = [StateNormaliser.statistics(h) for h in halves]
+    normaliser.fit({k: stats[0][k] + stats[1][k] for k in stats[0]})
+    b = {k: v.numpy() for k, v in batch.items()}
+    frame = b["frame_mask"]
+    valid = {"ego": np.broadcast_to(frame, frame.shape),
+             "agents": b["agents_mask"][..., None] & (b["agents"][..., 6] > 0) & frame[..., None, None],
+             "lanes": b["lanes_mask"][..., None] & b["lanes_point_mask"] & frame[..., None, None],
+             "crosswalks": b["crosswalks_mask"][..., None] & b["crosswalks_point_mask"] & frame[..., None, None]}
+    for name, mask in valid.items():
+        x = b[name][mask].astype(np.float64)
+        mean, std = x.mean(0), x.std(0)
+        constant = std < 1e-4
+        np.testing.assert_allclose(getattr(normaliser, f"{name}_mean").numpy(), np.where(constant, 0, mean),
+                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(getattr(normaliser, f"{name}_std").numpy(), np.where(constant, 1, std), rtol=1e-5)
+    assert getattr(normaliser, "ego_std")[6] == 1.0 and getattr(normaliser, "ego_mean")[6] == 0.0
+    one = {k: batch[k][:, 1] for k in SCENE_KEYS}
+    out = normaliser(one)
+    entries = valid["agents"][:, 1]
+    agents = out["agents"].numpy()
+    expected = (b["agents"][:, 1] - normaliser.agents_mean.numpy()) / normaliser.agents_std.numpy()
+    np.testing.assert_allclose(agents[entries], expected[entries], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(agents[~entries], b["agents"][:, 1][~entries])  # padding and unseen as they were
+    assert bool(normaliser.fitted)
+
+
+# --- end to end ----------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dataset", checks.DATASETS)
+def test_td3_bc_trains_and_its_checkpoint_holds_the_targets_and_the_state_statistics(td3_checkpoints, dataset):
+    module = checks.check_trained(td3_checkpoints[dataset], "td3_bc", TD3BCModule)
+    state = read_checkpoint(td3_checkpoints[dataset])["state_dict"]
+    assert bool(state["model.normaliser.fitted"]) and any(k.startswith("target_critic.") for k in state)
+    assert not torch.equal(module.model.normaliser.agents_std, torch.ones_like(module.model.normaliser.agents_std))
+    assert int(state["critic_updates"]) == checks.STEPS
+    assert module.hparams["footprint"]["length"] == {"lyft": 4.87, "nuplan": 5.176}[dataset]
+
+
+@pytest.mark.parametrize("dataset", checks.DATASETS)
+def test_td3_bc_evaluates_closed_and_open_loop_by_its_checkpoint(td3_checkpoints, cfg_eval, tmp_path, dataset):
+    checks.check_evaluates(td3_checkpoints[dataset], cfg_eval, tmp_path, dataset, "td3_bc")
+
+
+def test_the_bev_renders_a_td3_bc_checkpoint(td3_checkpoints, shards, tmp_path):
+    checks.check_renders(td3_checkpoints["lyft"], shards, tmp_path)
+
+
+def test_paper_size_has_table_1s_parameter_count(capsys):
+    count = checks.check_paper_size("baseline/td3_bc", 2.8e6, capsys)
+    module = instantiate(compose_config("train", ["experiment=baseline/td3_bc"]).model, _convert_="all")
+    trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
+    assert trainable == count  # the target copies are not trainable and not counted
+
+
+def test_size_sample_cpu_sizes_the_baseline(tmp_path):
+    cfg, datamodule = checks.sample_cpu_config("td3_bc", tmp_path)
+    assert cfg.model.critic.hidden_dim == 128 and cfg.model.optim.lr == 1.0e-3
+    assert datamodule.per_position and datamodule.ego_perturbation is None and datamodule.perturb_std == 0.0
+    assert datamodule.feature_config.frame == "ego" and datamodule.feature_config.ego_mode == "full"
+    assert cfg.trainer.gradient_clip_val is None
