@@ -97,7 +97,8 @@ def test_target_policy_smoothing_is_gaussian_noise_clipped():
     noise = smoothed_action(torch.zeros(200_000), 0.2, 0.5)
     assert float(noise.abs().max()) == 0.5
     assert float((noise.abs() == 0.5).float().mean()) == pytest.approx(math.erfc(2.5 / math.sqrt(2)), abs=1e-3)
-    inner = noise[noise.abs() < 0.5]  # N(0, 0.2^2) truncated at +-2.5 sigma: std 0.2 sqrt(1 - 2 c phi(c) / (2 Phi(c) - 1))
+    # inside the clip: N(0, 0.2^2) truncated at c = 2.5 sigma, std 0.2 sqrt(1 - 2 c phi(c) / (2 Phi(c) - 1))
+    inner = noise[noise.abs() < 0.5]
     c = 2.5
     phi, mass = math.exp(-c * c / 2) / math.sqrt(2 * math.pi), math.erf(c / math.sqrt(2))
     assert float(inner.std()) == pytest.approx(0.2 * math.sqrt(1 - 2 * c * phi / mass), rel=0.01)
@@ -340,7 +341,7 @@ def test_the_state_normalisation_uses_the_valid_entries_and_leaves_padding_and_c
         np.testing.assert_allclose(getattr(normaliser, f"{name}_mean").numpy(), np.where(constant, 0, mean),
                                    rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(getattr(normaliser, f"{name}_std").numpy(), np.where(constant, 1, std), rtol=1e-5)
-    assert getattr(normaliser, "ego_std")[6] == 1.0 and getattr(normaliser, "ego_mean")[6] == 0.0
+    assert normaliser.ego_std[6] == 1.0 and normaliser.ego_mean[6] == 0.0  # the constant flag passes unchanged
     one = {k: batch[k][:, 1] for k in SCENE_KEYS}
     out = normaliser(one)
     entries = valid["agents"][:, 1]
