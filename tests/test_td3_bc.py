@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import baseline_checks as checks
 import lightning as L
@@ -15,6 +16,7 @@ import pytest
 import shapely
 import torch
 from hydra.utils import instantiate
+from lightning.pytorch.strategies import DDPStrategy, SingleDeviceStrategy
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 from torch.utils.data.dataloader import default_collate
@@ -385,3 +387,17 @@ def test_size_sample_cpu_sizes_the_baseline(tmp_path):
     assert datamodule.per_position and datamodule.ego_perturbation is None and datamodule.perturb_std == 0.0
     assert datamodule.feature_config.frame == "ego" and datamodule.feature_config.ego_mode == "full"
     assert cfg.trainer.gradient_clip_val is None
+
+
+def test_fit_start_refuses_ddp_without_unused_parameters_and_keeps_restored_statistics():
+    """A DDP run must let DDP find the parameters a backward pass leaves out (the actor's in the critics' pass); a
+    module whose statistics are restored (a resumed run) does not estimate them again."""
+    module = tiny_module()
+    module._trainer = SimpleNamespace(strategy=DDPStrategy(find_unused_parameters=False), datamodule=None)
+    with pytest.raises(InputError, match="find_unused_parameters=true"):
+        module.on_fit_start()
+    module._trainer = SimpleNamespace(strategy=SingleDeviceStrategy("cpu"), datamodule=None)
+    with pytest.raises(InputError, match="fit it with a datamodule"):
+        module.on_fit_start()  # not fitted yet: it would read the training batches
+    module.model.normaliser.fitted.fill_(True)
+    module.on_fit_start()  # restored: nothing to read
