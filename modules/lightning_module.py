@@ -17,6 +17,7 @@ from modules.baselines.bc_perturb import BCPerturbModule
 from modules.baselines.ccil import CCILModule
 from modules.baselines.lanegcn import LaneGCNModule
 from modules.baselines.raster_perturb import RasterPerturbModule
+from modules.baselines.td3_bc import TD3BCModule
 from modules.baselines.vector_chauffeur import VectorChauffeurModule
 from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
@@ -89,7 +90,7 @@ def _load_failure(err: Exception) -> str:
 # The trained policies by the name their checkpoints carry (PlanningModule.policy).
 MODULES: dict[str, type[PlanningModule]] = {
     m.policy: m for m in (PhysVarMixModule, BCPerturbModule, CCILModule, VectorChauffeurModule, LaneGCNModule,
-                          RasterPerturbModule)}
+                          RasterPerturbModule, TD3BCModule)}
 
 
 def checkpoint_policy(checkpoint: Mapping[str, Any], path: str | Path) -> type[PlanningModule]:

@@ -30,6 +30,7 @@ TINY_BASELINES = {
     "raster_perturb": ["experiment=baseline/raster_perturb", "model.inputs.raster.size_px=32",
                        "model.inputs.raster.pixel_m=2.0", "model.inputs.raster.history_frames=1",
                        "model.backbone.blocks=[1,1,1,1]", "model.backbone.width=4"],
+    "td3_bc": ["experiment=baseline/td3_bc", *_TINY_ENCODER, "model.critic.hidden_dim=32", "model.normalise.batches=2"],
 }
 
 # The small sample: 2 windows a batch, 6 batches an epoch, one validation batch.

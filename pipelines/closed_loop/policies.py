@@ -6,6 +6,7 @@
 - ``VectorChauffeurPolicy``: the Vector-Chauffeur baseline: as BC-perturb's (its past poses are in the frame's input).
 - ``LaneGCNPolicy``: the LaneGCN-perturb baseline: as BC-perturb's, fed the lane graph's matrices too.
 - ``RasterPerturbPolicy``: the Raster-perturb baseline: as BC-perturb's, on the raster of the simulated state.
+- ``TD3BCPolicy``: the TD3+BC baseline: as BC-perturb's (its actor's trajectory executed).
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -23,6 +24,7 @@ from modules.baselines.bc_perturb import BCPerturb
 from modules.baselines.ccil import CCIL, CCILOutput
 from modules.baselines.lanegcn import LaneGCN
 from modules.baselines.raster_perturb import RasterPerturb
+from modules.baselines.td3_bc import TD3BC
 from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS
 from modules.geometry import body_to_world, to_world
@@ -124,10 +126,18 @@ class RasterPerturbPolicy(BCPerturbPolicy):
         return {**super()._frame(inputs), "raster": torch.from_numpy(inputs["raster"]).to(self.device)}
 
 
+class TD3BCPolicy(BCPerturbPolicy):
+    """As BC-perturb's: one forward pass of the newest frame (the model normalises it), the actor's poses
+    executed."""
+
+    model: TD3BC
+
+
 # The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
 MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
                                                 "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy,
-                                                "lanegcn_perturb": LaneGCNPolicy, "raster_perturb": RasterPerturbPolicy}
+                                                "lanegcn_perturb": LaneGCNPolicy, "raster_perturb": RasterPerturbPolicy,
+                                                "td3_bc": TD3BCPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
