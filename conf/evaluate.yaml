@@ -13,8 +13,8 @@ defaults:
 task_name: evaluate
 mode: closed_loop            # closed_loop (the simulator) | open_loop (the validation windows vs the logged future)
 ckpt: null                   # a checkpoint of train.py: PhysVarMix's or a baseline's (it records which)
-policy: null                 # null: the checkpoint's model (physvarmix, bc_perturb, ccil, vector_chauffeur; naming it checks
-                             # the checkpoint holds that model) | log_replay (the oracle) | constant_velocity (a baseline)
+policy: null                 # null: the checkpoint's model (physvarmix, bc_perturb, ccil, vector_chauffeur, urban_driver;
+                             # naming it checks the checkpoint holds that model) | log_replay (the oracle) | constant_velocity (a baseline)
 split: ${dataset.val_split}
 logs: ${dataset.log_splits.val}   # only the scenes of these logs (nuPlan's held-out logs); null: every scene
 num_scenes: null             # the first N scenes by id (null: all)

@@ -38,7 +38,9 @@ class ShardDataModule(L.LightningDataModule):
         self.global_batch_size, self.num_workers, self.seed = global_batch_size, num_workers, seed
         self.sample_stride, self.val_sample_stride, self.pin_memory = sample_stride, val_sample_stride, pin_memory
         self.batch_size = global_batch_size
-        self.per_position = train_aggregation == "per_position"  # the model trains every window frame
+        # Every window frame's own targets: a causal network trained per position (CCIL), or a model that asks for
+        # them in its input spec (UrbanDriver's unroll: model.inputs.frame_targets).
+        self.per_position = train_aggregation == "per_position" or bool(inputs.get("frame_targets", False))
 
     def per_device_batch(self, world: int) -> int:
         """The per-device batch on ``world`` devices (train.py asks before any process starts)."""

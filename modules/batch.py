@@ -62,8 +62,8 @@ SCENE_KEYS = (
 @dataclass(frozen=True)
 class InputSpec:
     """What the datamodule feeds (the model config's `inputs` section). Defaults are the paper's table.
-    ego_mode, ego_history, perturb_std, frame and ego_perturb are the datamodule's (Table 2's ego rows, "Data.Std"; the
-    baselines' frame and perturbation); the model ignores them."""
+    ego_mode, ego_history, perturb_std, frame, ego_perturb and frame_targets are the datamodule's (Table 2's ego rows,
+    "Data.Std"; the baselines' frame, perturbation and per-frame targets); the model ignores them."""
 
     causal_len: int = 15
     causal_interval: int = 2
@@ -74,6 +74,7 @@ class InputSpec:
     frame: str = "goal"  # the sample frame's x-axis: towards the goal (the paper's) | along the ego's heading (l5kit)
     ego_perturb: Mapping[str, Any] | None = None  # BC-perturb's pose perturbation (pipelines.perturbation)
     ego_history: int = 0  # ego_mode history (Vector-Chauffeur): the ego's past poses in the ego vector, 5 numbers each
+    frame_targets: bool = False  # every window frame's own future (the frame_* keys; UrbanDriver's unroll)
     num_agents: int = 30
     agent_history: int = 12
     agent_feat_dim: int = 7

@@ -15,6 +15,7 @@ import torch
 
 from modules.baselines.bc_perturb import BCPerturbModule
 from modules.baselines.ccil import CCILModule
+from modules.baselines.urban_driver import UrbanDriverModule
 from modules.baselines.vector_chauffeur import VectorChauffeurModule
 from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
@@ -86,7 +87,7 @@ def _load_failure(err: Exception) -> str:
 
 # The trained policies by the name their checkpoints carry (PlanningModule.policy).
 MODULES: dict[str, type[PlanningModule]] = {
-    m.policy: m for m in (PhysVarMixModule, BCPerturbModule, CCILModule, VectorChauffeurModule)}
+    m.policy: m for m in (PhysVarMixModule, BCPerturbModule, CCILModule, VectorChauffeurModule, UrbanDriverModule)}
 
 
 def checkpoint_policy(checkpoint: Mapping[str, Any], path: str | Path) -> type[PlanningModule]:

@@ -90,9 +90,14 @@ class PhysVarMixLoss(nn.Module):
         return terms
 
 
-def normalised_l1(trajectory: Tensor, target: Tensor, step_mask: Tensor, scale: Tensor, weights: Tensor) -> Tensor:
+def normalised_l1(trajectory: Tensor, target: Tensor, step_mask: Tensor, scale: Tensor, weights: Tensor,
+                  row_weights: Tensor | None = None) -> Tensor:
     """The l5kit baselines' loss: L1 of (x, y, yaw) [N, T, 3] against target [N, T, 3], each channel in units of
     ``scale`` [T, 3] (l5kit's target normalisation: positions relative to a scale growing with the horizon, yaw in
-    radians) and weighted by ``weights`` [3] (l5kit's weights_scaling), averaged over valid steps and channels."""
+    radians) and weighted by ``weights`` [3] (l5kit's weights_scaling), averaged over valid steps and channels.
+    ``row_weights`` [N] (UrbanDriver's unroll discount) weight each row's steps in that average."""
     error = torch.cat([trajectory[..., :2] - target[..., :2], wrap_angle(trajectory[..., 2:3] - target[..., 2:3])], -1)
-    return _masked_mean(error.abs() / scale * weights, step_mask[..., None])
+    mask = step_mask[..., None].to(error.dtype)
+    if row_weights is not None:
+        mask = mask * row_weights[:, None, None]
+    return _masked_mean(error.abs() / scale * weights, mask)

@@ -93,6 +93,6 @@ def test_a_checkpoint_without_a_policy_name_is_physvarmixs_and_an_unknown_one_is
     assert raw.pop("policy") == "physvarmix"
     torch.save(raw, tmp_path / "old.ckpt")
     assert isinstance(load_checkpoint(tmp_path / "old.ckpt"), PhysVarMixModule)
-    torch.save({**raw, "policy": "urban_driver"}, tmp_path / "future.ckpt")
-    with pytest.raises(InputError, match="a checkpoint of policy 'urban_driver', which this version does not know"):
+    torch.save({**raw, "policy": "a_future_policy"}, tmp_path / "future.ckpt")
+    with pytest.raises(InputError, match="a checkpoint of policy 'a_future_policy', which this version does not know"):
         load_checkpoint(tmp_path / "future.ckpt")

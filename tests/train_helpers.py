@@ -26,6 +26,7 @@ TINY_BASELINES = {
     "bc_perturb": ["experiment=baseline/bc_perturb", *_TINY_ENCODER],
     "ccil": ["experiment=baseline/ccil", *_TINY_ENCODER, "model.causal.num_layers=1", "model.inputs.causal_len=3"],
     "vector_chauffeur": ["experiment=baseline/vector_chauffeur", *_TINY_ENCODER],
+    "urban_driver": ["experiment=baseline/urban_driver", *_TINY_ENCODER, "model.inputs.causal_len=3"],
 }
 
 # The small sample: 2 windows a batch, 6 batches an epoch, one validation batch.

@@ -49,14 +49,18 @@ class BCPerturb(nn.Module):
                  head: Mapping[str, Any]) -> None:
         super().__init__()
         self.inputs = InputSpec(**inputs)
-        if self.inputs.causal_len != 1:
-            raise InputError(f"{self.title} sees one frame: model.inputs.causal_len must be 1, got "
-                             f"{self.inputs.causal_len}")
+        self.check_inputs()
         self.transformer = TransformerSpec(**transformer)
         self.scene_encoder = SceneEncoder.from_spec(self.transformer, self.inputs, **encoder)
         steps = self.inputs.future_steps
         self.head = MLP(self.transformer.d_model, head["hidden_dim"], steps * 3)
         self.register_buffer("scale", step_scale(steps, head["xy_scale_per_step"]), persistent=False)
+
+    def check_inputs(self) -> None:
+        """What the model needs of ``model.inputs`` (a subclass that reads a window overrides it)."""
+        if self.inputs.causal_len != 1:
+            raise InputError(f"{self.title} sees one frame: model.inputs.causal_len must be 1, got "
+                             f"{self.inputs.causal_len}")
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> TrajectoryOutput:
         """The newest frame of the batch (scene keys [B, L, ...]) -> its trajectory."""

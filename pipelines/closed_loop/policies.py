@@ -4,6 +4,7 @@
 - ``BCPerturbPolicy``: the BC-perturb baseline: one forward pass of the newest frame, its one trajectory executed.
 - ``CCILPolicy``: the CCIL baseline: incrementally as PhysVarMix's, its LQR-smoothed trajectory executed.
 - ``VectorChauffeurPolicy``: the Vector-Chauffeur baseline: as BC-perturb's (its past poses are in the frame's input).
+- ``UrbanDriverPolicy``: the UrbanDriver baseline: as BC-perturb's (the unroll is its training only).
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -19,6 +20,7 @@ from torch import nn
 
 from modules.baselines.bc_perturb import BCPerturb
 from modules.baselines.ccil import CCIL, CCILOutput
+from modules.baselines.urban_driver import UrbanDriver
 from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import SCENE_KEYS
 from modules.geometry import body_to_world, to_world
@@ -100,9 +102,17 @@ class VectorChauffeurPolicy(BCPerturbPolicy):
     model: VectorChauffeur
 
 
+class UrbanDriverPolicy(BCPerturbPolicy):
+    """As BC-perturb's: one forward pass of the newest frame, its trajectory's poses executed (trained closed loop,
+    it drives the same way)."""
+
+    model: UrbanDriver
+
+
 # The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
 MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
-                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy}
+                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy,
+                                                "urban_driver": UrbanDriverPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
