@@ -38,8 +38,8 @@ class UrbanDriver(BCPerturb):
                 raise InputError(f"{self.title} unrolls in the ego's frame: model.inputs.{key} must be {value}, got "
                                  f"{getattr(spec, key)!r}")
         if (spec.ego_perturb or {}).get("prob", 0.0) > 0:
-            raise InputError(f"{self.title}: the unroll replaces the ego perturbation: model.inputs.ego_perturb must be "
-                             f"off, got {dict(spec.ego_perturb)}")
+            raise InputError(f"{self.title}: the unroll replaces the ego perturbation: model.inputs.ego_perturb must "
+                             f"be off, got {dict(spec.ego_perturb)}")
         if spec.causal_len < 1:
             raise InputError(f"{self.title}: model.inputs.causal_len (the unroll's frames) must be >= 1, got "
                              f"{spec.causal_len}")
@@ -94,7 +94,7 @@ class UrbanDriverModule(BCPerturbModule):
         weight = discounts(frame_mask, self.discount)
         loss = normalised_l1(rolled.trajectories.flatten(0, 1), rolled.targets.flatten(0, 1),
                              rolled.target_mask.flatten(0, 1), self.model.scale, self.loss_weights, weight.flatten())
-        valid = rolled.target_mask.to(loss.dtype)
+        valid = (rolled.target_mask & frame_mask[..., None]).to(loss.dtype)
         error = (rolled.trajectories[..., :2] - rolled.targets[..., :2]).norm(dim=-1)
         driven = frame_mask[:, 1:] & frame_mask[:, :-1]
         drift = (rolled.poses[:, 1:, :2].norm(dim=-1) * driven).sum() / driven.sum().clamp_min(1)
