@@ -6,7 +6,8 @@ where the entry is valid. B = batch, L = causal_len (oldest frame first, newest 
 agents/lanes/crosswalks, H = agent history frames, Q/R = points per lane/crosswalk, T = future steps.
 
 The features themselves are pipelines/features.py's (docs/shards.md). The model reads the widths from
-`InputSpec` and assumes no layout inside a feature vector; ego dropout zeroes the whole ego vector.
+`InputSpec` and assumes no layout inside a feature vector (except UrbanDriver's unroll, which re-expresses
+the point and direction columns: modules/baselines/unroll.py); ego dropout zeroes the whole ego vector.
 The MPC state `ego_state0` follows the paper's dynamics: v_x, a_x are along the ego's heading (longitudinal),
 v_y, a_y across it (x_{t+1} = x_t + v_x cos(psi) dt).
 """
