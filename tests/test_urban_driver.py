@@ -264,4 +264,4 @@ def test_size_sample_cpu_sizes_the_baseline(tmp_path):
     assert datamodule.per_position and datamodule.ego_perturbation is None and datamodule.perturb_std == 0.0
     assert datamodule.feature_config.frame == "ego" and datamodule.feature_config.ego_mode == "position"
     paper = compose_config("train", ["experiment=baseline/urban_driver", f"paths.shards_dir={tmp_path}"]).model
-    assert paper.inputs.causal_len == 15 and paper.loss.discount == 0.8 and not paper.loss.detach_unroll
+    assert paper.inputs.causal_len == 15 and paper.loss.discount == 0.8 and paper.loss.detach_unroll

@@ -42,7 +42,8 @@ head:  # BC-perturb's: the ego token -> MLP (Linear, LayerNorm, ReLU, Linear) ->
 loss:  # modules.losses.normalised_l1 over the unroll: l5kit's L1 in the head's units, frame u's steps weighted
   weights: [1.0, 1.0, 1.0]  # x, y, yaw (l5kit's weights_scaling)
   discount: 0.8  # frame u of the unroll weighs discount ** u (l5kit's discount_factor)
-  detach_unroll: false  # true: no gradient through the driven poses (l5kit's example config); false: BPTT
+  detach_unroll: true  # no gradient through the driven poses (l5kit's example config; better on the samples:
+  # docs/baselines.md); false: back-propagation through time
 
 optim:  # PlanningModule: AdamW and the per-step learning-rate factor, as PhysVarMix's
   lr: 5.0e-4

@@ -55,7 +55,7 @@ class UrbanDriver(BCPerturb):
 
 class UrbanDriverModule(BCPerturbModule):
     """Built from conf/model/urban_driver.yaml as BC-perturb's module; ``loss`` adds ``discount`` (0.8 per unroll
-    step) and ``detach_unroll`` (True: no back-propagation through time, l5kit's example config)."""
+    step) and ``detach_unroll`` (True: no back-propagation through time, l5kit's example config; False: BPTT)."""
 
     policy = "urban_driver"
     model_class = UrbanDriver
