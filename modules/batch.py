@@ -6,7 +6,8 @@ where the entry is valid. B = batch, L = causal_len (oldest frame first, newest 
 agents/lanes/crosswalks, H = agent history frames, Q/R = points per lane/crosswalk, T = future steps.
 
 The features themselves are pipelines/features.py's (docs/shards.md). The model reads the widths from
-`InputSpec` and assumes no layout inside a feature vector; ego dropout zeroes the whole ego vector.
+`InputSpec` and assumes no layout inside a feature vector (except UrbanDriver's unroll, which re-expresses
+the point and direction columns: modules/baselines/unroll.py); ego dropout zeroes the whole ego vector.
 The MPC state `ego_state0` follows the paper's dynamics: v_x, a_x are along the ego's heading (longitudinal),
 v_y, a_y across it (x_{t+1} = x_t + v_x cos(psi) dt).
 """
@@ -68,8 +69,8 @@ LANE_GRAPH_KEYS = ("lane_successor", "lane_predecessor", "lane_left", "lane_righ
 @dataclass(frozen=True)
 class InputSpec:
     """What the datamodule feeds (the model config's `inputs` section). Defaults are the paper's table.
-    ego_mode, ego_history, perturb_std, frame and ego_perturb are the datamodule's (Table 2's ego rows, "Data.Std"; the
-    baselines' frame and perturbation); the model ignores them."""
+    ego_mode, ego_history, perturb_std, frame, ego_perturb and frame_targets are the datamodule's (Table 2's ego rows,
+    "Data.Std"; the baselines' frame, perturbation and per-frame targets); the model ignores them."""
 
     causal_len: int = 15
     causal_interval: int = 2
@@ -82,6 +83,7 @@ class InputSpec:
     ego_history: int = 0  # ego_mode history (Vector-Chauffeur): the ego's past poses in the ego vector, 5 numbers each
     lane_graph: bool = False  # the lanes' adjacency matrices (LANE_GRAPH_KEYS; LaneGCN), off for every other model
     raster: Mapping[str, Any] | None = None  # the newest frame's BEV raster (Raster-perturb; pipelines.raster)
+    frame_targets: bool = False  # every window frame's own future (the frame_* keys; UrbanDriver's unroll)
     num_agents: int = 30
     agent_history: int = 12
     agent_feat_dim: int = 7

@@ -18,6 +18,7 @@ from modules.baselines.ccil import CCILModule
 from modules.baselines.lanegcn import LaneGCNModule
 from modules.baselines.raster_perturb import RasterPerturbModule
 from modules.baselines.td3_bc import TD3BCModule
+from modules.baselines.urban_driver import UrbanDriverModule
 from modules.baselines.vector_chauffeur import VectorChauffeurModule
 from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
@@ -90,7 +91,7 @@ def _load_failure(err: Exception) -> str:
 # The trained policies by the name their checkpoints carry (PlanningModule.policy).
 MODULES: dict[str, type[PlanningModule]] = {
     m.policy: m for m in (PhysVarMixModule, BCPerturbModule, CCILModule, VectorChauffeurModule, LaneGCNModule,
-                          RasterPerturbModule, TD3BCModule)}
+                          RasterPerturbModule, TD3BCModule, UrbanDriverModule)}
 
 
 def checkpoint_policy(checkpoint: Mapping[str, Any], path: str | Path) -> type[PlanningModule]:

@@ -31,6 +31,7 @@ TINY_BASELINES = {
                        "model.inputs.raster.pixel_m=2.0", "model.inputs.raster.history_frames=1",
                        "model.backbone.blocks=[1,1,1,1]", "model.backbone.width=4"],
     "td3_bc": ["experiment=baseline/td3_bc", *_TINY_ENCODER, "model.critic.hidden_dim=32", "model.normalise.batches=2"],
+    "urban_driver": ["experiment=baseline/urban_driver", *_TINY_ENCODER, "model.inputs.causal_len=3"],
 }
 
 # The small sample: 2 windows a batch, 6 batches an epoch, one validation batch.

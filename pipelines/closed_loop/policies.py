@@ -7,6 +7,7 @@
 - ``LaneGCNPolicy``: the LaneGCN-perturb baseline: as BC-perturb's, fed the lane graph's matrices too.
 - ``RasterPerturbPolicy``: the Raster-perturb baseline: as BC-perturb's, on the raster of the simulated state.
 - ``TD3BCPolicy``: the TD3+BC baseline: as BC-perturb's (its actor's trajectory executed).
+- ``UrbanDriverPolicy``: the UrbanDriver baseline: as BC-perturb's (the unroll is its training only).
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
 """
@@ -25,6 +26,7 @@ from modules.baselines.ccil import CCIL, CCILOutput
 from modules.baselines.lanegcn import LaneGCN
 from modules.baselines.raster_perturb import RasterPerturb
 from modules.baselines.td3_bc import TD3BC
+from modules.baselines.urban_driver import UrbanDriver
 from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS
 from modules.geometry import body_to_world, to_world
@@ -133,11 +135,18 @@ class TD3BCPolicy(BCPerturbPolicy):
     model: TD3BC
 
 
+class UrbanDriverPolicy(BCPerturbPolicy):
+    """As BC-perturb's: one forward pass of the newest frame, its trajectory's poses executed (trained closed loop,
+    it drives the same way)."""
+
+    model: UrbanDriver
+
+
 # The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
 MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
                                                 "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy,
                                                 "lanegcn_perturb": LaneGCNPolicy, "raster_perturb": RasterPerturbPolicy,
-                                                "td3_bc": TD3BCPolicy}
+                                                "td3_bc": TD3BCPolicy, "urban_driver": UrbanDriverPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:
