@@ -18,7 +18,7 @@ import torch
 from evaluate import evaluate
 from modules.batch import SCENE_KEYS
 from modules.geometry import to_world
-from modules.lightning_module import load_checkpoint
+from modules.lightning_module import MODULES, load_checkpoint
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
 from pipelines.closed_loop.policy import Plan
@@ -200,7 +200,7 @@ def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path
     (["ckpt=/nonexistent/last.ckpt"], "checkpoint not found: /nonexistent/last.ckpt"),
     (["policy=log_replay", "paths.shards_dir=/nonexistent"], "no shards at /nonexistent/lyft/validate"),
     (["policy=magic"], "policy must be one of"),
-    ([], "a model (physvarmix, bc_perturb, ccil, vector_chauffeur: the checkpoint's) needs ckpt=PATH"),
+    ([], f"a model ({', '.join(MODULES)}: the checkpoint's) needs ckpt=PATH"),  # every checkpoint module has a policy
     (["policy=log_replay", "num_scenes=-1"], "num_scenes must be a positive integer or null"),
     (["policy=log_replay", "num_scenes=0"], "num_scenes must be a positive integer or null"),
     (["policy=log_replay", "seeds=[]"], "seeds must be a non-empty list of integers"),
