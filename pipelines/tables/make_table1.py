@@ -48,9 +48,10 @@ def train_command(row: table1.Row, seed: int, run_dir: Path, size: str, extra: S
             f"hydra.run.dir={run_dir}", *extra]
 
 
-def evaluate_command(run_dir: Path, num_scenes: int | None, extra: Sequence[str]) -> list[str]:
+def evaluate_command(row: table1.Row, run_dir: Path, num_scenes: int | None, extra: Sequence[str]) -> list[str]:
     scenes = "null" if num_scenes is None else str(num_scenes)
-    return [sys.executable, "evaluate.py", f"ckpt={run_dir / 'checkpoints' / 'last.ckpt'}", f"num_scenes={scenes}",
+    return [sys.executable, "evaluate.py", f"ckpt={run_dir / 'checkpoints' / 'last.ckpt'}", f"dataset={row.dataset}",
+            f"num_scenes={scenes}",
             f"hydra.run.dir={run_dir / 'closed_loop'}", "render.figures=0", "render.animations=0", *extra]
 
 
@@ -84,7 +85,7 @@ def run_all(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path, size: s
                     failed.append(f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
                     tqdm.write(f"error: {failed[-1]}", file=sys.stderr)
                     continue
-            status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), run_dir / "closed_loop.log")
+            status = run_logged(evaluate_command(row, run_dir, num_scenes, eval_args), run_dir / "closed_loop.log")
             if status != 0:
                 failed.append(f"{name}: evaluate.py exited {status}, see {run_dir / 'closed_loop.log'}")
                 tqdm.write(f"error: {failed[-1]}", file=sys.stderr)

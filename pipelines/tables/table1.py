@@ -6,7 +6,8 @@ A run is a training run of one Table 1 row on one dataset and seed, evaluated cl
 paper's order (its Lyft block, then its nuPlan block) with mean +/- std over the seeds of each row, followed by
 each dataset's reference policies (constant velocity and log replay, from the same reports: same scenes). Each
 row has three parameter counts: Table 1's, ours at the paper size (the model built from the row's paper-size
-config) and the evaluated checkpoint's (the CPU size that ran). A row that is not on the platform yet or has no
+config) and the evaluated checkpoint's (the CPU size that ran), and the training steps of its runs (from each
+run's resolved config), so a row trained shorter says so. A row that is not on the platform yet or has no
 finished run is printed as such, never dropped.
 """
 
@@ -16,6 +17,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+
+from omegaconf import OmegaConf
 
 from pipelines.config import CONF_DIR
 from pipelines.tables.cells import METRICS, cell, latex_text, metric_cells, reports
@@ -75,13 +78,19 @@ def paper_size_params(experiment: str) -> int:
     return trainable_parameters(instantiate(compose_model_config([f"experiment={experiment}"])).model)
 
 
+def training_steps(report: dict) -> int | None:
+    """The max_steps of the report's training run (its ``config_resolved.yaml``), None if the run is gone."""
+    config = Path(report["train_run"]) / "config_resolved.yaml"
+    return OmegaConf.load(config).trainer.max_steps if config.is_file() else None
+
+
 def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = True) -> list[dict]:
     """Table 1's rows in the paper's order, each dataset's references after its block. Each row: label, dataset,
-    kind (``model`` / ``reference``), status, runs, seeds, the three parameter counts, cells (metric -> (mean,
-    std) or None)."""
+    kind (``model`` / ``reference``), status, runs, seeds, steps, the three parameter counts, cells (metric ->
+    (mean, std) or None)."""
     grouped: dict[tuple[str, str], list[dict]] = {}
-    for report in reports(runs_dir):
-        if report.get("train_run") is not None:
+    for report in reports(runs_dir):  # a checkpoint scored on another dataset than its own is no Table 1 run
+        if report.get("train_run") is not None and report.get("train_dataset") in (None, report["dataset"]):
             grouped.setdefault((report["policy"], report["dataset"]), []).append(report)
     out = []
     for dataset in DATASETS:
@@ -89,7 +98,9 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
             runs = grouped.get((row.policy, dataset), [])
             status = "" if runs else ("no finished run" if row.available else "not on the platform yet")
             out.append({"label": row.label, "dataset": dataset, "kind": "model", "status": status, "runs": len(runs),
-                        "seeds": sorted(r.get("train_seed") for r in runs), "table1_params": row.table1_params,
+                        "seeds": sorted(r.get("train_seed") for r in runs),
+                        "steps": sorted({s for s in map(training_steps, runs) if s is not None}),
+                        "table1_params": row.table1_params,
                         "paper_params": paper_size_params(row.paper_experiment) if row.available and count_params
                         else None,
                         "run_params": sorted({r["num_params"] for r in runs}), "cells": metric_cells(runs)})
@@ -97,7 +108,8 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
         for key, label in REFERENCES:
             refs = [r["references"][key] for r in scored if key in r.get("references", {})][:1]  # same scenes
             out.append({"label": label, "dataset": dataset, "kind": "reference", "status": "" if refs else
-                        "no finished run", "runs": len(refs), "seeds": [], "table1_params": "", "paper_params": None,
+                        "no finished run", "runs": len(refs), "seeds": [], "steps": [], "table1_params": "",
+                        "paper_params": None,
                         "run_params": [], "cells": metric_cells(refs)})
     return out
 
@@ -110,21 +122,25 @@ def _run_params(row: dict) -> str:
     return "/".join(_millions(n) for n in row["run_params"])
 
 
+def _steps(row: dict) -> str:
+    return "/".join(map(str, row["steps"]))
+
+
 def markdown(rows: list[dict]) -> str:
     head = ("| Model | Dataset | #Params (Table 1) | #Params (ours, paper size) | #Params (run) | "
-            + " | ".join(name for _, name in METRICS) + " | seeds |")
-    lines = [head, "|" + "---|" * (len(METRICS) + 6)]
+            + " | ".join(name for _, name in METRICS) + " | seeds | steps |")
+    lines = [head, "|" + "---|" * (len(METRICS) + 7)]
     for r in rows:
         cells = " | ".join(cell(r["cells"][m], latex=False) for m, _ in METRICS)
         seeds = ",".join(map(str, r["seeds"])) or r["status"] or "--"
         lines.append(f"| {r['label']} | {r['dataset']} | {r['table1_params']} | {_millions(r['paper_params'])} | "
-                     f"{_run_params(r)} | {cells} | {seeds} |")
+                     f"{_run_params(r)} | {cells} | {seeds} | {_steps(r)} |")
     return "\n".join(lines) + "\n"
 
 
 def latex(rows: list[dict]) -> str:
-    lines = [r"\begin{tabular}{@{}lcccc|cccc@{}}", r"\toprule",
-             r"Model & Dataset & \#Params (Table 1) & \#Params (ours) & \#Params (run) & "
+    lines = [r"\begin{tabular}{@{}lccccc|cccc@{}}", r"\toprule",
+             r"Model & Dataset & \#Params (Table 1) & \#Params (ours) & \#Params (run) & Steps & "
              + " & ".join(latex_text(name) for _, name in METRICS) + r" \\", r"\midrule"]
     previous = None
     for r in rows:
@@ -133,6 +149,6 @@ def latex(rows: list[dict]) -> str:
         previous = r["dataset"]
         cells = " & ".join(cell(r["cells"][m], latex=True) for m, _ in METRICS)
         lines.append(f"{latex_text(r['label'])} & {r['dataset']} & {r['table1_params']} & "
-                     f"{_millions(r['paper_params'])} & {_run_params(r)} & {cells} " + r"\\")
+                     f"{_millions(r['paper_params'])} & {_run_params(r)} & {_steps(r)} & {cells} " + r"\\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"

@@ -10,19 +10,23 @@ from train_helpers import SMALL_DATA, TINY_BASELINES
 
 from pipelines.tables import table1
 from pipelines.tables.__main__ import main as tables
+from pipelines.tables.make_table1 import evaluate_command
 from pipelines.tables.make_table1 import main as make_table1
 
 
-def report(root, policy: str, dataset: str, seed: int, collision: float, l2: float, cv_collision: float = 60.0):
+def report(root, policy: str, dataset: str, seed: int, collision: float, l2: float, cv_collision: float = 60.0,
+           trained_on: str | None = None):
     """A training run's closed-loop report.json as evaluate.py writes it (the fields Table 1 reads)."""
-    run = root / dataset / policy / f"seed{seed}"
+    run = root / (trained_on or dataset) / policy / f"seed{seed}"
     (run / "closed_loop").mkdir(parents=True)
+    (run / "config_resolved.yaml").write_text("trainer:\n  max_steps: 1000\n")  # as train.py saves it
     metrics = {"collision_pct": collision, "offroad_pct": 10.0, "discomfort_pct": 1.0, "l2_m": l2}
     references = {"constant_velocity": {"collision_pct": cv_collision, "offroad_pct": 50.0, "discomfort_pct": 0.0,
                                         "l2_m": 20.0},
                   "log_replay": {"collision_pct": 0.0, "offroad_pct": 0.0, "discomfort_pct": 0.0, "l2_m": 0.0}}
     (run / "closed_loop" / "report.json").write_text(json.dumps({
-        "mode": "closed_loop", "policy": policy, "dataset": dataset, "train_seed": seed, "train_run": str(run),
+        "mode": "closed_loop", "policy": policy, "dataset": dataset, "train_dataset": trained_on or dataset,
+        "train_seed": seed, "train_run": str(run),
         "num_params": 98_733, "references": references, **metrics}))
 
 
@@ -30,6 +34,7 @@ def test_rows_in_the_papers_order_with_mean_std_and_references(tmp_path):
     for seed, (c, l2) in enumerate([(10.0, 1.0), (20.0, 2.0), (30.0, 6.0)]):
         report(tmp_path, "bc_perturb", "lyft", seed, c, l2)
     report(tmp_path, "ccil", "nuplan", 0, 5.0, 3.0, cv_collision=40.0)
+    report(tmp_path, "bc_perturb", "lyft", 3, 99.0, 99.0, trained_on="nuplan")  # a transfer evaluation: no row
     rows = table1.summarise(tmp_path, count_params=False)
     labels = [(r["label"], r["dataset"]) for r in rows]
     assert labels[:3] == [("Raster-perturb", "lyft"), ("BC-perturb", "lyft"), ("UrbanDriver", "lyft")]
@@ -39,14 +44,14 @@ def test_rows_in_the_papers_order_with_mean_std_and_references(tmp_path):
     # mean and population std of (10, 20, 30) and (1, 2, 6), by hand: 20 +/- 8.165, 3 +/- 2.160
     assert bc["cells"]["collision_pct"] == pytest.approx((20.0, 8.16497), abs=1e-4)
     assert bc["cells"]["l2_m"] == pytest.approx((3.0, 2.16025), abs=1e-4)
-    assert bc["seeds"] == [0, 1, 2] and bc["run_params"] == [98_733]
+    assert bc["seeds"] == [0, 1, 2] and bc["run_params"] == [98_733] and bc["steps"] == [1000]
     cv_lyft, cv_nuplan = rows[7], rows[-2]
     assert cv_lyft["cells"]["collision_pct"] == (60.0, 0.0) and cv_nuplan["cells"]["collision_pct"] == (40.0, 0.0)
     physvarmix_lyft = rows[6]
     assert physvarmix_lyft["runs"] == 0 and physvarmix_lyft["status"] == "no finished run"
     md = table1.markdown(rows)
-    assert "| BC-perturb | lyft | 1.8M |  | 0.10M | 20.00 ± 8.16 | 10.00 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 2.16 | 0,1,2 |" \
-        in md
+    assert ("| BC-perturb | lyft | 1.8M |  | 0.10M | 20.00 ± 8.16 | 10.00 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 2.16 | 0,1,2 | "
+            "1000 |") in md
     tex = table1.latex(rows)
     assert r"20.00\,$\pm$\,8.16" in tex and r"\#Params" in tex and tex.count(r"\midrule") == 2
 
@@ -55,6 +60,11 @@ def test_rows_in_the_papers_order_with_mean_std_and_references(tmp_path):
 def test_paper_size_parameter_counts_are_within_15_percent_of_table_1(row):
     table1_count = float(row.table1_params.rstrip("M")) * 1e6
     assert abs(table1.paper_size_params(row.paper_experiment) - table1_count) <= 0.15 * table1_count
+
+
+def test_each_row_is_evaluated_on_its_own_dataset(tmp_path):
+    for row in table1.ROWS:
+        assert f"dataset={row.dataset}" in evaluate_command(row, tmp_path, 10, [])
 
 
 def test_the_tables_command_writes_markdown_latex_and_figure(tmp_path):
