@@ -25,7 +25,7 @@ from tqdm import tqdm
 from modules.lightning_module import read_checkpoint
 from pipelines.errors import InputError
 from pipelines.tables import table1
-from pipelines.tables.__main__ import write_table
+from pipelines.tables.write import write_table
 
 ROOT = Path(__file__).resolve().parents[2]
 SIZES = ("sample_cpu", "paper")
