@@ -61,6 +61,7 @@ class LatentTrajectory(nn.Module):
 
 ANCHORS = ("none", "pose", "constant_velocity")
 ANCHOR_STARTS = ("state", "origin")
+ANCHOR_HEADINGS = ("state", "frame")
 
 
 def anchor_trajectory(x0: Tensor, steps: int, step_s: float, kind: str) -> Tensor:
@@ -95,6 +96,7 @@ class VariationalMixtureHead(nn.Module):
         log_var_max: float = 10.0,
         anchor: str = "none",
         anchor_at: str = "state",
+        anchor_heading: str = "state",
         output_scale: tuple[float, ...] | None = None,
         step_s: float = 0.2,
         state_input: bool = False,
@@ -102,7 +104,10 @@ class VariationalMixtureHead(nn.Module):
         """``output_scale`` (one per action dimension, default 1) multiplies the mean read-out and shifts the
         log-variance read-out by 2 log(scale), so unit-sized network outputs mean scale-sized offsets;
         with an anchor other than ``none`` the offsets are along / across the current heading around it, and
-        the anchor starts at the ego's current position (``anchor_at: state``) or at the frame's origin.
+        the anchor starts at the ego's current position (``anchor_at: state``) or at the frame's origin, and
+        runs along the ego's heading (``anchor_heading: state``) or along the frame's x-axis (``frame``: the
+        means then do not turn with the ego, so in closed loop the MPC, which starts from the ego's true
+        heading, steers a heading error back; docs/learning.md).
         ``state_input`` adds an embedding of the MPC's initial state x0 to the context (not in the paper: the
         goal-only ego input leaves the network blind to the ego's heading and speed; docs/learning.md)."""
         super().__init__()
@@ -110,11 +115,13 @@ class VariationalMixtureHead(nn.Module):
             raise ValueError(f"head.anchor must be one of {ANCHORS}, got {anchor!r}")
         if anchor_at not in ANCHOR_STARTS:
             raise ValueError(f"head.anchor_at must be one of {ANCHOR_STARTS}, got {anchor_at!r}")
+        if anchor_heading not in ANCHOR_HEADINGS:
+            raise ValueError(f"head.anchor_heading must be one of {ANCHOR_HEADINGS}, got {anchor_heading!r}")
         scale = torch.ones(act_dim) if output_scale is None else torch.tensor(output_scale, dtype=torch.float32)
         if scale.shape != (act_dim,) or bool((scale <= 0).any()):
             raise ValueError(f"head.output_scale needs {act_dim} positive values, got {output_scale}")
         self.register_buffer("scale", scale, persistent=False)
-        self.anchor, self.anchor_at, self.step_s = anchor, anchor_at, step_s
+        self.anchor, self.anchor_at, self.anchor_heading, self.step_s = anchor, anchor_at, anchor_heading, step_s
         self.shape = (num_modes, future_steps, act_dim)
         self.log_var_max = log_var_max
         size = num_modes * future_steps * act_dim
@@ -156,6 +163,8 @@ class VariationalMixtureHead(nn.Module):
         the origin is the ego (no perturbation), so the two starts differ in training only (docs/learning.md)."""
         if self.anchor_at == "origin":
             x0 = torch.cat([torch.zeros_like(x0[:, :2]), x0[:, 2:]], dim=-1)
+        if self.anchor_heading == "frame":
+            x0 = torch.cat([x0[:, :2], torch.zeros_like(x0[:, 2:3]), x0[:, 3:]], dim=-1)
         anchor = anchor_trajectory(x0, self.shape[1], self.step_s, self.anchor)[:, None]
         c, s = torch.cos(x0[:, 2])[:, None, None], torch.sin(x0[:, 2])[:, None, None]
         along, across = offsets[..., 0], offsets[..., 1]

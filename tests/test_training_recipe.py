@@ -62,6 +62,30 @@ def test_anchored_head_means_are_the_anchor_plus_scaled_offsets_along_the_headin
         VariationalMixtureHead(16, 5, output_scale=(1.0, 1.0))
 
 
+def test_a_frame_heading_anchor_runs_along_the_x_axis_and_ignores_the_ego_heading():
+    """anchor_heading=frame: the anchor is the straight line along the frame's x-axis at the ego's speed, the
+    offsets are in the frame's axes, and the means are the same whatever the ego's heading."""
+    torch.manual_seed(2)
+    scale = (2.0, 3.0, 0.5)
+    plain = VariationalMixtureHead(16, 5, num_modes=2, latent=False).eval()
+    framed = VariationalMixtureHead(16, 5, num_modes=2, latent=False, anchor="constant_velocity",
+                                    anchor_heading="frame", output_scale=scale, step_s=0.2).eval()
+    framed.load_state_dict(plain.state_dict())
+    h = torch.randn(3, 16)
+    x0 = torch.zeros(3, 9)
+    x0[:, 0], x0[:, 1], x0[:, 3] = 1.5, -0.5, torch.tensor([0.0, 4.0, 8.0])
+    turned = x0.clone()
+    turned[:, 2] = torch.tensor([0.4, -1.0, 2.5])
+    raw, out = plain(h), framed(h, x0=turned)
+    distance = x0[:, 3, None, None] * 0.2 * torch.arange(1, 6)
+    torch.testing.assert_close(out.mu[..., 0], 1.5 + distance + scale[0] * raw.mu[..., 0])
+    torch.testing.assert_close(out.mu[..., 1], -0.5 + scale[1] * raw.mu[..., 1])
+    torch.testing.assert_close(out.mu[..., 2], scale[2] * raw.mu[..., 2])
+    torch.testing.assert_close(out.mu, framed(h, x0=x0).mu)
+    with pytest.raises(ValueError, match="anchor_heading"):
+        VariationalMixtureHead(16, 5, anchor_heading="lane")
+
+
 def test_mean_first_makes_the_most_probable_sample_the_top_modes_mean():
     torch.manual_seed(1)
     mu, sigma = torch.randn(4, 3, 6, 3) * 5, torch.full((4, 3, 6, 3), 2.0)

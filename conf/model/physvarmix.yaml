@@ -48,6 +48,7 @@ head:  # modules.mixture_head.VariationalMixtureHead
   # output_scale (m, m, rad) around a constant-velocity anchor from the ego's state along its heading.
   anchor: constant_velocity  # none (the paper) | pose | constant_velocity
   anchor_at: state  # state (the ego) | origin (the perturbed frame's origin: measured worse, docs/learning.md)
+  anchor_heading: state  # state (along the ego's heading) | frame (along the frame's x-axis: docs/learning.md)
   output_scale: [2.0, 2.0, 0.2]
   state_input: false  # true: an embedding of the MPC's x0 is added to the context (not in the paper; docs/learning.md)
 
