@@ -1,0 +1,95 @@
+"""``python -m pipelines.tools.plan_trace ckpt=PATH dataset=lyft|nuplan [num_scenes=10] [--every 1.0]``: a
+checkpoint's closed loop plan by plan (docs/learning.md's diagnosis). Drives the scenes as ``evaluate.py`` does
+(the same config and overrides, seed ``seeds[0]``) and prints, every ``every_s`` seconds of each scene, the ego's
+deviation from the logged path, its heading error and speed against the log (as ``pipelines.tools.drift``), and
+how far from the logged path the executed plan and the top mode's mean put the ego 1 s and 3 s later: whether
+each plan pulls a deviation back or carries it on. Prints a CSV."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+import evaluate as ev
+from modules.metrics.closed_loop import distance_to_polyline
+from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.reactive import IDMConfig
+from pipelines.closed_loop.report import rollout_table
+from pipelines.closed_loop.scenes import load_scenes
+from pipelines.closed_loop.simulator import SimulationConfig, Simulator
+from pipelines.config import compose_config
+from pipelines.errors import InputError, one_line_errors
+from pipelines.features import feature_config
+from pipelines.scene import frames_per_future_step
+from pipelines.tools.drift import scene_trace
+
+AHEAD_S = (1.0, 3.0)
+
+
+def _deviation(points: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray) -> np.ndarray:
+    """Distances [N] of points [N, 2] to one scene's logged path (the off-road metric's distance)."""
+    return distance_to_polyline(torch.from_numpy(points.copy())[None], torch.from_numpy(log_xy.copy())[None],
+                                torch.from_numpy(log_valid.copy())[None])[0].numpy()
+
+
+def plan_trace(cfg: DictConfig, every_s: float = 1.0) -> pd.DataFrame:
+    """One row per scene and traced plan (see the module docstring)."""
+    ev.check_arguments(cfg)
+    fabric = ev.make_fabric(cfg.trainer)
+    features = OmegaConf.to_container(cfg.features, resolve=True)
+    loaded = ev.load_model(cfg, fabric.device)
+    fc = feature_config(features, loaded.inputs, frames_per_future_step(features))
+    frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
+    logs = None if cfg.logs is None else [str(name) for name in cfg.logs]
+    scenes = load_scenes(Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split, fc.lane_points,
+                         fc.crosswalk_points, 0, None, cfg.num_scenes, logs)
+    sim = cfg.simulation
+    footprint = EgoFootprint(**sim.footprint)
+    simulator = Simulator(fc, SimulationConfig(frame_s, sim.replan_every, sim.reactive_agents, IDMConfig(**sim.idm),
+                                               footprint))
+    policy = ev.make_policy(loaded.name, loaded.model, fabric, step_s, frame_s)
+    every = max(1, round(every_s / frame_s))
+    rows = []
+    for start in range(0, len(scenes), cfg.batch_scenes):
+        batch = scenes[start: start + cfg.batch_scenes]
+        rollout = simulator.run(batch, policy, int(cfg.seeds[0]), keep_plans=True)
+        table = rollout_table(rollout).to_pandas()
+        for b, scene in enumerate(batch):
+            trace = scene_trace(table[table["scene_id"] == scene.scene_id]).set_index(
+                table.loc[table["scene_id"] == scene.scene_id, "step"].sort_values().to_numpy())
+            log_xy, log_valid = rollout.log_pose[b, :, :2], rollout.log_valid[b]
+            for t, plan in sorted(rollout.plans.items()):
+                if t % every or t not in trace.index or t >= scene.end - 1:
+                    continue
+                row = {"scene_id": scene.scene_id, **trace.loc[t].to_dict()}
+                ahead = [int(np.abs(plan.times - s).argmin()) for s in AHEAD_S]
+                candidates = {"plan": plan.poses[b, :, :2]}
+                if "modes" in plan.extras:
+                    candidates["mode"] = plan.extras["modes"][b, plan.extras["mode_probs"][b].argmax(), :, :2]
+                for name, points in candidates.items():
+                    for s, i in zip(AHEAD_S, ahead, strict=True):
+                        row[f"{name}_{s:g}s_deviation_m"] = float(_deviation(points[i: i + 1], log_xy, log_valid)[0])
+                rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(prog="python -m pipelines.tools.plan_trace", description=__doc__)
+    parser.add_argument("overrides", nargs="+", help="evaluate.py's overrides: ckpt=PATH, dataset=..., num_scenes=...")
+    parser.add_argument("--every", type=float, default=1.0, help="seconds between traced plans (default 1)")
+    args = parser.parse_args()
+    with one_line_errors():
+        cfg = compose_config("evaluate", args.overrides)
+        if cfg.ckpt is None:
+            raise InputError("plan_trace needs ckpt=PATH (a checkpoint written by train.py)")
+        trace = plan_trace(cfg, args.every)
+    print(trace.to_csv(index=False, float_format="%.2f"), end="")
+
+
+if __name__ == "__main__":
+    main()
