@@ -69,6 +69,15 @@ class SceneEmbeddingCache:
         return self.embeddings[:, :: self.interval], self.valid[:, :: self.interval]
 
 
+def row_lanes(batch: Mapping[str, Tensor], per_position: bool) -> tuple[Tensor, Tensor]:
+    """The lane centrelines [N, P, Q, 2] and mask [N, P] of each prediction row's frame (rows as in
+    ``select_targets``): the newest frame's, or every frame's for per-position training."""
+    centrelines, mask = batch["lanes"][..., 0:2], batch["lanes_mask"]
+    if per_position:
+        return centrelines.flatten(0, 1), mask.flatten(0, 1)
+    return centrelines[:, -1], mask[:, -1]
+
+
 class CausalPlanner(nn.Module):
     """Scene encoder per causal frame -> causal network -> a context h per prediction row, which a subclass
     decodes (``decode(h, x0, row_mask, generator)``): PhysVarMix's mixture head and MPC, CCIL's one trajectory and
@@ -129,15 +138,17 @@ class CausalPlanner(nn.Module):
             return mean_over_frames(hidden, frame_mask), frame_mask[:, -1]
         return hidden[:, -1], frame_mask[:, -1]
 
-    def decode(self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None) -> Any:
-        """Context h [N, d], current states x0 [N, 9], row_mask [N] -> the model's output."""
+    def decode(self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None,
+               lanes: tuple[Tensor, Tensor] | None = None) -> Any:
+        """Context h [N, d], current states x0 [N, 9], row_mask [N] and the lane centrelines [N, P, Q, 2] and
+        mask [N, P] of each row's frame (for a lane anchor) -> the model's output."""
         raise NotImplementedError
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> Any:
         embeddings = self.encode(batch, batch["frame_mask"], generator)
         h, row_mask = self.context(embeddings, batch["frame_mask"])
         _, _, x0 = select_targets(batch, self.per_position)
-        return self.decode(h, x0, row_mask, generator)
+        return self.decode(h, x0, row_mask, generator, row_lanes(batch, self.per_position))
 
     # --- incremental inference ---------------------------------------------------------------------------
     def new_cache(self, batch_size: int, like: Tensor) -> SceneEmbeddingCache:
@@ -160,4 +171,4 @@ class CausalPlanner(nn.Module):
         [B, 9]), push its embedding and predict from the cached window. Call in eval mode."""
         self.observe(frame, cache, generator)
         h, row_mask = self.context(*cache.window())
-        return self.decode(h, frame["ego_state0"], row_mask, generator)
+        return self.decode(h, frame["ego_state0"], row_mask, generator, row_lanes(frame, per_position=False))

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from modules.lane_anchor import lane_anchor
 from modules.precision import float32, full_precision
 from modules.scene_encoder import MLP
 
@@ -59,7 +60,7 @@ class LatentTrajectory(nn.Module):
             return self.readout(sequence)
 
 
-ANCHORS = ("none", "pose", "constant_velocity")
+ANCHORS = ("none", "pose", "constant_velocity", "lane")
 ANCHOR_STARTS = ("state", "origin")
 ANCHOR_HEADINGS = ("state", "frame")
 
@@ -117,6 +118,9 @@ class VariationalMixtureHead(nn.Module):
             raise ValueError(f"head.anchor_at must be one of {ANCHOR_STARTS}, got {anchor_at!r}")
         if anchor_heading not in ANCHOR_HEADINGS:
             raise ValueError(f"head.anchor_heading must be one of {ANCHOR_HEADINGS}, got {anchor_heading!r}")
+        if anchor == "lane" and (anchor_at, anchor_heading) != ("state", "state"):
+            raise ValueError("head.anchor=lane starts at the ego and follows its lane: leave anchor_at and "
+                             "anchor_heading at state")
         scale = torch.ones(act_dim) if output_scale is None else torch.tensor(output_scale, dtype=torch.float32)
         if scale.shape != (act_dim,) or bool((scale <= 0).any()):
             raise ValueError(f"head.output_scale needs {act_dim} positive values, got {output_scale}")
@@ -136,10 +140,12 @@ class VariationalMixtureHead(nn.Module):
         )
 
     def forward(
-        self, h: Tensor, generator: torch.Generator | None = None, x0: Tensor | None = None
+        self, h: Tensor, generator: torch.Generator | None = None, x0: Tensor | None = None,
+        lanes: tuple[Tensor, Tensor] | None = None,
     ) -> MixtureOutput:
-        """h [N, d] (and the current MPC state x0 [N, 9] when anchored) -> mixture parameters, float32 whatever
-        the autocast dtype (sampling, MPC and the losses take them from here)."""
+        """h [N, d] (and the current MPC state x0 [N, 9] when anchored; for ``anchor: lane`` also the newest
+        frame's lane centrelines [N, P, Q, 2] and mask [N, P]) -> mixture parameters, float32 whatever the
+        autocast dtype (sampling, MPC and the losses take them from here)."""
         modes, steps, act = self.shape
         if self.state is not None:
             if x0 is None:
@@ -155,18 +161,26 @@ class VariationalMixtureHead(nn.Module):
         if self.anchor != "none":
             if x0 is None:
                 raise ValueError(f"head.anchor={self.anchor} needs the current state x0")
-            mu = self._around_anchor(mu, x0)
+            mu = self._around_anchor(mu, x0, lanes)
         return MixtureOutput(mu=mu, log_var=log_var, pi=torch.softmax(float32(self.pi(h)), dim=-1))
 
-    def _around_anchor(self, offsets: Tensor, x0: Tensor) -> Tensor:
-        """Offsets [N, K, T, D] along / across the current heading -> means in the sample frame. In closed loop
+    def _around_anchor(self, offsets: Tensor, x0: Tensor, lanes: tuple[Tensor, Tensor] | None) -> Tensor:
+        """Offsets [N, K, T, D] along / across the anchor's heading -> means in the sample frame. In closed loop
         the origin is the ego (no perturbation), so the two starts differ in training only (docs/learning.md)."""
         if self.anchor_at == "origin":
             x0 = torch.cat([torch.zeros_like(x0[:, :2]), x0[:, 2:]], dim=-1)
         if self.anchor_heading == "frame":
             x0 = torch.cat([x0[:, :2], torch.zeros_like(x0[:, 2:3]), x0[:, 3:]], dim=-1)
-        anchor = anchor_trajectory(x0, self.shape[1], self.step_s, self.anchor)[:, None]
-        c, s = torch.cos(x0[:, 2])[:, None, None], torch.sin(x0[:, 2])[:, None, None]
+        steps = self.shape[1]
+        if self.anchor == "lane":
+            if lanes is None:
+                raise ValueError("head.anchor=lane needs the newest frame's lanes")
+            straight = anchor_trajectory(x0, steps, self.step_s, "constant_velocity")
+            on_lane, found = lane_anchor(*lanes, x0, steps, self.step_s)
+            anchor = torch.where(found[:, None, None], on_lane, straight)[:, None]
+        else:
+            anchor = anchor_trajectory(x0, steps, self.step_s, self.anchor)[:, None]
+        c, s = torch.cos(anchor[..., 2]), torch.sin(anchor[..., 2])  # [N, 1, T]: the heading the offsets turn with
         along, across = offsets[..., 0], offsets[..., 1]
         xy = torch.stack([c * along - s * across, s * along + c * across], dim=-1)
         return torch.cat([anchor[..., :2] + xy, anchor[..., 2:3] + offsets[..., 2:3], offsets[..., 3:]], dim=-1)

@@ -58,11 +58,12 @@ class PhysVarMix(CausalPlanner):
         self.mpc = MPCSmoother(**mpc)
 
     def decode(
-        self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None
+        self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None,
+        lanes: tuple[Tensor, Tensor] | None = None,
     ) -> PhysVarMixOutput:
         """Context h [N, d], current states x0 [N, 9] -> mixture, sampled references, smoothed states. The
         head's outputs are float32; NMS, the sector and the MPC run on them with autocast off."""
-        mixture = self.head(h, generator, x0)
+        mixture = self.head(h, generator, x0, lanes)
         with full_precision(h):
             references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
             references = self.sector(references, x0)

@@ -56,7 +56,8 @@ class CCIL(CausalPlanner):
         self.register_buffer("scale", step_scale(steps, head["xy_scale_per_step"]), persistent=False)
         self.lqr = LQRSmoother(**lqr)
 
-    def decode(self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None) -> CCILOutput:
+    def decode(self, h: Tensor, x0: Tensor, row_mask: Tensor, generator: torch.Generator | None = None,
+               lanes: tuple[Tensor, Tensor] | None = None) -> CCILOutput:
         """Context h [N, d], current states x0 [N, 9] (``ego_state0``'s convention) -> the reference and its LQR
         smoothing, in float32 with autocast off (the LQR solves in float64 inside)."""
         reference = float32(self.head(h)).view(len(h), -1, 3) * self.scale
