@@ -45,8 +45,8 @@ head:  # modules.mixture_head.VariationalMixtureHead
   latent: true  # false: no latent v (mode means from h only)
   log_var_max: 10.0
   # Training recipe (docs/learning.md; the paper's absolute metres: recipe=paper): the read-outs in units of
-  # output_scale (m, m, rad) around a constant-velocity anchor from the ego's state along its heading.
-  anchor: constant_velocity  # none (the paper) | pose | constant_velocity | lane (along the ego's lane: docs/learning.md)
+  # output_scale (m, m, rad) around an anchor at the ego's speed along the centreline of its lane.
+  anchor: lane  # none (the paper) | pose | constant_velocity (along the ego's heading) | lane (docs/paper-notes.md)
   anchor_at: state  # state (the ego) | origin (the perturbed frame's origin: measured worse, docs/learning.md)
   anchor_heading: state  # state (along the ego's heading) | frame (along the frame's x-axis: docs/learning.md)
   output_scale: [2.0, 2.0, 0.2]
