@@ -24,7 +24,7 @@ from modules.physics import SectorConstraint, TrajectorySampler
 from modules.physvarmix import PhysVarMixOutput
 from modules.ring_road.features import agent_feature_dim, agent_features
 from modules.ring_road.policy import PolicyMLP, RingPolicy
-from modules.ring_road.ring import DT
+from modules.ring_road.ring import DT, circle_polyline
 from pipelines.errors import InputError
 
 
@@ -70,7 +70,11 @@ class PhysVarMixRingPolicy(RingPolicy):
     ) -> PhysVarMixOutput:
         """Predictions in the current agent frame: S smoothed trajectories of `future_steps` poses each."""
         x0 = current_state(history)
-        mixture = self.head(self.encoder(agent_features(history, radius)), generator, x0)
+        lanes = None
+        if self.head.anchor == "lane":  # the ring is the one lane: its centreline in the agent frame
+            centre = circle_polyline(history[:, -1], radius)[:, None]
+            lanes = (centre, torch.ones(centre.shape[:2], dtype=torch.bool, device=centre.device))
+        mixture = self.head(self.encoder(agent_features(history, radius)), generator, x0, lanes)
         references, probs = self.sampler(mixture.mu, mixture.sigma, mixture.pi, generator)
         references = self.sector(references, x0)
         row_mask = torch.ones_like(radius, dtype=torch.bool)

@@ -10,7 +10,7 @@ import math
 import torch
 from torch import Tensor
 
-from modules.geometry import from_frame, to_frame, wrap_angle
+from modules.geometry import from_frame, points_to_frame, to_frame, wrap_angle
 
 SPEED = 1.0  # m/s
 DT = 1.0  # s
@@ -26,6 +26,16 @@ def circle_pose(radius: Tensor, angle: Tensor) -> Tensor:
 def expert_poses(radius: Tensor, angle: Tensor, steps: Tensor) -> Tensor:
     """Expert poses [B, S, 3] `steps` ([S], in steps) from the pose at `angle`; radius and angle are [B]."""
     return circle_pose(radius[:, None], angle[:, None] + steps * STEP / radius[:, None])
+
+
+def circle_polyline(pose: Tensor, radius: Tensor, points: int = 20, behind: int = 2) -> Tensor:
+    """The circle as a centreline [B, points, 2] in the frame of pose [B, 3] (the lane anchor's map on the
+    ring): points one step of arc apart, counter-clockwise, from ``behind`` steps before the point nearest the
+    pose."""
+    angle = torch.atan2(pose[:, 1], pose[:, 0])
+    steps = torch.arange(points, dtype=pose.dtype, device=pose.device) - behind
+    world = expert_poses(radius, angle, steps)[..., :2]
+    return points_to_frame(world, pose)
 
 
 def nearest_circle_point(xy: Tensor, radius: Tensor) -> Tensor:

@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader
 from datamodules.ring_road import ExpertStream, Perturbation
 from modules.geometry import to_frame
 from modules.ring_road.features import agent_features, ccil_features
-from modules.ring_road.ring import circle_pose, pure_pursuit, recovery_path
+from modules.ring_road.ring import circle_polyline, circle_pose, pure_pursuit, recovery_path
 from modules.ring_road.unroll import unroll
 from pipelines.config import compose_config
 from pipelines.ring_road.__main__ import link_latest, run
@@ -113,8 +113,27 @@ def test_the_expert_scores_zero_radius_error_and_a_drifting_policy_does_not() ->
     assert (off["pct_beyond_threshold"] == 100.0).all()
 
 
+LANE_ANCHOR = ("+methods.physvarmix.module.head.anchor=lane", "+methods.physvarmix.module.head.step_s=1.0",
+               "+methods.physvarmix.module.head.output_scale=[0.1,0.1,0.05]")
+
+
+def test_the_circle_as_a_centreline_in_the_agent_frame() -> None:
+    """Points 1 m of arc apart on the circle, counter-clockwise, the third at the foot of the pose."""
+    radius = torch.tensor([50.0, 20.0])
+    pose = torch.stack([circle_pose(radius[0], torch.tensor(0.3)), circle_pose(radius[1], torch.tensor(-2.0))])
+    pose[1, :2] *= 1.05  # one metre outside its circle, facing along it
+    centre = circle_polyline(pose, radius)
+    torch.testing.assert_close(centre[0, 2], torch.zeros(2), atol=1e-5, rtol=0)
+    torch.testing.assert_close(centre[1, 2], torch.tensor([0.0, 1.0]), atol=1e-5, rtol=0)  # the circle on its left
+    chords = (centre[:, 1:] - centre[:, :-1]).norm(dim=-1)
+    expected = 2 * radius[:, None] * torch.sin(0.5 / radius[:, None])
+    torch.testing.assert_close(chords, expected.expand_as(chords), atol=1e-5, rtol=0)
+    assert (centre[:, 3:, 0] > 0).all()  # ahead of the pose: counter-clockwise is the driving direction
+
+
 @pytest.mark.parametrize("method, overrides", [*((m, ()) for m in METHODS),
-                                               ("physvarmix", ("methods.physvarmix.module.mpc.enabled=false",))])
+                                               ("physvarmix", ("methods.physvarmix.module.mpc.enabled=false",)),
+                                               ("physvarmix", LANE_ANCHOR)])
 def test_each_method_trains(method: str, overrides: tuple[str, ...], tmp_path: Path) -> None:
     """A few AdamW steps on one fixed batch from the method's own data config: finite, and the loss drops
     (PhysVarMix also without its MPC, the ring road's "w/o MPC" row of docs/ring-road.md)."""
@@ -130,7 +149,7 @@ def test_each_method_trains(method: str, overrides: tuple[str, ...], tmp_path: P
         logger=L.pytorch.loggers.CSVLogger(tmp_path, name="", version=""),
     )
     trainer.fit(module, DataLoader([batch] * 20, batch_size=None))
-    if overrides:  # no MPC: the executed trajectories are the sampled references themselves
+    if overrides and "mpc.enabled=false" in overrides[0]:  # no MPC: the executed trajectories are the references
         output = module.eval()(batch["history"], batch["radius"])
         assert output.states is None and torch.equal(output.trajectories, output.references)
     losses = torch.tensor(pd.read_csv(tmp_path / "metrics.csv")["train/loss"].dropna().to_numpy())
