@@ -197,27 +197,38 @@ def _evaluate_open_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: di
         write_report(Path(cfg.paths.run_dir), summarise(per_seed[policy]), meta, None, [], references)
 
 
+def simulation_scenes(cfg: DictConfig, fc, frame_s: float, split_dir: Path, logs: list[str] | None) -> list:
+    """The scenes the closed loop drives: ``num_scenes`` of the split (of ``logs``), with the simulation config's
+    history and horizon."""
+    sim_cfg = cfg.simulation
+    history = round(sim_cfg.history_s / frame_s)
+    horizon = None if sim_cfg.horizon_s is None else round(sim_cfg.horizon_s / frame_s)
+    return load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes, logs)
+
+
+def make_simulator(sim_cfg: DictConfig, fc, frame_s: float) -> tuple[Simulator, EgoFootprint]:
+    """The log-replay simulator of a simulation config, and the ego footprint it uses."""
+    footprint = EgoFootprint(**sim_cfg.footprint)
+    simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
+                                  footprint)
+    return Simulator(fc, simulation), footprint
+
+
 def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: dict, split_dir: Path,
                           meta: dict) -> None:
     run_dir = Path(cfg.paths.run_dir)
     rank, world = fabric.global_rank, fabric.world_size
     frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
     sim_cfg = cfg.simulation
-    history = round(sim_cfg.history_s / frame_s)
-    horizon = None if sim_cfg.horizon_s is None else round(sim_cfg.horizon_s / frame_s)
-    scenes = load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes,
-                         meta["logs"])
+    scenes = simulation_scenes(cfg, fc, frame_s, split_dir, meta["logs"])
     if len(scenes) < world:
         raise InputError(f"{split_dir}: {len(scenes)} scenes cannot be split over {world} processes")
     mine = scenes[rank::world]
     drivable = None
     if sim_cfg.offroad == "drivable":
         drivable = {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in {s.map_id for s in mine}}
-    footprint = EgoFootprint(**sim_cfg.footprint)
+    simulator, footprint = make_simulator(sim_cfg, fc, frame_s)
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
-    simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
-                                  footprint)
-    simulator = Simulator(fc, simulation)
     policy = make_policy(meta["policy"], model, fabric, step_s, frame_s)
     run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
     references = {name: summarise(_simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s),

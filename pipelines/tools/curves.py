@@ -15,6 +15,7 @@ import pandas as pd  # noqa: E402
 
 from pipelines.atomic import atomic_path  # noqa: E402
 from pipelines.errors import InputError, one_line_errors  # noqa: E402
+from pipelines.tools.run_labels import labelled_runs  # noqa: E402
 
 PANELS = (("val/ade", "val ADE (m)"), ("val/min_ade", "val minADE (m)"), ("val/loss", "val loss"))
 
@@ -55,12 +56,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="the figure to write (.png)")
     parser.add_argument("--reference-ade", type=float, default=None, help="a dashed reference line (m)")
     args = parser.parse_args()
-    runs = {}
-    for spec in args.runs:
-        path, _, label = spec.partition("=")
-        runs[label or Path(path).name] = Path(path)
     with one_line_errors():
-        plot_curves(runs, args.out, args.reference_ade)
+        plot_curves(labelled_runs(args.runs), args.out, args.reference_ade)
     print(args.out)
 
 

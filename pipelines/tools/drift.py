@@ -22,9 +22,11 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
+from modules.geometry import wrap_to_pi  # noqa: E402
 from modules.metrics.closed_loop import distance_to_polyline  # noqa: E402
 from pipelines.atomic import atomic_path, write_text_atomic  # noqa: E402
 from pipelines.errors import InputError, one_line_errors  # noqa: E402
+from pipelines.tools.run_labels import labelled_runs  # noqa: E402
 
 MOVING_MPS = 0.5  # a scene whose logged ego averages less is "stopped" in the summary
 
@@ -37,26 +39,30 @@ def read_rollouts(run_dir: Path) -> pd.DataFrame:
     return pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
 
 
-def wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
+def path_deviation(points: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray | None = None) -> np.ndarray:
+    """Distances [N] of points [N, 2] to one scene's logged path [F, 2] through its valid vertices (default: all):
+    the off-road metric's own distance."""
+    valid = np.ones(len(log_xy), bool) if log_valid is None else log_valid
+    return distance_to_polyline(torch.from_numpy(np.array(points, np.float64))[None],
+                                torch.from_numpy(np.array(log_xy, np.float64))[None],
+                                torch.from_numpy(np.array(valid, bool))[None])[0].numpy()
 
 
 def scene_trace(rows: pd.DataFrame) -> pd.DataFrame:
-    """One scene's frames (sorted by step) with the deviation from the logged path (m), the heading error
-    against the nearest logged pose (rad) and both speeds (m/s, backward differences)."""
+    """One scene's frames (sorted by step: ``step``, ``time_s``) with the deviation from the logged path (m), the
+    heading error against the nearest logged pose (rad) and both speeds (m/s, backward differences)."""
     rows = rows.sort_values("step")
-    sim = rows[["sim_x", "sim_y"]].to_numpy(np.float64, copy=True)
-    log = rows[["log_x", "log_y"]].to_numpy(np.float64, copy=True)
-    deviation = distance_to_polyline(torch.from_numpy(sim)[None], torch.from_numpy(log)[None],
-                                     torch.ones(1, len(log), dtype=torch.bool))[0].numpy()
+    sim = rows[["sim_x", "sim_y"]].to_numpy(np.float64)
+    log = rows[["log_x", "log_y"]].to_numpy(np.float64)
+    deviation = path_deviation(sim, log)
     nearest = np.linalg.norm(sim[:, None] - log[None], axis=-1).argmin(axis=1)
-    heading_error = wrap(rows["sim_yaw"].to_numpy() - rows["log_yaw"].to_numpy()[nearest])
+    heading_error = wrap_to_pi(rows["sim_yaw"].to_numpy() - rows["log_yaw"].to_numpy()[nearest])
     dt = np.diff(rows["time_s"].to_numpy(), prepend=np.nan)
     speed = {who: np.linalg.norm(np.diff(xy, axis=0, prepend=np.nan), axis=1) / dt
              for who, xy in (("sim", sim), ("log", log))}
-    return pd.DataFrame({"time_s": rows["time_s"].to_numpy(), "deviation_m": deviation,
-                         "heading_error_rad": heading_error, "sim_speed_mps": speed["sim"],
-                         "log_speed_mps": speed["log"]})
+    return pd.DataFrame({"step": rows["step"].to_numpy(), "time_s": rows["time_s"].to_numpy(),
+                         "deviation_m": deviation, "heading_error_rad": heading_error,
+                         "sim_speed_mps": speed["sim"], "log_speed_mps": speed["log"]})
 
 
 def scene_summary(trace: pd.DataFrame, corridor_m: float) -> dict[str, float]:
@@ -71,7 +77,10 @@ def scene_summary(trace: pd.DataFrame, corridor_m: float) -> dict[str, float]:
             "log_speed_mps": float(np.nanmean(trace["log_speed_mps"]))}
 
 
-def drift(runs: dict[str, Path], corridor_m: float = 2.0) -> tuple[pd.DataFrame, dict[tuple[str, str, int], pd.DataFrame]]:
+Traces = dict[tuple[str, str, int], pd.DataFrame]  # (run label, scene id, seed) -> scene_trace
+
+
+def drift(runs: dict[str, Path], corridor_m: float = 2.0) -> tuple[pd.DataFrame, Traces]:
     """The per-scene summary of every run (label, scene_id, seed, ...) and each scene's trace."""
     summaries, traces = [], {}
     for label, run_dir in runs.items():
@@ -96,7 +105,7 @@ def run_line(label: str, summary: pd.DataFrame) -> str:
     return f"{label}: {len(left)}/{len(rows)} scenes leave the corridor{where}{speeds}"
 
 
-def plot_drift(traces: dict[tuple[str, str, int], pd.DataFrame], path: Path, corridor_m: float) -> None:
+def plot_drift(traces: Traces, path: Path, corridor_m: float) -> None:
     """Deviation against time (clipped at 5 corridors), one panel per scene (first seed), one line per run; the
     corridor dashed."""
     scenes = sorted({(s, seed) for _, s, seed in traces})
@@ -133,10 +142,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for drift.csv and drift.png")
     parser.add_argument("--corridor", type=float, default=2.0, help="the off-road corridor (m, default 2)")
     args = parser.parse_args()
-    runs = {}
-    for spec in args.runs:
-        path, _, label = spec.partition("=")
-        runs[label or Path(path).name] = Path(path)
+    runs = labelled_runs(args.runs)
     with one_line_errors():
         summary, traces = drift(runs, args.corridor)
         write_text_atomic(args.out / "drift.csv", summary.to_csv(index=False, float_format="%.3f"))

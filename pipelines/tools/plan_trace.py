@@ -12,29 +12,17 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 import evaluate as ev
-from modules.metrics.closed_loop import distance_to_polyline
-from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.reactive import IDMConfig
 from pipelines.closed_loop.report import rollout_table
-from pipelines.closed_loop.scenes import load_scenes
-from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.config import compose_config
 from pipelines.errors import InputError, one_line_errors
 from pipelines.features import feature_config
 from pipelines.scene import frames_per_future_step
-from pipelines.tools.drift import scene_trace
+from pipelines.tools.drift import path_deviation, scene_trace
 
 AHEAD_S = (1.0, 3.0)
-
-
-def _deviation(points: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray) -> np.ndarray:
-    """Distances [N] of points [N, 2] to one scene's logged path (the off-road metric's distance)."""
-    return distance_to_polyline(torch.from_numpy(points.copy())[None], torch.from_numpy(log_xy.copy())[None],
-                                torch.from_numpy(log_valid.copy())[None])[0].numpy()
 
 
 def plan_trace(cfg: DictConfig, every_s: float = 1.0) -> pd.DataFrame:
@@ -46,12 +34,8 @@ def plan_trace(cfg: DictConfig, every_s: float = 1.0) -> pd.DataFrame:
     fc = feature_config(features, loaded.inputs, frames_per_future_step(features))
     frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
     logs = None if cfg.logs is None else [str(name) for name in cfg.logs]
-    scenes = load_scenes(Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split, fc.lane_points,
-                         fc.crosswalk_points, 0, None, cfg.num_scenes, logs)
-    sim = cfg.simulation
-    footprint = EgoFootprint(**sim.footprint)
-    simulator = Simulator(fc, SimulationConfig(frame_s, sim.replan_every, sim.reactive_agents, IDMConfig(**sim.idm),
-                                               footprint))
+    scenes = ev.simulation_scenes(cfg, fc, frame_s, Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split, logs)
+    simulator, _ = ev.make_simulator(cfg.simulation, fc, frame_s)
     policy = ev.make_policy(loaded.name, loaded.model, fabric, step_s, frame_s)
     every = max(1, round(every_s / frame_s))
     rows = []
@@ -60,8 +44,7 @@ def plan_trace(cfg: DictConfig, every_s: float = 1.0) -> pd.DataFrame:
         rollout = simulator.run(batch, policy, int(cfg.seeds[0]), keep_plans=True)
         table = rollout_table(rollout).to_pandas()
         for b, scene in enumerate(batch):
-            trace = scene_trace(table[table["scene_id"] == scene.scene_id]).set_index(
-                table.loc[table["scene_id"] == scene.scene_id, "step"].sort_values().to_numpy())
+            trace = scene_trace(table[table["scene_id"] == scene.scene_id]).set_index("step")
             log_xy, log_valid = rollout.log_pose[b, :, :2], rollout.log_valid[b]
             for t, plan in sorted(rollout.plans.items()):
                 if t % every or t not in trace.index or t >= scene.end - 1:
@@ -73,7 +56,8 @@ def plan_trace(cfg: DictConfig, every_s: float = 1.0) -> pd.DataFrame:
                     candidates["mode"] = plan.extras["modes"][b, plan.extras["mode_probs"][b].argmax(), :, :2]
                 for name, points in candidates.items():
                     for s, i in zip(AHEAD_S, ahead, strict=True):
-                        row[f"{name}_{s:g}s_deviation_m"] = float(_deviation(points[i: i + 1], log_xy, log_valid)[0])
+                        deviation = path_deviation(points[i: i + 1], log_xy, log_valid)[0]
+                        row[f"{name}_{s:g}s_deviation_m"] = float(deviation)
                 rows.append(row)
     return pd.DataFrame(rows)
 
