@@ -10,6 +10,7 @@ from torch.utils.data import DataLoader
 
 from modules.batch import SCENE_KEYS, InputSpec, random_batch, select_targets
 from modules.lightning_module import PhysVarMixModule
+from modules.physvarmix import PhysVarMixOutput
 from modules.summary import compose_model_config
 from modules.summary import main as summary_main
 
@@ -91,15 +92,22 @@ def frame_of(batch: dict[str, torch.Tensor], t: int) -> dict[str, torch.Tensor]:
     return {**{key: batch[key][:, t : t + 1] for key in SCENE_KEYS}, "ego_state0": batch["ego_state0"]}
 
 
-@pytest.mark.parametrize("interval", [1, 2])
-@pytest.mark.parametrize("padded", [0, 2])
-def test_incremental_inference_equals_full_recompute(interval: int, padded: int) -> None:
+def incremental_and_full(
+    interval: int, padded: int, dtype: torch.dtype
+) -> tuple[PhysVarMixOutput, PhysVarMixOutput]:
+    """The newest frame's output of a full-window pass and of frame-by-frame ``step`` calls (with the simulator's
+    frames between window frames), the model and inputs in ``dtype``."""
     module, spec = build(f"inputs.causal_interval={interval}")
-    model = module.model.eval()
+    model = module.model.eval().to(dtype)
+
+    def cast(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {key: value.to(dtype) if value.is_floating_point() else value for key, value in batch.items()}
+
     batch = batch_for(spec, size=2)
     batch["frame_mask"][:] = True
     batch["frame_mask"][:, :padded] = False  # the scene starts inside the window
-    between = batch_for(spec, size=2, seed=1)  # frames the simulator steps through between window frames
+    batch = cast(batch)
+    between = cast(batch_for(spec, size=2, seed=1))  # frames the simulator steps through between window frames
     with torch.no_grad():
         full = model(batch, torch.Generator().manual_seed(5))
         cache = model.new_cache(2, batch["ego"])
@@ -107,9 +115,29 @@ def test_incremental_inference_equals_full_recompute(interval: int, padded: int)
             for _ in range(interval - 1 if t > padded else 0):
                 model.step(frame_of(between, t), cache)
             incremental = model.step(frame_of(batch, t), cache, torch.Generator().manual_seed(5))
+    return incremental, full
+
+
+@pytest.mark.parametrize("interval", [1, 2])
+@pytest.mark.parametrize("padded", [0, 2])
+def test_incremental_inference_equals_full_recompute(interval: int, padded: int) -> None:
+    """Everything before the MPC agrees to float32 precision (measured: mixture means 7e-7, references 1e-6),
+    and in float64 the whole pass, smoothed trajectories included, agrees to rounding (measured 2e-15).
+
+    The float32 smoothed trajectories are not compared: the float32 Gauss-Newton solve is accurate to about 1e-3 m
+    against the float64 solve of the same reference (its roundoff, not its conditioning: in float64 a 1e-6 change of
+    the reference moves the solution by 3e-7), so a 1e-6 difference before it becomes up to 1.3e-3 m after it,
+    depending on the BLAS kernels and thread count (issue 27)."""
+    incremental, full = incremental_and_full(interval, padded, torch.float32)
     assert torch.allclose(incremental.mixture.mu, full.mixture.mu, atol=1e-5)
+    assert torch.allclose(incremental.mixture.sigma, full.mixture.sigma, atol=1e-5)
     assert torch.allclose(incremental.mixture.pi, full.mixture.pi, atol=1e-6)
-    assert torch.allclose(incremental.trajectories, full.trajectories, atol=1e-3)
+    assert torch.allclose(incremental.probs, full.probs, atol=1e-6)  # NMS kept the same candidates ...
+    assert torch.allclose(incremental.references, full.references, atol=1e-5)  # ... and after the sector
+    incremental, full = incremental_and_full(interval, padded, torch.float64)
+    assert full.trajectories.dtype == torch.float64
+    for name in ("references", "trajectories", "states"):
+        assert torch.allclose(getattr(incremental, name), getattr(full, name), rtol=0, atol=1e-9), name
 
 
 def test_eval_aggregation_mean_reads_the_training_context_at_inference() -> None:
