@@ -42,6 +42,7 @@ from pipelines.config import hydra_entry
 from pipelines.errors import InputError, one_line_errors
 from pipelines.features import feature_config
 from pipelines.open_loop import constant_velocity_predictor, log_replay_predictor, model_predictor, score_open_loop
+from pipelines.run_config import read_run_config, run_config_beside, run_dataset, run_seed
 from pipelines.scene import frames_per_future_step
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 
@@ -117,13 +118,17 @@ def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch
 
 def training_run(ckpt: str | None) -> dict:
     """The checkpoint's training run (train.py saves its config two levels up): its folder, seed, dataset and
-    Table 2 row, so that ``python -m pipelines.tables`` can group evaluation reports by ablation row."""
-    config = Path(ckpt).parent.parent / "config_resolved.yaml" if ckpt else None
+    Table 2 row, so that ``python -m pipelines.tables`` can group evaluation reports by ablation row. The saved
+    config is read as data (``pipelines.run_config``): nothing in it is resolved or instantiated."""
+    config = run_config_beside(ckpt) if ckpt else None
     if config is None or not config.is_file():
         return {}
-    train_cfg = OmegaConf.load(config)
-    return {"train_run": str(config.parent), "train_seed": train_cfg.get("seed"),
-            "train_dataset": OmegaConf.select(train_cfg, "dataset.name"), "ablation_row": train_cfg.get("ablation_row")}
+    train_cfg = read_run_config(config)
+    row = train_cfg.get("ablation_row")
+    if row is not None and not isinstance(row, str):
+        raise InputError(f"{config}: ablation_row must be a string, got {row!r}")
+    return {"train_run": str(config.parent), "train_seed": run_seed(train_cfg, config),
+            "train_dataset": run_dataset(train_cfg, config), "ablation_row": row}
 
 
 def check_arguments(cfg: DictConfig) -> None:

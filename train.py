@@ -27,6 +27,7 @@ from modules.lightning_module import read_checkpoint
 from pipelines.atomic import write_text_atomic
 from pipelines.config import CONF_DIR, hydra_entry
 from pipelines.errors import InputError, one_line_errors
+from pipelines.run_config import read_run_config
 
 # What a run folder's weights depend on: auto_resume continues a folder only if its config_resolved.yaml agrees
 # on these. Everything else may differ, so a run can be extended (trainer.max_steps), moved to other devices or
@@ -104,7 +105,7 @@ def _resume(cfg: DictConfig, run_dir: Path) -> Resume | None:
     candidates = [(_readable(p), p.stat().st_mtime) for p in own]
     newest = max(candidates, key=lambda c: (c[0].global_step, c[1]))[0]
     saved = run_dir / "config_resolved.yaml"
-    if saved.is_file() and (differences := config_differences(OmegaConf.load(saved), cfg)):
+    if saved.is_file() and (differences := config_differences(read_run_config(saved), cfg)):
         more = f" (and {len(differences) - 1} more)" if len(differences) > 1 else ""
         raise InputError(f"{run_dir} holds a run of another config, not resumed: {differences[0]}{more} "
                          f"({saved.name}); choose another run folder, or pass auto_resume=false to start afresh here")

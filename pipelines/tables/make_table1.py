@@ -19,11 +19,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from modules.lightning_module import read_checkpoint
 from pipelines.errors import InputError
+from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.tables import table1
 from pipelines.tables.write import write_table
 
@@ -33,11 +33,11 @@ SIZES = ("sample_cpu", "paper")
 
 def trained(run_dir: Path) -> bool:
     """Whether the run's last checkpoint reached its configured max_steps."""
-    ckpt, config = run_dir / "checkpoints" / "last.ckpt", run_dir / "config_resolved.yaml"
+    ckpt, config = run_dir / "checkpoints" / "last.ckpt", run_dir / RUN_CONFIG
     if not (ckpt.is_file() and config.is_file()):
         return False
     try:
-        return read_checkpoint(ckpt)["global_step"] >= OmegaConf.load(config).trainer.max_steps
+        return read_checkpoint(ckpt)["global_step"] >= run_max_steps(read_run_config(config), config)
     except InputError:  # a truncated checkpoint: train.py says what to do with it
         return False
 

@@ -18,9 +18,8 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from pipelines.config import CONF_DIR
+from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.tables.cells import METRICS, cell, latex_text, metric_cells, reports
 
 
@@ -80,8 +79,8 @@ def paper_size_params(experiment: str) -> int:
 
 def training_steps(report: dict) -> int | None:
     """The max_steps of the report's training run (its ``config_resolved.yaml``), None if the run is gone."""
-    config = Path(report["train_run"]) / "config_resolved.yaml"
-    return OmegaConf.load(config).trainer.max_steps if config.is_file() else None
+    config = Path(report["train_run"]) / RUN_CONFIG
+    return run_max_steps(read_run_config(config), config) if config.is_file() else None
 
 
 def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = True) -> list[dict]:

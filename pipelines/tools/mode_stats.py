@@ -12,13 +12,30 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from hydra.utils import instantiate
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
+from datamodules.shard_datamodule import ShardDataModule
 from modules.lightning_module import load_checkpoint
 from modules.metrics.open_loop import OpenLoopMetrics
 from pipelines.errors import InputError, one_line_errors
 from pipelines.open_loop import constant_velocity_predictor
+from pipelines.run_config import read_run_config, run_config_beside
+
+
+def validation_datamodule(cfg: DictConfig, config: Path) -> ShardDataModule:
+    """The run's shard datamodule, built here from the saved section's plain values: the section's ``_target_`` is
+    checked against the one class it may name, never imported or called."""
+    if not OmegaConf.is_dict(cfg.get("datamodule")):
+        raise InputError(f"{config}: the run's config has no datamodule section")
+    section = OmegaConf.to_container(cfg.datamodule)
+    target = section.pop("_target_", None)
+    expected = f"{ShardDataModule.__module__}.{ShardDataModule.__qualname__}"
+    if target != expected:
+        raise InputError(f"{config}: datamodule._target_ must be {expected}, got {target!r}")
+    try:
+        return ShardDataModule(**section)
+    except (TypeError, KeyError) as err:
+        raise InputError(f"{config}: the datamodule section does not fit {expected} ({err})") from None
 
 
 @torch.no_grad()
@@ -26,11 +43,11 @@ def mode_stats(ckpt: Path, batches: int) -> dict[str, object]:
     """The statistics over the first ``batches`` validation batches of the checkpoint's training run."""
     if not ckpt.is_file():
         raise InputError(f"checkpoint not found: {ckpt}")
-    config = ckpt.parent.parent / "config_resolved.yaml"
+    config = run_config_beside(ckpt)
     if not config.is_file():
         raise InputError(f"{config}: the checkpoint's training config is missing (train.py writes it)")
-    cfg = OmegaConf.load(config)
-    datamodule = instantiate(cfg.datamodule, _convert_="all")
+    cfg = read_run_config(config)
+    datamodule = validation_datamodule(cfg, config)
     module = load_checkpoint(ckpt)
     if module.policy != "physvarmix":
         raise InputError(f"{ckpt}: a {module.policy} checkpoint has no mixture to describe (PhysVarMix's only)")
