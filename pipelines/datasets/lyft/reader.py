@@ -39,6 +39,29 @@ def read_world_to_ecef(meta_path: Path) -> np.ndarray:
     return matrix
 
 
+BLOSC_HEADER_BYTES = 16  # c-blosc 1: version, versionlz, flags, typesize, then nbytes, blocksize, cbytes (uint32 LE)
+
+
+class _CheckedBloscStore(zarr.storage.DirectoryStore):
+    """A directory store that refuses a Blosc chunk whose length is not the one its header states.
+
+    c-blosc trusts the header: decompressing a truncated chunk reads past the buffer and can crash the process
+    (a segfault, seen on a chunk cut to 100 bytes) instead of raising, so a damaged release would take the whole
+    conversion down rather than lose the scenes touching the chunk. Metadata keys (``.zarray``, ...) pass."""
+
+    def __getitem__(self, key: str) -> bytes:
+        value = super().__getitem__(key)
+        if key.rsplit("/", 1)[-1].startswith("."):
+            return value
+        if len(value) < BLOSC_HEADER_BYTES:
+            raise ValueError(f"chunk {key}: {len(value)} bytes, shorter than a Blosc header")
+        stated = int.from_bytes(value[12:16], "little")
+        if stated != len(value):
+            raise ValueError(f"chunk {key}: {len(value)} bytes where its Blosc header says {stated} (truncated "
+                             "or corrupt)")
+        return value
+
+
 @dataclass
 class LyftZarr:
     """An opened zarr with its dtypes checked against l5kit's."""
@@ -52,7 +75,7 @@ class LyftZarr:
         if not path.is_dir():
             raise ValueError(f"{path}: no such zarr directory")
         try:
-            group = zarr.open_group(str(path), mode="r")
+            group = zarr.open_group(_CheckedBloscStore(str(path)), mode="r")
         except Exception as err:  # zarr raises several types for a broken store
             raise ValueError(f"{path}: not a zarr group ({type(err).__name__})") from None
         for name, dtype in schema.DTYPES.items():
@@ -60,6 +83,9 @@ class LyftZarr:
                 raise ValueError(f"{path}: missing array '{name}'")
             if group[name].dtype != dtype:
                 raise ValueError(f"{path}: array '{name}' has dtype {group[name].dtype}, expected l5kit's {dtype}")
+            codec = getattr(group[name].compressor, "codec_id", None)
+            if codec != "blosc":  # the chunk check above reads Blosc headers; l5kit's zarrs are all Blosc
+                raise ValueError(f"{path}: array '{name}' is compressed with {codec!r}, expected l5kit's blosc")
         return cls(path, group)
 
     def blocks(self) -> list[tuple[int, int]]:
