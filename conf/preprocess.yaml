@@ -14,6 +14,9 @@ num_shards: 1
 # at the first. Either way a split lost whole (no frames: nothing of it planned or read) exits 1
 # (docs/failure-modes.md).
 on_error: skip
+# A rerun skips a unit whose parts are those it wrote: their sizes are always checked against the manifest's
+# digests; verify=true re-hashes them too (sha256, reads every part). A part that differs is converted again.
+verify: false
 progress: true
 
 hydra:

@@ -32,7 +32,7 @@ from pipelines.preprocess.shards import (
     scene_tables,
     write_parquet,
 )
-from pipelines.preprocess.units import UnitResult, content_hash
+from pipelines.preprocess.units import UnitResult, content_hash, part_digest
 
 log = logging.getLogger("preprocess")
 
@@ -111,6 +111,7 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
         if name in tables:
             write_parquet(tables[name], part_path(out_dir, unit, name))
             result.rows[name] = tables[name].num_rows
+            result.digests[name] = part_digest(part_path(out_dir, unit, name))
         else:  # nothing converted this time: a part left by an earlier conversion of the unit must go
             remove_path(part_path(out_dir, unit, name))
     path = record_path(out_dir, unit.key)
@@ -119,13 +120,23 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
     return result
 
 
-def _done(out: Path, unit: Unit, fingerprint: str) -> UnitResult | None:
+def _done(out: Path, unit: Unit, fingerprint: str, verify: bool) -> UnitResult | None:
+    """The unit's record if its parts are still what it converted (else None: convert it again). Sizes are
+    always checked against the record's digests, the sha256 too with ``verify``; a record without digests
+    (written before parts carried them) is never trusted, so a truncated or overwritten part is repaired."""
     path = record_path(out, unit.key)
     if not path.is_file():
         return None
     result = UnitResult.from_json(path.read_text())
-    if result.fingerprint != fingerprint or not all(part_path(out, unit, t).is_file() for t in result.rows):
-        return None  # a changed source or configuration, or a part removed since: convert it again
+    if result.fingerprint != fingerprint:
+        return None  # a changed source or configuration
+    for table in result.rows:
+        part, expected = part_path(out, unit, table), result.digests.get(table)
+        if expected is None or not part.is_file():
+            return None
+        if part.stat().st_size != expected["size"] or (verify and part_digest(part) != expected):
+            log.warning("%s: not the part its conversion wrote (size or sha256 differs): converting it again", part)
+            return None
     return result
 
 
@@ -154,7 +165,7 @@ def run(cfg: DictConfig) -> int:
     pending = []
     for unit in mine:
         fingerprint = f"{unit.fingerprint}:{chash}"
-        done = _done(out, unit, fingerprint)
+        done = _done(out, unit, fingerprint, bool(cfg.get("verify", False)))
         if done is None:
             pending.append((unit, fingerprint))
         else:
@@ -259,6 +270,7 @@ def write_manifests(out: Path, dataset: DatasetAdapter, units: list[Unit], probl
             "frames": frames,
             "rows": {t: sum(r.rows.get(t, 0) for r in records) for t in tables_of(split)},
             "parts": parts,
+            "digests": {f"{table}/{part_file(r.key)}": digest for r in records for table, digest in r.digests.items()},
             "skipped": skipped,
         }
         # a unit whose record is current is not being converted anywhere: its unlisted parts can go too

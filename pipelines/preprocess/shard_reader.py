@@ -8,6 +8,7 @@ the folders: every reader of the shards goes through it.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from collections.abc import Iterator, Sequence
@@ -29,11 +30,35 @@ def _points(column, width: int) -> np.ndarray:
     return flat.reshape(-1, width // 2, 2) if len(flat) else np.zeros((0, width // 2, 2))
 
 
+def read_checked(split_dir: Path, table: str, name: str, digests: dict[str, dict]) -> pa.Table:
+    """One part file, checked: its size and sha256 against the manifest's ``digests`` (where it records them) and
+    every page's CRC32 as Parquet reads it. Parquet alone reads a part with 200 bytes overwritten as data (values
+    like 3e107), and a truncated one fails with a bare ArrowInvalid: either is one InputError naming the file."""
+    path = Path(split_dir) / table / name
+    fix = "rerun `make preprocess`, which converts it again"
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise InputError(f"{path}: cannot read the part ({err.strerror or err}); {fix}") from None
+    expected = digests.get(f"{table}/{name}")
+    if expected is not None and len(data) != expected["size"]:
+        raise InputError(f"{path}: {len(data)} bytes where the manifest records {expected['size']} (truncated or "
+                         f"replaced); {fix}")
+    if expected is not None and hashlib.sha256(data).hexdigest() != expected["sha256"]:
+        raise InputError(f"{path}: its sha256 is not the manifest's (the file changed after conversion); {fix}")
+    try:
+        return pq.read_table(pa.BufferReader(data), page_checksum_verification=True)
+    except (pa.ArrowException, OSError) as err:
+        reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+        raise InputError(f"{path}: not a readable Parquet part ({type(err).__name__}: {reason}); {fix}") from None
+
+
 def load_maps(dataset_dir: Path, lane_points: int, crosswalk_points: int) -> dict[str, MapArrays]:
     """Every map of a converted dataset (``<dataset_dir>/maps``, the parts its manifest lists), keyed by map id."""
     maps_dir = Path(dataset_dir) / "maps"
     names = part_names(maps_dir, MAP_TABLES)
-    lanes, crosswalks = (pa.concat_tables([SCHEMAS[t].empty_table()] + [pq.read_table(maps_dir / t / n)
+    digests = read_manifest(maps_dir).get("digests", {})
+    lanes, crosswalks = (pa.concat_tables([SCHEMAS[t].empty_table()] + [read_checked(maps_dir, t, n, digests)
                                                                         for n in names]) for t in MAP_TABLES)
     out = {}
     lane_maps = lanes.column("map_id").to_numpy(zero_copy_only=False)
@@ -92,7 +117,8 @@ def part_names(split_dir: Path, tables: Sequence[str] = SCENE_TABLES) -> list[st
 def read_part(split_dir: Path, name: str, maps: dict[str, MapArrays],
               margin_m: float = 80.0) -> Iterator[tuple[str, str, SceneArrays]]:
     """(scene id, map id, scene) for the scenes of one part file, indexed for sample building."""
-    tables = {t: pq.read_table(split_dir / t / name) for t in ("scenes", "frames", "agents", "traffic_lights")}
+    digests = read_manifest(split_dir).get("digests", {})
+    tables = {t: read_checked(split_dir, t, name, digests) for t in ("scenes", "frames", "agents", "traffic_lights")}
     scenes = tables["scenes"].to_pydict()
     cols = {t: {c: tables[t].column(c).to_numpy(zero_copy_only=False) for c in tables[t].column_names}
             for t in ("frames", "agents", "traffic_lights")}

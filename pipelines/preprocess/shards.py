@@ -125,4 +125,5 @@ def write_parquet(table: pa.Table, path: Path) -> None:
     """Write under a temporary name in the same folder, then rename: no partial file ever looks finished."""
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", compression_level=9, row_group_size=ROW_GROUP_ROWS,
-                       use_dictionary=["scene_id", "map_id", "source", "lane_id"], write_statistics=True)
+                       use_dictionary=["scene_id", "map_id", "source", "lane_id"], write_statistics=True,
+                       write_page_checksum=True)  # CRC32 per page: readers verify it (shard_reader)

@@ -17,6 +17,7 @@ class UnitResult:
     frames: int = 0
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (input id, one-line reason)
     fingerprint: str = ""  # the unit's source fingerprint and config hash when it was converted
+    digests: dict[str, dict] = field(default_factory=dict)  # table -> the part's {"size", "sha256"} as written
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True, indent=1)
@@ -26,6 +27,12 @@ class UnitResult:
         data = json.loads(text)
         data["skipped"] = [tuple(x) for x in data["skipped"]]
         return cls(**data)
+
+
+def part_digest(path: Path) -> dict:
+    """Size and sha256 of a written part file: the manifest records them, readers and reruns check them."""
+    data = Path(path).read_bytes()
+    return {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
 def content_hash(path: Path) -> dict:
