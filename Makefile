@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 .PHONY: help install sample preprocess train evaluate demo test bench lint clean ring-road ablations table1 gpu-wheels \
-	gpu-check
+	gpu-check benchmark-data
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -34,6 +34,10 @@ SHARDS := data/shards/lyft/train/manifest.json
 
 $(SHARDS): | $(SAMPLE)
 	$(PY) -m pipelines.preprocess
+
+benchmark-data: $(STAMP) | $(SHARDS) ## the benchmark splits beside the sample (Lyft test.zarr 500 scenes, nuPlan splits/test 60 logs x 5), converted
+	$(PY) -m pipelines.sample.benchmark
+	$(PY) -m pipelines.preprocess 'dataset.splits=[test]'
 
 # What make train trains on each sample (docs/learning.md); TRAIN="" trains the default (paper-size) config.
 TRAIN ?= experiment=sample_cpu

@@ -235,10 +235,17 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     simulator, footprint = make_simulator(sim_cfg, fc, frame_s)
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
     policy = make_policy(meta["policy"], model, fabric, step_s, frame_s)
+    meta = {**meta, "deterministic": policy.deterministic, "simulated_seeds": simulated_seeds(cfg, policy)}
     run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
-    references = {name: summarise(_simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s),
-                                            mine, scorer_args, fabric.device, keep_first=False).per_seed)
-                  for name in REFERENCES if name != meta["policy"]}
+    reference_runs = {name: _simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s), mine,
+                                      scorer_args, fabric.device, keep_first=False)
+                      for name in REFERENCES if name != meta["policy"]}
+    references = {name: summarise(r.per_seed) for name, r in reference_runs.items()}
+    reference_rows = [{"policy": name, **row} for name, r in reference_runs.items() for row in r.rows]
+    if world > 1:  # every rank scored its own scenes; rank 0 writes them all
+        reference_parts = [None] * world
+        torch.distributed.all_gather_object(reference_parts, reference_rows)
+        reference_rows = [row for part in reference_parts for row in part]
     write_rollouts(run.tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
     gathered = [run.rows]
     if world > 1:
@@ -252,9 +259,16 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
         per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])
         figures = _render(run_dir, cfg, run.kept, footprint)
         summary = summarise(run.per_seed)
-        write_report(run_dir, summary, meta, per_scene, figures, references)
+        reference_per_scene = pd.DataFrame(reference_rows).sort_values(["policy", "seed", "scene_id"])
+        write_report(run_dir, summary, meta, per_scene, figures, references, reference_per_scene)
         if cfg.wandb.enabled:
             _log_wandb(cfg, run_dir, summary, figures)
+
+
+def simulated_seeds(cfg: DictConfig, policy: Policy) -> list[int]:
+    """The evaluation seeds a policy is simulated with: all of ``seeds``, or the first for a deterministic one."""
+    seeds = [int(s) for s in cfg.seeds]
+    return seeds[:1] if policy.deterministic else seeds
 
 
 @dataclass
@@ -273,12 +287,14 @@ class RankRun:
 
 def _simulate(cfg: DictConfig, simulator: Simulator, policy: Policy, scenes: list, scorer_args: tuple,
               device: torch.device, keep_first: bool) -> RankRun:
-    """Every seed over this rank's scenes, in batches of ``batch_scenes``."""
+    """Every seed over this rank's scenes, in batches of ``batch_scenes``; the first seed only for a deterministic
+    policy (``simulated_seeds``), whose other seeds would repeat its rollouts."""
+    seeds = simulated_seeds(cfg, policy)
     batches = [scenes[i: i + cfg.batch_scenes] for i in range(0, len(scenes), cfg.batch_scenes)]
-    total = len(cfg.seeds) * sum(max(s.end for s in b) - 1 for b in batches)
+    total = len(seeds) * sum(max(s.end for s in b) - 1 for b in batches)
     bar = tqdm(total=total, desc=f"closed loop ({cfg.dataset.name})", unit="step", disable=not keep_first)
     run = RankRun()
-    for seed in cfg.seeds:
+    for seed in seeds:
         scorer = RolloutScorer(*scorer_args, **cfg.simulation.metrics).to(device)
         for i, batch in enumerate(batches):
             keep = keep_first and run.kept is None and i == 0

@@ -1,4 +1,5 @@
-# python evaluate.py ckpt=PATH [mode=closed_loop|open_loop] [dataset=lyft|nuplan] [split=...] [num_scenes=N]
+# python evaluate.py ckpt=PATH [mode=closed_loop|open_loop] [dataset=lyft|nuplan] [eval_split=val|benchmark]
+#                    [split=...] [num_scenes=N]
 #                    [seeds=[0,1,2]] [policy=log_replay|constant_velocity] [trainer=cpu|ddp_cpu|gpu|ddp_4gpu]
 defaults:
   - dataset: lyft
@@ -8,6 +9,7 @@ defaults:
   - simulation: ${dataset}   # conf/simulation/<dataset>.yaml: horizon, footprint, off-road definition
   - trainer: cpu             # only accelerator, devices, num_nodes, precision are read: DDP splits scenes over ranks
   - paths: default
+  - eval_split: val          # val (the 10-scene validation split) | benchmark (make benchmark-data's test split)
   - _self_
 
 task_name: evaluate
@@ -15,8 +17,6 @@ mode: closed_loop            # closed_loop (the simulator) | open_loop (the vali
 ckpt: null                   # a checkpoint of train.py: PhysVarMix's or a baseline's (it records which)
 policy: null                 # null: the checkpoint's model (physvarmix, bc_perturb, ccil, vector_chauffeur, urban_driver;
                              # naming it checks the checkpoint holds that model) | log_replay (the oracle) | constant_velocity (a baseline)
-split: ${dataset.val_split}
-logs: ${dataset.log_splits.val}   # only the scenes of these logs (nuPlan's held-out logs); null: every scene
 num_scenes: null             # the first N scenes by id (null: all)
 seeds: [0]                   # the policy's sampling seeds; the report gives mean ± std over them
 batch_scenes: 16             # scenes simulated together

@@ -8,6 +8,7 @@ meta_path: ${.root}/meta.json
 allow_missing_map: false  # true: convert with empty map polylines (and a warning) when the map is absent
 train_split: train        # the splits training reads from the shards
 val_split: validate
+test_split: test          # the benchmark split (make benchmark-data): scenes/test.zarr
 log_splits:               # Lyft's splits are its release's zarr files: no log lists (every scene of a split)
   train: null
   val: null

@@ -19,3 +19,5 @@ metrics:
   l5kit_m: 4.0            # l5kit's validator: nearest logged ego position over the first 80 % of frames
   drivable_m: 0.3         # nuPlan's drivable_area_compliance (unused without a drivable area)
   discomfort_mps2: 3.0    # |acceleration| threshold per frame
+  l5kit_horizon_frames: null  # l5kit's accounting (collision_l5kit_*, l5kit_failed) on the first N evaluated frames;
+                              # 50 = l5kit's closed-loop notebooks (5 s at 10 Hz), null = the whole scene

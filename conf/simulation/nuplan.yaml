@@ -19,3 +19,5 @@ metrics:
   l5kit_m: 4.0
   drivable_m: 0.3
   discomfort_mps2: 3.0
+  l5kit_horizon_frames: null  # l5kit's accounting (collision_l5kit_*, l5kit_failed) on the first N evaluated frames;
+                              # 50 = l5kit's closed-loop notebooks (5 s at 10 Hz), null = the whole scene

@@ -38,7 +38,10 @@ from pipelines.closed_loop.scenes import EvalScene
 
 class ModelPolicy:
     """What the policies of trained models share: the model in eval mode on ``device``, run under ``autocast``
-    (evaluate.py: the Fabric's, so bf16-mixed evaluates in bf16), fed the step's arrays as tensors."""
+    (evaluate.py: the Fabric's, so bf16-mixed evaluates in bf16), fed the step's arrays as tensors. In eval mode a
+    baseline samples nothing (ego dropout and the latent noise are training's), so its plans ignore the seed."""
+
+    deterministic = True
 
     def __init__(self, model: nn.Module, step_s: float, device: str | torch.device = "cpu",
                  autocast: Callable[[], AbstractContextManager] = nullcontext) -> None:
@@ -58,6 +61,13 @@ class PhysVarMixPolicy(ModelPolicy):
     the most probable trajectory (index 0), MPC-smoothed when the model's MPC is on."""
 
     model: PhysVarMix
+
+    @property
+    def deterministic(self) -> bool:
+        """The executed trajectory is NMS's first pick: the top mode's mean with ``nms.mean_first`` (or without
+        NMS, the means sorted by weight), a random draw around it otherwise (the paper's setting)."""
+        sampler = self.model.sampler
+        return not sampler.enabled or sampler.mean_first
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
         self.cache = self.model.new_cache(len(scenes), self.like)
@@ -80,6 +90,7 @@ class CCILPolicy(PhysVarMixPolicy):
     LQR-smoothed trajectory with the LQR's velocities and accelerations (``output_plan``)."""
 
     model: CCIL
+    deterministic = True  # one trajectory, no sampler
 
 
 class BCPerturbPolicy(ModelPolicy):
@@ -195,6 +206,8 @@ def plan_from_output(out: PhysVarMixOutput, origin: np.ndarray, heading: np.ndar
 class LogReplayPolicy:
     """The oracle: the logged ego poses of the next frames (``frame_s`` apart)."""
 
+    deterministic = True
+
     def __init__(self, frame_s: float, horizon_frames: int = 30) -> None:
         self.frame_s, self.horizon = frame_s, horizon_frames
 
@@ -213,6 +226,8 @@ class LogReplayPolicy:
 
 class ConstantVelocityPolicy:
     """Straight ahead at the current speed along the current heading."""
+
+    deterministic = True
 
     def __init__(self, step_s: float, steps: int = 15) -> None:
         self.step_s, self.steps = step_s, steps

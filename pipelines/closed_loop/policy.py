@@ -30,6 +30,10 @@ class Plan:
 
 
 class Policy(Protocol):
+    # True when the executed plans do not depend on reset's seed (no sampling reaches them): evaluate.py then
+    # simulates one seed, since more would repeat the same rollouts.
+    deterministic: bool
+
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
         """Start a batch of scenes; ``seed`` seeds any sampling."""
         ...

@@ -1,12 +1,13 @@
-"""What an evaluation writes: report.json (means and std over seeds, and the reference policies' on the same
-scenes and seeds), report.md (rows in Table 1's columns, the model's beside the references, the secondary
-metrics, figures), per_scene.csv, and the rollouts as a Parquet table. Open-loop reports have the open-loop
-columns instead."""
+"""What an evaluation writes: report.json (means and std over seeds, scene-level counts and intervals, and the
+reference policies' on the same scenes and seeds), report.md (rows in Table 1's columns, the model's beside the
+references, the secondary metrics, figures), per_scene.csv, per_scene_references.csv, and the rollouts as a
+Parquet table. Open-loop reports have the open-loop columns instead."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -14,7 +15,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipelines.atomic import atomic_path, write_text_atomic
-from pipelines.closed_loop.simulator import Rollout
+from pipelines.statistics import bootstrap_interval, wilson_interval
+
+if TYPE_CHECKING:  # the tables and the compare command read reports without the simulator (and torch)
+    from pipelines.closed_loop.simulator import Rollout
 
 TABLE1 = (("collision_pct", "Collision %"), ("offroad_pct", "Off-road %"), ("discomfort_pct", "Discomfort %"),
           ("l2_m", "L2 m"))
@@ -22,7 +26,19 @@ OPEN_LOOP = (("ade_m", "ADE m"), ("fde_m", "FDE m"), ("min_ade_m", "minADE m"), 
              ("miss_rate", "Miss rate"))
 SECONDARY = (("offroad_lateral_pct", "Off-road, 2 m lateral %"), ("offroad_l5kit_pct", "Off-road, l5kit 4 m %"),
              ("offroad_drivable_pct", "Off-road, drivable area 0.3 m %"),
-             ("comfort_violation_pct", "Not ego_is_comfortable (nuPlan) %"))
+             ("comfort_violation_pct", "Not ego_is_comfortable (nuPlan) %"),
+             ("collision_l5kit_front_pct", "l5kit collision front %"), ("collision_l5kit_rear_pct", "l5kit rear %"),
+             ("collision_l5kit_side_pct", "l5kit side %"), ("l5kit_failed_pct", "l5kit failed (any validator) %"))
+# per_scene.csv's metric columns: per-scene means over the scene's frames, and 0/1 per scene (failed or not) for
+# every other rate the report lists.
+MEAN_COLUMNS = ("l2", "discomfort")
+RATE_COLUMNS = tuple(key.removesuffix("_pct") for key, _ in TABLE1 + SECONDARY
+                     if key.endswith("_pct") and key.removesuffix("_pct") not in MEAN_COLUMNS)
+
+
+def report_key(column: str) -> str:
+    """The report.json key of a per_scene.csv column."""
+    return "l2_m" if column == "l2" else f"{column}_pct"
 
 
 def summarise(per_seed: list[dict[str, float]]) -> dict[str, float]:
@@ -33,6 +49,52 @@ def summarise(per_seed: list[dict[str, float]]) -> dict[str, float]:
         out[name] = float(values.mean())
         out[f"{name}_std"] = float(values.std(ddof=1)) if len(values) > 1 else 0.0
     return out
+
+
+def distinct_seed_rows(per_scene: pd.DataFrame) -> pd.DataFrame:
+    """The rows of ``per_scene``, or the first seed's alone when every other seed repeats them value for value:
+    a deterministic policy replays one rollout per seed, and counting the copies as more scenes would narrow
+    every interval by the square root of the number of seeds."""
+    values = [c for c in per_scene.select_dtypes("number").columns if c != "seed"]
+    by_seed = [rows.sort_values("scene_id") for _, rows in per_scene.groupby("seed", sort=True)]
+    first = by_seed[0]
+    for other in by_seed[1:]:
+        if other["scene_id"].tolist() != first["scene_id"].tolist() or not np.array_equal(
+                other[values].to_numpy(float), first[values].to_numpy(float), equal_nan=True):
+            return per_scene
+    return first
+
+
+def _finite_or_none(pair: tuple[float, float]) -> list[float | None]:
+    return [float(v) if np.isfinite(v) else None for v in pair]
+
+
+def pooled_intervals(rows: pd.DataFrame) -> dict:
+    """Scene-level uncertainty of per-scene rows taken as they are, each row one scene: for each rate
+    ``<key>_failed``, ``<key>_scenes`` and its Wilson 95 % interval ``<key>_ci`` (percent); for L2 and discomfort
+    the mean of the per-scene values ``<key>_scene_mean`` (the report's own value pools frames), ``<key>_scenes``
+    and its bootstrap 95 % interval over scenes ``<key>_ci``."""
+    out: dict = {}
+    for column in RATE_COLUMNS:
+        if column in rows:
+            key, outcomes = report_key(column), rows[column].dropna()
+            failed, scenes = int(outcomes.sum()), len(outcomes)
+            out[f"{key}_failed"], out[f"{key}_scenes"] = failed, scenes
+            out[f"{key}_ci"] = _finite_or_none(wilson_interval(failed, scenes))
+    for column in MEAN_COLUMNS:
+        if column in rows:
+            key, values = report_key(column), rows[column].dropna().to_numpy(float)
+            out[f"{key}_scene_mean"] = float(values.mean()) if len(values) else None
+            out[f"{key}_scenes"] = len(values)
+            out[f"{key}_ci"] = _finite_or_none(bootstrap_interval(values))
+    return out
+
+
+def scene_intervals(per_scene: pd.DataFrame) -> dict:
+    """A run's ``pooled_intervals`` over the rows of its seeds (``distinct_seed_rows``), and
+    ``scene_interval_seeds``, the seeds whose rows were pooled."""
+    rows = distinct_seed_rows(per_scene)
+    return {"scene_interval_seeds": sorted(int(s) for s in rows["seed"].unique()), **pooled_intervals(rows)}
 
 
 def rollout_table(rollout: Rollout) -> pa.Table:
@@ -55,8 +117,38 @@ def write_rollouts(tables: list[pa.Table], path: Path) -> None:
         pq.write_table(pa.concat_tables(tables), tmp, compression="zstd")
 
 
-def _cell(summary: dict[str, float], name: str) -> str:
-    return f"{summary[name]:.2f} ± {summary[name + '_std']:.2f}" if name in summary else "–"
+def _interval(ci: list[float | None], digits: int) -> str:
+    return "–" if None in ci else f"{ci[0]:.{digits}f}-{ci[1]:.{digits}f}"
+
+
+def _cell(summary: dict, name: str) -> str:
+    """Mean ± std over seeds and, where the report has them, the scene counts and interval beside it."""
+    if name not in summary:
+        return "–"
+    text = f"{summary[name]:.2f} ± {summary[name + '_std']:.2f}"
+    if f"{name}_failed" in summary:
+        counts = f"{summary[name + '_failed']}/{summary[name + '_scenes']}"
+        text += f" ({counts}, 95 % CI {_interval(summary[name + '_ci'], 1)})"
+    elif f"{name}_ci" in summary:
+        mean = summary[f"{name}_scene_mean"]
+        mean_text = "–" if mean is None else f"{mean:.2f}"
+        text += f" (scene mean {mean_text}, 95 % CI {_interval(summary[name + '_ci'], 2)})"
+    return text
+
+
+def _uncertainty_note(summary: dict) -> list[str]:
+    """What the ± and the brackets of a closed-loop report's cells are, and which seeds' rows the brackets pool."""
+    if "scene_interval_seeds" not in summary:
+        return []
+    pooled = summary["scene_interval_seeds"]
+    if len(pooled) > 1:
+        rows = f"per_scene.csv's rows of seeds {', '.join(map(str, pooled))} pooled, so N counts scene x seed rows"
+    else:
+        rows = (f"one row of per_scene.csv per scene (seed {pooled[0]}; seeds that repeat its rollout exactly are "
+                "not counted again)")
+    return ["± is the standard deviation over evaluation seeds. In brackets, over scenes: for rates the failed "
+            "scenes / scenes and the Wilson 95 % interval, for L2 and discomfort the mean of the per-scene values "
+            f"(the cell's value pools frames) and its bootstrap 95 % interval; {rows}.", ""]
 
 
 def _rows(summary: dict[str, float], meta: dict, references: dict[str, dict[str, float]],
@@ -75,7 +167,11 @@ def markdown(summary: dict[str, float], meta: dict, figures: list[str],
              references: dict[str, dict[str, float]]) -> str:
     """Table 1's columns for this run beside the references, the secondary metrics, the timing and the figures;
     an open-loop run gets the open-loop columns."""
-    seeds = f"{len(meta['seeds'])} seeds ({', '.join(map(str, meta['seeds']))}); mean ± std over seeds"
+    seeds = f"{len(meta['seeds'])} seeds ({', '.join(map(str, meta['seeds']))}); mean ± std over evaluation seeds"
+    simulated = meta.get("simulated_seeds", meta["seeds"])
+    if len(simulated) < len(meta["seeds"]):
+        seeds = (f"seed {simulated[0]} only: the policy is deterministic (its plans ignore the seed), so the "
+                 f"requested seeds ({', '.join(map(str, meta['seeds']))}) would repeat one rollout")
     warnings = [f"> **Warning:** {w}." for w in meta.get("warnings", [])]
     warnings += [""] if warnings else []
     if meta.get("mode") == "open_loop":
@@ -85,7 +181,7 @@ def markdown(summary: dict[str, float], meta: dict, figures: list[str],
         return "\n".join(lines) + "\n"
     lines = [f"# Closed-loop evaluation: {meta['policy']} on {meta['dataset']} / {meta['split']}", "", *warnings,
              f"{meta['num_scenes']} scenes x {seeds}. Checkpoint: `{meta['ckpt']}`.", "",
-             *_rows(summary, meta, references, TABLE1), "",
+             *_rows(summary, meta, references, TABLE1), "", *_uncertainty_note(summary),
              "| " + " | ".join(label for k, label in SECONDARY if k in summary) + " |",
              "|" + "---|" * sum(k in summary for k, _ in SECONDARY),
              "| " + " | ".join(_cell(summary, k) for k, _ in SECONDARY if k in summary) + " |", "",
@@ -107,13 +203,25 @@ def summary_line(report: dict) -> str:
     return line
 
 
+def _write_csv(table: pd.DataFrame, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        table.to_csv(tmp, index=False, float_format="%.4f")
+
+
 def write_report(run_dir: Path, summary: dict[str, float], meta: dict, per_scene: pd.DataFrame | None,
-                 figures: list[str], references: dict[str, dict[str, float]] | None = None) -> None:
-    """report.json holds the reference policies' summaries under ``references``."""
-    references = references or {}
+                 figures: list[str], references: dict[str, dict[str, float]] | None = None,
+                 reference_per_scene: pd.DataFrame | None = None) -> None:
+    """report.json holds the reference policies' summaries under ``references``. With ``per_scene`` (and the
+    references' rows, ``reference_per_scene`` with a ``policy`` column), the run's and each reference's summary
+    gain their scene-level counts and intervals (``scene_intervals``) and the rows are written beside."""
+    references = dict(references or {})
+    if per_scene is not None:
+        summary = {**summary, **scene_intervals(per_scene)}
+        _write_csv(per_scene, run_dir / "per_scene.csv")
+    if reference_per_scene is not None:
+        for name, rows in reference_per_scene.groupby("policy"):
+            references[name] = {**references[name], **scene_intervals(rows.drop(columns="policy"))}
+        _write_csv(reference_per_scene, run_dir / "per_scene_references.csv")
     report = {**summary, **meta, "references": references}
     write_text_atomic(run_dir / "report.json", json.dumps(report, indent=1, sort_keys=True) + "\n")
     write_text_atomic(run_dir / "report.md", markdown(summary, meta, figures, references))
-    if per_scene is not None:
-        with atomic_path(run_dir / "per_scene.csv") as tmp:
-            per_scene.to_csv(tmp, index=False, float_format="%.4f")

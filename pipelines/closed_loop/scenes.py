@@ -31,7 +31,9 @@ def load_scenes(split_dir: Path, lane_points: int, crosswalk_points: int, histor
     one step after ``history_frames`` of history; each simulated for ``horizon_frames`` (None: to its end).
     ``logs``: only the scenes of these logs (a log split), None: every scene."""
     if not (split_dir / "scenes").is_dir():
-        raise InputError(f"no shards at {split_dir}: run `make preprocess` first")
+        there = sorted(p.parent.name for p in split_dir.parent.glob("*/scenes") if p.is_dir())
+        raise InputError(f"no shards at {split_dir} (converted splits there: {', '.join(there) or 'none'}): run "
+                         "`make preprocess` first, or `make benchmark-data` for the benchmark split")
     maps = load_maps(split_dir.parent, lane_points, crosswalk_points)
     scenes = []
     for name in part_names(split_dir):
@@ -44,5 +46,9 @@ def load_scenes(split_dir: Path, lane_points: int, crosswalk_points: int, histor
     scenes.sort(key=lambda s: s.scene_id)
     if not scenes:
         raise InputError(f"{split_dir}: no scene has more than {history_frames + 1} frames")
+    if num_scenes is not None and num_scenes > len(scenes):  # a silent shortfall would mislabel the report's N
+        which = "" if logs is None else f" of the {len(logs)} listed logs"
+        raise InputError(f"{split_dir}: num_scenes={num_scenes}, but the split has {len(scenes)} scenes{which} long "
+                         "enough to simulate; pass num_scenes=null for all of them")
     return scenes if num_scenes is None else scenes[:num_scenes]
 

@@ -16,23 +16,32 @@ from modules.metrics.closed_loop import (
     L2Error,
     LateralDeviationRate,
 )
+from modules.metrics.l5kit_collision import L5KitFailureRate, l5kit_failed_under
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.simulator import Rollout
 
+# l5kit's closed-loop accounting (modules/metrics/l5kit_collision.py): the scenes counted under each collision
+# validator, and under any of its five validators; a scene counts once, under the validator failing first.
+L5KIT = {"collision_l5kit_front": "collision_front", "collision_l5kit_rear": "collision_rear",
+         "collision_l5kit_side": "collision_side", "l5kit_failed": None}
+
 
 class RolloutScorer:
     """Metric names are the report's keys without ``_pct`` / ``_m``; ``offroad`` is the dataset's primary
-    definition (``lateral`` for Lyft, ``drivable`` for nuPlan)."""
+    definition (``lateral`` for Lyft, ``drivable`` for nuPlan); ``l5kit_horizon_frames`` cuts l5kit's accounting
+    to a scene's first evaluated frames (50: l5kit's notebooks; None: the whole scene)."""
 
     def __init__(self, footprint: EgoFootprint, frame_s: float, offroad: str,
                  drivable: dict[str, DrivableArea] | None = None, lateral_m: float = 2.0,
-                 l5kit_m: float = 4.0, drivable_m: float = 0.3, discomfort_mps2: float = 3.0) -> None:
+                 l5kit_m: float = 4.0, drivable_m: float = 0.3, discomfort_mps2: float = 3.0,
+                 l5kit_horizon_frames: int | None = None) -> None:
         if offroad not in ("lateral", "drivable"):
             raise ValueError(f"offroad must be lateral or drivable, got {offroad!r}")
         if offroad == "drivable" and not drivable:
             raise ValueError("offroad=drivable needs the maps' drivable areas")
         self.footprint, self.offroad, self.drivable = footprint, offroad, drivable or {}
+        self.l5kit_horizon_frames = l5kit_horizon_frames
         self.device = torch.device("cpu")
         self.metrics = {
             "collision": CollisionRate(footprint.length, footprint.width, footprint.centre_offset),
@@ -41,6 +50,7 @@ class RolloutScorer:
             "discomfort": DiscomfortRate(frame_s, discomfort_mps2),
             "comfort_violation": ComfortViolationRate(frame_s),
             "l2": L2Error(),
+            **{name: L5KitFailureRate(validator) for name, validator in L5KIT.items()},
         }
         if self.drivable:
             self.metrics["offroad_drivable"] = DrivableAreaRate(drivable_m)
@@ -58,18 +68,30 @@ class RolloutScorer:
             return torch.as_tensor(array, device=self.device)
 
         t = {"sim": tensor(rollout.sim_pose), "log": tensor(rollout.log_pose), "log_valid": tensor(rollout.log_valid),
-             "mask": tensor(rollout.mask), "simulated": tensor(rollout.simulated)}
+             "mask": tensor(rollout.mask), "simulated": tensor(rollout.simulated),
+             "agents": tensor(rollout.agent_boxes), "agents_valid": tensor(rollout.agent_valid)}
         args = {
-            "collision": (t["sim"], tensor(rollout.agent_boxes), tensor(rollout.agent_valid), t["mask"]),
+            "collision": (t["sim"], t["agents"], t["agents_valid"], t["mask"]),
             "offroad_lateral": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
             "offroad_l5kit": (t["sim"][..., :2], t["log"][..., :2], t["log_valid"], t["mask"]),
             "discomfort": (t["sim"][..., :2], t["mask"]),
             "comfort_violation": (t["sim"], t["mask"]),
             "l2": (t["sim"][..., :2], t["log"][..., :2], t["simulated"]),
+            **dict.fromkeys(L5KIT, (self.l5kit_under(rollout, t),)),
         }
         if "offroad_drivable" in self.metrics:
             args["offroad_drivable"] = (tensor(self.corner_outside(rollout)), t["mask"])
         return args
+
+    def l5kit_under(self, rollout: Rollout, t: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[B]: the l5kit validator each scene counts under (-1: none), computed once for the four rates."""
+        if rollout.agent_category is None:
+            raise ValueError("l5kit's collision accounting needs the rollout's agent_category")
+        f = self.footprint
+        ego = footprint_boxes(t["sim"], f.length, f.width, f.centre_offset)
+        return l5kit_failed_under(ego, t["sim"][..., :2], t["log"][..., :2], t["agents"], t["agents_valid"],
+                                  torch.as_tensor(rollout.agent_category, device=self.device), t["mask"],
+                                  self.l5kit_horizon_frames)
 
     def corner_outside(self, rollout: Rollout) -> np.ndarray:
         """[B, T, 4] metres each footprint corner lies outside its map's drivable area."""

@@ -57,6 +57,7 @@ class Rollout:
     plans: dict[int, Plan] = field(default_factory=dict)  # planning frame -> plan of every scene
     policy_s: float = 0.0  # wall time inside the policy
     total_s: float = 0.0  # wall time of the whole rollout
+    agent_category: np.ndarray | None = None  # int8 [B, T, A] pipelines.scene.Category, -1 absent (l5kit's filter)
 
 
 def agent_boxes(scenes: list[SceneArrays], frames: int) -> tuple[np.ndarray, np.ndarray]:
@@ -73,6 +74,15 @@ def agent_boxes(scenes: list[SceneArrays], frames: int) -> tuple[np.ndarray, np.
         boxes[b, :n, : rows.shape[1]] = np.where(ok[..., None], box, 0.0)
         valid[b, :n, : rows.shape[1]] = ok
     return boxes, valid
+
+
+def agent_categories(scenes: list[SceneArrays], frames: int) -> np.ndarray:
+    """int8 [B, T, A] Category of the agent in each of ``agent_boxes``' slots, -1 where absent."""
+    category = np.full((len(scenes), frames, max((s.slot.shape[1] for s in scenes), default=0)), -1, np.int8)
+    for b, a in enumerate(scenes):
+        rows = a.slot[: min(frames, a.num_frames)]
+        category[b, : len(rows), : rows.shape[1]] = np.where(rows >= 0, a.agent_category[np.maximum(rows, 0)], -1)
+    return category
 
 
 def _interpolate(plan: Plan, current: np.ndarray, current_kinematics: np.ndarray,
@@ -151,7 +161,7 @@ class Simulator:
         boxes, valid = agent_boxes(live, frames)
         return Rollout([s.scene_id for s in scenes], [s.map_id for s in scenes], seed, time_s, sim_pose, log_pose,
                        log_valid, mask, mask & (index > starts), boxes, valid, plans, policy_s,
-                       time.perf_counter() - began)
+                       time.perf_counter() - began, agent_categories(live, frames))
 
     def _live(self, scene: SceneArrays) -> SceneArrays:
         """The scene with its own copies of what the simulation changes (the ego; agents when reactive)."""

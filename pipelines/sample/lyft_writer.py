@@ -75,24 +75,39 @@ def write_lyft(city: SimulatedCity, out_dir: Path, train_scenes: int, validate_s
     if train_scenes < 1 or validate_scenes < 0:
         raise ValueError(f"need at least one train scene and no negative count, got "
                          f"train_scenes={train_scenes} and validate_scenes={validate_scenes}")
+    write_lyft_splits(city, out_dir, (("train", train_scenes), ("validate", validate_scenes)))
+
+
+def write_lyft_splits(city: SimulatedCity, out_dir: Path, splits: tuple[tuple[str, int], ...]) -> None:
+    """Write ``scenes/<name>.zarr`` for each (name, scene count), consecutive spans in that order, beside the map
+    and meta.json; a count of 0 removes a stale zarr of that name. Zarrs of other names are left alone, so a
+    benchmark split (``pipelines.sample.benchmark``) can sit beside the sample's."""
     if not city.hosts:
         raise ValueError("the simulated city has no host drives to cut scenes from")
     face_ids = _face_ids(city.road_map)
-    spans = cut_spans(city.hosts, train_scenes + validate_scenes, SCENE_LENGTH_S)
+    spans = cut_spans(city.hosts, sum(count for _, count in splits), SCENE_LENGTH_S)
     out_dir = Path(out_dir)
     (out_dir / "semantic_map").mkdir(parents=True, exist_ok=True)
     (out_dir / "scenes").mkdir(exist_ok=True)
     with atomic_path(out_dir / "semantic_map" / "semantic_map.pb") as tmp:
-        tmp.write_bytes(_map_fragment(city.road_map, face_ids).SerializeToString(deterministic=True))
-    for name, first, stop in (("train", 0, train_scenes), ("validate", train_scenes, len(spans))):
-        if first == stop:
+        tmp.write_bytes(lyft_map_bytes(city, face_ids))
+    first = 0
+    for name, count in splits:
+        if count == 0:
             remove_path(out_dir / "scenes" / f"{name}.zarr")
             continue
-        tables = _zarr_tables(city, spans[first:stop], first, face_ids)
+        tables = _zarr_tables(city, spans[first:first + count], first, face_ids)
         with atomic_path(out_dir / "scenes" / f"{name}.zarr") as tmp:
             _write_zarr(tmp, tables)
+        first += count
     with atomic_path(out_dir / "meta.json") as tmp:
         tmp.write_text(json.dumps({"world_to_ecef": WORLD_TO_ECEF.tolist()}, indent=2) + "\n")
+
+
+def lyft_map_bytes(city: SimulatedCity, face_ids: dict | None = None) -> bytes:
+    """The semantic map's bytes: the same for every traffic seed (the road network does not depend on it)."""
+    face_ids = _face_ids(city.road_map) if face_ids is None else face_ids
+    return _map_fragment(city.road_map, face_ids).SerializeToString(deterministic=True)
 
 
 # ---------------------------------------------------------------------------------------------- zarr

@@ -54,7 +54,8 @@ MAP_ORIGINS: dict[str, tuple[float, float]] = {  # where the city origin sits in
     "us-pa-pittsburgh-hazelwood": (586000.0, 4477000.0),
     "sg-one-north": (365000.0, 143000.0),
 }
-SPLIT = Path("nuplan-v1.1") / "splits" / "mini"
+SPLITS = Path("nuplan-v1.1") / "splits"
+SPLIT_NAME = "mini"  # the sample's logs: the release's mini split
 PCS_PER_SCENE = round(SCENE_MAX_S * LIDAR_HZ)
 LIDAR_PERIOD_US = round(1e6 / LIDAR_HZ)
 LIDAR_JITTER_US = 300.0  # sd of the sweep-time jitter, clipped to +/- 3 sd
@@ -90,8 +91,10 @@ Row = tuple
 Tables = dict[str, list[Row]]
 
 
-def write_nuplan(city: SimulatedCity, out_dir: Path, num_logs: int, scenes_per_log: int) -> None:
-    """Write ``num_logs`` logs of ``scenes_per_log`` 20 s scenes under ``out_dir`` plus the maps root.
+def write_nuplan(city: SimulatedCity, out_dir: Path, num_logs: int, scenes_per_log: int, split: str = SPLIT_NAME,
+                 maps: bool = True) -> None:
+    """Write ``num_logs`` logs of ``scenes_per_log`` 20 s scenes under ``out_dir``'s ``splits/<split>`` folder,
+    plus the maps root unless ``maps`` is False (a benchmark split beside the sample reuses the sample's maps).
 
     Raises ValueError for no logs, fewer than 5 scenes per log (the devkit's scenario query then yields no
     scenario) or host drives too short for the requested logs.
@@ -111,11 +114,12 @@ def write_nuplan(city: SimulatedCity, out_dir: Path, num_logs: int, scenes_per_l
         ) from err
     road_map = nuplan_road_map(city.road_map)
     index = MapIndex.build(road_map)
-    _write_maps(road_map, index, Path(out_dir) / "maps")
-    split = Path(out_dir) / SPLIT
-    split.mkdir(parents=True, exist_ok=True)
+    if maps:
+        _write_maps(road_map, index, Path(out_dir) / "maps")
+    split_dir = Path(out_dir) / SPLITS / split
+    split_dir.mkdir(parents=True, exist_ok=True)
     for plan in _log_plans(city.seed, spans):
-        _write_db(split / f"{plan.name}.db", _log_tables(city, index, plan))
+        _write_db(split_dir / f"{plan.name}.db", _log_tables(city, index, plan))
 
 
 # ----------------------------------------------------------------------------------------------- map

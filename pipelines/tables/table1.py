@@ -3,8 +3,9 @@
 
 A run is a training run of one Table 1 row on one dataset and seed, evaluated closed loop by evaluate.py: its
 ``report.json`` names the policy (from the checkpoint), the dataset and the training seed. Rows come out in the
-paper's order (its Lyft block, then its nuPlan block) with mean +/- std over the seeds of each row, followed by
-each dataset's reference policies (constant velocity and log replay, from the same reports: same scenes). Each
+paper's order (its Lyft block, then its nuPlan block) with mean +/- std over the seeds of each row and the
+interval over the scenes of all its runs pooled, followed by each dataset's reference policies (constant velocity
+and log replay, from the same reports: same scenes; their rows from the first report, the scenes are the same). Each
 row has three parameter counts: Table 1's, ours at the paper size (the model built from the row's paper-size
 config) and the evaluated checkpoint's (the CPU size that ran), and the training steps of its runs (from each
 run's resolved config), so a row trained shorter says so. A row that is not on the platform yet or has no
@@ -20,7 +21,7 @@ from pathlib import Path
 
 from pipelines.config import CONF_DIR
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
-from pipelines.tables.cells import METRICS, cell, latex_text, metric_cells, reports
+from pipelines.tables.cells import METRICS, caption, cell, latex_text, metric_cells, reports, scene_cells, scene_rows
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ def training_steps(report: dict) -> int | None:
 def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = True) -> list[dict]:
     """Table 1's rows in the paper's order, each dataset's references after its block. Each row: label, dataset,
     kind (``model`` / ``reference``), status, runs, seeds, steps, the three parameter counts, cells (metric ->
-    (mean, std) or None)."""
+    (mean, std) or None), scenes (metric -> counts and interval over the pooled scenes, or None)."""
     grouped: dict[tuple[str, str], list[dict]] = {}
     for report in reports(runs_dir):  # a checkpoint scored on another dataset than its own is no Table 1 run
         if report.get("train_run") is not None and report.get("train_dataset") in (None, report["dataset"]):
@@ -102,14 +103,17 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
                         "table1_params": row.table1_params,
                         "paper_params": paper_size_params(row.paper_experiment) if row.available and count_params
                         else None,
-                        "run_params": sorted({r["num_params"] for r in runs}), "cells": metric_cells(runs)})
+                        "run_params": sorted({r["num_params"] for r in runs}), "cells": metric_cells(runs),
+                        "scenes": scene_cells([scene_rows(r) for r in runs])})
         scored = [r for (_, d), reports_ in grouped.items() if d == dataset for r in reports_]
         for key, label in REFERENCES:
-            refs = [r["references"][key] for r in scored if key in r.get("references", {})][:1]  # same scenes
+            sources = [r for r in scored if key in r.get("references", {})][:1]  # every report: the same scenes
+            refs = [r["references"][key] for r in sources]
             out.append({"label": label, "dataset": dataset, "kind": "reference", "status": "" if refs else
                         "no finished run", "runs": len(refs), "seeds": [], "steps": [], "table1_params": "",
                         "paper_params": None,
-                        "run_params": [], "cells": metric_cells(refs)})
+                        "run_params": [], "cells": metric_cells(refs),
+                        "scenes": scene_cells([scene_rows(r, key) for r in sources])})
     return out
 
 
@@ -130,15 +134,15 @@ def markdown(rows: list[dict]) -> str:
             + " | ".join(name for _, name in METRICS) + " | seeds | steps |")
     lines = [head, "|" + "---|" * (len(METRICS) + 7)]
     for r in rows:
-        cells = " | ".join(cell(r["cells"][m], latex=False) for m, _ in METRICS)
+        cells = " | ".join(cell(r["cells"][m], latex=False, scenes=r["scenes"][m]) for m, _ in METRICS)
         seeds = ",".join(map(str, r["seeds"])) or r["status"] or "--"
         lines.append(f"| {r['label']} | {r['dataset']} | {r['table1_params']} | {_millions(r['paper_params'])} | "
                      f"{_run_params(r)} | {cells} | {seeds} | {_steps(r)} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + caption(rows, latex=False)) + "\n"
 
 
 def latex(rows: list[dict]) -> str:
-    lines = [r"\begin{tabular}{@{}lccccc|cccc@{}}", r"\toprule",
+    lines = [*caption(rows, latex=True), r"\begin{tabular}{@{}lccccc|cccc@{}}", r"\toprule",
              r"Model & Dataset & \#Params (Table 1) & \#Params (ours) & \#Params (run) & Steps & "
              + " & ".join(latex_text(name) for _, name in METRICS) + r" \\", r"\midrule"]
     previous = None
@@ -146,7 +150,7 @@ def latex(rows: list[dict]) -> str:
         if previous is not None and r["dataset"] != previous:
             lines.append(r"\midrule")
         previous = r["dataset"]
-        cells = " & ".join(cell(r["cells"][m], latex=True) for m, _ in METRICS)
+        cells = " & ".join(cell(r["cells"][m], latex=True, scenes=r["scenes"][m]) for m, _ in METRICS)
         lines.append(f"{latex_text(r['label'])} & {r['dataset']} & {r['table1_params']} & "
                      f"{_millions(r['paper_params'])} & {_run_params(r)} & {_steps(r)} & {cells} " + r"\\")
     lines += [r"\bottomrule", r"\end{tabular}"]

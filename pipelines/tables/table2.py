@@ -3,14 +3,15 @@
 Every closed-loop ``report.json`` under the folder (written by evaluate.py, with ``ablation_row`` copied from the
 evaluated checkpoint's training config) is one run of its Table 2 row; reports of checkpoints outside the
 ablations have no row and are ignored. Rows come out in the paper's order with mean +/- std over the runs (seeds)
-of each row; rows without finished runs are listed as missing rather than silently dropped.
+of each row and the interval over the scenes of its runs pooled; rows without finished runs are listed as missing
+rather than silently dropped.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from pipelines.tables.cells import METRICS, cell, latex_text, metric_cells, reports
+from pipelines.tables.cells import METRICS, caption, cell, latex_text, metric_cells, reports, scene_cells, scene_rows
 
 # Table 2 of the paper, in its order: (row key, label, Data.Std column, Ego column).
 ROWS = (
@@ -31,30 +32,32 @@ ROWS = (
 
 
 def summarise(runs_dir: Path) -> list[dict]:
-    """Table 2's rows in the paper's order: label, Data.Std, Ego, runs, cells (metric -> (mean, std) or None)."""
+    """Table 2's rows in the paper's order: label, Data.Std, Ego, runs, cells (metric -> (mean, std) or None),
+    scenes (metric -> counts and interval over the pooled scenes, or None)."""
     grouped: dict[str, list[dict]] = {}
     for report in reports(runs_dir):
         if report.get("ablation_row") is not None:
             grouped.setdefault(report["ablation_row"], []).append(report)
     return [{"row": key, "label": label, "std": std, "ego": ego, "runs": len(grouped.get(key, [])),
-             "cells": metric_cells(grouped.get(key, []))} for key, label, std, ego in ROWS]
+             "cells": metric_cells(grouped.get(key, [])),
+             "scenes": scene_cells([scene_rows(r) for r in grouped.get(key, [])])} for key, label, std, ego in ROWS]
 
 
 def markdown(rows: list[dict]) -> str:
     head = "| Model | Data.Std | Ego | " + " | ".join(name for _, name in METRICS) + " | runs |"
     lines = [head, "|" + "---|" * (len(METRICS) + 4)]
     for r in rows:
-        cells = " | ".join(cell(r["cells"][m], latex=False) for m, _ in METRICS)
+        cells = " | ".join(cell(r["cells"][m], latex=False, scenes=r["scenes"][m]) for m, _ in METRICS)
         lines.append(f"| {r['label']} | {r['std']} | {'✓' if r['ego'] else '--'} | {cells} | {r['runs']} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + caption(rows, latex=False)) + "\n"
 
 
 def latex(rows: list[dict]) -> str:
-    lines = [r"\begin{tabular}{@{}lcc|cccc@{}}", r"\toprule",
+    lines = [*caption(rows, latex=True), r"\begin{tabular}{@{}lcc|cccc@{}}", r"\toprule",
              r"Model & Data.Std & Ego & " + " & ".join(latex_text(name) for _, name in METRICS) + r" \\",
              r"\midrule"]
     for r in rows:
-        cells = " & ".join(cell(r["cells"][m], latex=True) for m, _ in METRICS)
+        cells = " & ".join(cell(r["cells"][m], latex=True, scenes=r["scenes"][m]) for m, _ in METRICS)
         ego = r"\checkmark" if r["ego"] else "--"
         lines.append(f"{latex_text(r['label'])} & {r['std']} & {ego} & {cells} " + r"\\")
     lines += [r"\bottomrule", r"\end{tabular}"]

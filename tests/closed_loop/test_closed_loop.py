@@ -102,6 +102,20 @@ def test_batched_and_one_scene_at_a_time_simulation_agree(shards, checkpoint):
     assert np.abs(batched.sim_pose - batched.log_pose)[batched.simulated].max() > 1e-3  # the model drove
 
 
+@pytest.mark.parametrize("mean_first", [True, False])
+def test_a_policy_declared_deterministic_repeats_its_rollout(shards, checkpoint, mean_first):
+    """evaluate.py simulates a deterministic policy once: with nms.mean_first the rollouts of two seeds are
+    identical; drawing the executed plan (the paper's setting) they differ, and the policy says it samples."""
+    scenes = [replace(s, end=20) for s in load_scenes(shards / "lyft" / "train", 20, 13, 10, None, 2)]
+    model = load_checkpoint(checkpoint).model
+    model.sampler = replace(model.sampler, mean_first=mean_first)
+    policy = PhysVarMixPolicy(model, 0.2)
+    assert policy.deterministic == mean_first
+    simulator = Simulator(FeatureConfig())
+    first, second = (simulator.run(scenes, policy, seed=seed).sim_pose for seed in (0, 1))
+    assert np.array_equal(first, second) == mean_first
+
+
 def test_the_model_drives_through_its_mpc_accelerations(shards, checkpoint):
     """Closed-loop motion must depend on the model: with the paper's dynamics the MPC's controls reach the
     position only steps later (through the accelerations), so executing plan poses alone would make every
@@ -154,13 +168,34 @@ def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(cfg_eval, 
     assert report["num_params"] == sum(p.numel() for p in module.parameters())
     for key in ("collision_pct", "offroad_pct", "discomfort_pct", "l2_m"):
         assert 0.0 <= report[key] and report[f"{key}_std"] >= 0.0
-    assert report["l2_m"] > 0.0 and report["seeds"] == [0, 1] and len(report["per_seed"]) == 2
+    assert report["l2_m"] > 0.0 and report["seeds"] == [0, 1]
+    # nms.mean_first (the default): the executed plan is the top mode's mean, so seed 1 would repeat seed 0
+    assert report["deterministic"] and report["simulated_seeds"] == [0] and len(report["per_seed"]) == 1
     assert report["train_run"] == str(checkpoint.parent.parent) and report["train_seed"] == 0
     md = (tmp_path / "report.md").read_text()
     assert "| Method | #Params | Collision % | Off-road % | Discomfort % | L2 m |" in md
     assert (tmp_path / "figures" / "overview.png").stat().st_size > 0
     assert len(list((tmp_path / "figures").glob("*.gif"))) == 1
-    assert len(pd.read_csv(tmp_path / "per_scene.csv")) == 2  # one scene x two seeds
+    assert len(pd.read_csv(tmp_path / "per_scene.csv")) == 1  # one scene x the one simulated seed
+    assert "seed 0 only: the policy is deterministic" in md
+    per_scene = pd.read_csv(tmp_path / "per_scene.csv")
+    # scene-level counts and intervals: the two seeds' rows pooled, or seed 0's alone where seed 1 repeats them
+    pooled = per_scene[per_scene.seed.isin(report["scene_interval_seeds"])]
+    assert report["scene_interval_seeds"] in ([0], [0, 1])
+    assert report["collision_pct_failed"] == pooled.collision.sum() and report["collision_pct_scenes"] == len(pooled)
+    assert report["offroad_l5kit_pct_scenes"] == len(pooled)
+    lo, hi = report["collision_pct_ci"]
+    assert 0.0 <= lo <= report["collision_pct"] <= hi <= 100.0
+    assert report["l2_m_scene_mean"] == pytest.approx(pooled.l2.mean(), abs=1e-4)
+    assert report["l2_m_ci"][0] <= report["l2_m_scene_mean"] <= report["l2_m_ci"][1]
+    assert "± is the standard deviation over evaluation seeds" in md
+    references = pd.read_csv(tmp_path / "per_scene_references.csv")
+    assert list(references.columns) == ["policy", *per_scene.columns]
+    assert references.groupby("policy").scene_id.nunique().to_dict() == {"constant_velocity": 1, "log_replay": 1}
+    oracle = report["references"]["log_replay"]  # the same rollout for every seed: its scene counted once
+    assert oracle["scene_interval_seeds"] == [0] and oracle["collision_pct_scenes"] == 1
+    assert oracle["collision_pct_failed"] == 0 and oracle["l2_m_ci"] == pytest.approx([0.0, 0.0], abs=1e-9)
+    assert "| log_replay (reference) | – | 0.00 ± 0.00 (0/1, 95 % CI 0.0-79.3) |" in md
     assert list((tmp_path / "wandb").glob("offline-run-*"))
     assert (tmp_path / "config_resolved.yaml").is_file()
 

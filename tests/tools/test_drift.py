@@ -57,4 +57,5 @@ def test_a_folder_without_rollouts_is_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipelines.tools.drift", str(tmp_path), "--out", str(tmp_path / "o")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
-    assert proc.stderr.strip() == f"error: {tmp_path}: no rollouts/part-*.parquet (a closed-loop evaluate.py run folder)"
+    expected = f"error: {tmp_path}: no rollouts/part-*.parquet (a closed-loop evaluate.py run folder)"
+    assert proc.stderr.strip() == expected

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 
+import pandas as pd
 import pytest
+from scipy.stats import binomtest
 from train_helpers import SMALL_DATA, TINY_BASELINES
 
 from pipelines.tables import table1
@@ -93,3 +95,41 @@ def test_make_table1_trains_evaluates_resumes_and_names_a_failed_run(shards, tmp
     failed_log = tmp_path / "lyft" / "bc_perturb" / "seed1" / "train.log"
     assert f"BC-perturb (lyft, seed 1): train.py exited 1, see {failed_log}" in capsys.readouterr().err
     assert "model.optim.lr must be a positive number" in failed_log.read_text()
+
+
+def per_scene(report_dir, collisions: list[int], l2: list[float], references: dict | None = None) -> None:
+    """The per_scene.csv (and per_scene_references.csv) evaluate.py writes beside a report.json."""
+    def rows(c, d):
+        return pd.DataFrame({"scene_id": [f"s{i}" for i in range(len(c))], "seed": 0, "collision": c, "l2": d,
+                             "discomfort": 1.0, "offroad": 0.0})
+    rows(collisions, l2).to_csv(report_dir / "per_scene.csv", index=False)
+    if references:
+        pd.concat([rows(c, d).assign(policy=name) for name, (c, d) in references.items()]).to_csv(
+            report_dir / "per_scene_references.csv", index=False)
+
+
+def test_cells_carry_the_interval_over_the_pooled_scenes_of_all_seeds(tmp_path):
+    cv = {"constant_velocity": ([1] * 6 + [0] * 4, [20.0] * 10), "log_replay": ([0] * 10, [0.0] * 10)}
+    for seed, (c, l2) in enumerate([(10.0, 1.0), (20.0, 2.0), (30.0, 6.0)]):
+        report(tmp_path, "bc_perturb", "lyft", seed, c, l2)
+        failed = seed + 1  # 1, 2 and 3 of 10 scenes: 6 of the 30 pooled
+        per_scene(tmp_path / "lyft" / "bc_perturb" / f"seed{seed}" / "closed_loop", [1] * failed + [0] * (10 - failed),
+                  [l2] * 10, cv)
+    report(tmp_path, "ccil", "nuplan", 0, 5.0, 3.0)  # no per_scene.csv: no interval
+    rows = table1.summarise(tmp_path, count_params=False)
+    bc, cv_lyft = rows[1], rows[7]
+    ccil = next(r for r in rows if r["label"] == "CCIL" and r["dataset"] == "nuplan")
+    wilson = binomtest(6, 30).proportion_ci(method="wilson")
+    assert bc["scenes"]["collision_pct"][:2] == (6, 30)
+    assert bc["scenes"]["collision_pct"][3] == pytest.approx((100 * wilson.low, 100 * wilson.high))
+    failed, n, mean, (lo, hi) = bc["scenes"]["l2_m"]
+    assert (failed, n, mean) == (None, 30, pytest.approx(3.0)) and 1.0 <= lo < 3.0 < hi <= 6.0
+    assert cv_lyft["scenes"]["collision_pct"][:2] == (6, 10)  # one report's references: the scenes once
+    assert ccil["runs"] == 1 and ccil["scenes"]["collision_pct"] is None
+    md = table1.markdown(rows)
+    cell = f"20.00 ± 8.16 (6/30, {100 * wilson.low:.1f}-{100 * wilson.high:.1f})"
+    assert f"| BC-perturb | lyft | 1.8M |  | 0.10M | {cell} |" in md
+    assert "| CCIL | nuplan | 1.5M |  | 0.10M | 5.00 ± 0.00 | 10.00 ± 0.00 |" in md
+    assert "mean ± std (population) over training seeds" in md and "Wilson 95 % interval" in md
+    tex = table1.latex(rows)
+    assert f"(6/30, {100 * wilson.low:.1f}--{100 * wilson.high:.1f})" in tex and tex.startswith("% Cells:")
