@@ -44,6 +44,7 @@ from pipelines.features import feature_config
 from pipelines.open_loop import constant_velocity_predictor, log_replay_predictor, model_predictor, score_open_loop
 from pipelines.run_config import read_run_config, run_config_beside, run_dataset, run_seed
 from pipelines.scene import frames_per_future_step
+from pipelines.setting_checks import is_integer
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 
 MODES = ("closed_loop", "open_loop")
@@ -136,13 +137,13 @@ def check_arguments(cfg: DictConfig) -> None:
     last scenes, an empty ``seeds`` would score nothing)."""
     if cfg.mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
-    if cfg.num_scenes is not None and (not isinstance(cfg.num_scenes, int) or cfg.num_scenes < 1):
+    if cfg.num_scenes is not None and (not is_integer(cfg.num_scenes) or cfg.num_scenes < 1):
         raise InputError(f"num_scenes must be a positive integer or null (all scenes), got {cfg.num_scenes!r}")
-    if not OmegaConf.is_list(cfg.seeds) or len(cfg.seeds) == 0 or not all(isinstance(s, int) for s in cfg.seeds):
+    if not OmegaConf.is_list(cfg.seeds) or len(cfg.seeds) == 0 or not all(is_integer(s) for s in cfg.seeds):
         raise InputError(f"seeds must be a non-empty list of integers, for instance seeds=[0,1,2], got {cfg.seeds!r}")
     for key in ("batch_scenes", "open_loop.sample_stride", "open_loop.batch_size"):
         value = OmegaConf.select(cfg, key)
-        if not isinstance(value, int) or value < 1:
+        if not is_integer(value) or value < 1:
             raise InputError(f"{key} must be a positive integer, got {value!r}")
 
 

@@ -28,6 +28,7 @@ from pipelines.atomic import write_text_atomic
 from pipelines.config import CONF_DIR, hydra_entry
 from pipelines.errors import InputError, one_line_errors
 from pipelines.run_config import read_run_config
+from pipelines.setting_checks import check_resumable, check_train_settings
 
 # What a run folder's weights depend on: auto_resume continues a folder only if its config_resolved.yaml agrees
 # on these. Everything else may differ, so a run can be extended (trainer.max_steps), moved to other devices or
@@ -162,6 +163,7 @@ def summary_line(trainer: L.Trainer, start_step: int, seconds: float) -> str:
 def train(cfg: DictConfig) -> Path:
     """Train as configured; returns the run folder (``paths.run_dir``)."""
     run_dir = Path(cfg.paths.run_dir)
+    check_train_settings(cfg)
     L.seed_everything(cfg.seed, workers=True)
     shards = Path(cfg.datamodule.shards_dir)
     if not (shards / cfg.datamodule.train_split).is_dir():
@@ -169,6 +171,8 @@ def train(cfg: DictConfig) -> Path:
     resume = _resume(cfg, run_dir)  # before anything is written into the run folder
     datamodule = build(cfg.datamodule, _convert_="all")
     model = build(cfg.model, _convert_="all")
+    if resume is not None:  # another model's or size's weights: one line here, not a RuntimeError inside fit
+        check_resumable(read_checkpoint(resume.path), resume.path, model.state_dict())
     logger = build(cfg.logger)
     callbacks = [build(c) for c in cfg.callbacks.values()]
     trainer = build(cfg.trainer, logger=logger, callbacks=callbacks, default_root_dir=str(run_dir))

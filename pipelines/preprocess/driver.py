@@ -33,6 +33,7 @@ from pipelines.preprocess.shards import (
     write_parquet,
 )
 from pipelines.preprocess.units import UnitResult, content_hash, part_digest
+from pipelines.setting_checks import check_preprocess_settings
 
 log = logging.getLogger("preprocess")
 
@@ -145,6 +146,7 @@ def run(cfg: DictConfig) -> int:
     dataset_cfg = OmegaConf.to_container(cfg.dataset, resolve=True)
     features = OmegaConf.to_container(cfg.features, resolve=True)
     raise_on_error = cfg.on_error == "raise"
+    check_preprocess_settings(cfg, features)
     if cfg.on_error not in ("skip", "raise"):
         raise InputError(f"on_error must be skip or raise, got {cfg.on_error}")
     if not (0 <= cfg.shard_index < cfg.num_shards):

@@ -4,16 +4,15 @@ scene with one panel per chosen frame, with a checkpoint's predictions (``--ckpt
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-import pyarrow.parquet as pq
+import pyarrow as pa
 from tqdm import tqdm
 
 from pipelines.config import CONF_DIR
 from pipelines.errors import InputError, print_error
-from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
+from pipelines.preprocess.shard_reader import load_maps, part_names, read_checked, read_manifest, read_part
 
 FOOTPRINTS = sorted(p.stem for p in (CONF_DIR / "footprint").glob("*.yaml"))
 
@@ -34,8 +33,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def chosen_scenes(split: Path, args: argparse.Namespace) -> list[str]:
-    """The scene ids to render, in order, checked (with the frames) against the split's scene table."""
-    table = pq.read_table(split / "scenes", columns=["scene_id", "num_frames"]).to_pydict()
+    """The scene ids to render, in order, checked (with the frames) against the scene tables of the parts the
+    split's manifest lists (a part left in the folder but not listed is not the split's)."""
+    digests = read_manifest(split).get("digests", {})
+    parts = [read_checked(split, "scenes", name, digests).select(["scene_id", "num_frames"])
+             for name in part_names(split)]
+    table = pa.concat_tables(parts).to_pydict() if parts else {"scene_id": [], "num_frames": []}
     frames = dict(sorted(zip(table["scene_id"], table["num_frames"], strict=True)))
     if args.scene_ids is None:
         if args.scenes < 1:
@@ -58,10 +61,9 @@ def chosen_scenes(split: Path, args: argparse.Namespace) -> list[str]:
 def render(args: argparse.Namespace) -> list[Path]:
     """Render the chosen scenes, streaming the split part by part; the written paths in the chosen order."""
     split = args.shards
-    manifest = split / "manifest.json"
-    if not (split / "scenes").is_dir() or not manifest.is_file():
+    if not (split / "scenes").is_dir():
         raise InputError(f"no shards at {split}: run `make preprocess` first")
-    info = json.loads(manifest.read_text())
+    info = read_manifest(split)  # an unreadable or invalid manifest is one line naming it
     wanted = chosen_scenes(split, args)
     # Imported once the input is checked: torch and the metrics take seconds to load, a bad input none.
     from omegaconf import OmegaConf
