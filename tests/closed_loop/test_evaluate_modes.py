@@ -74,7 +74,8 @@ def test_nuplan_validation_logs_are_held_out_one_per_map_with_two_logs(sample_ro
     cfg = compose_config("train", ["dataset=nuplan"])
     splits = cfg.dataset.log_splits
     train, val = set(splits.train), set(splits.val)
-    assert not train & val and not set(splits.test) & (train | val)
+    assert not train & val
+    assert splits.test is None and cfg.dataset.test_split != cfg.dataset.train_split  # the benchmark: its own folder
     assert cfg.datamodule.train_logs == list(splits.train) and cfg.datamodule.val_logs == list(splits.val)
     logs = {p.stem: log_map_name(p) for p in (sample_root / "nuplan/nuplan-v1.1/splits/mini").glob("*.db")}
     assert train | val == set(logs)  # every log of the sample has a role
