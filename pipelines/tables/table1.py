@@ -22,6 +22,7 @@ from pathlib import Path
 from pipelines.config import CONF_DIR
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.tables.cells import METRICS, caption, cell, latex_text, metric_cells, reports, scene_cells, scene_rows
+from pipelines.tables.verdicts import verdict, verdict_text
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,9 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
                         "paper_params": paper_size_params(row.paper_experiment) if row.available and count_params
                         else None,
                         "run_params": sorted({r["num_params"] for r in runs}), "cells": metric_cells(runs),
-                        "scenes": scene_cells([scene_rows(r) for r in runs])})
+                        "scenes": scene_cells([scene_rows(r) for r in runs]),
+                        "runs_rows": [scene_rows(r) for r in runs],
+                        "constant_velocity_rows": [scene_rows(r, "constant_velocity") for r in runs]})
         scored = [r for (_, d), reports_ in grouped.items() if d == dataset for r in reports_]
         for key, label in REFERENCES:
             sources = [r for r in scored if key in r.get("references", {})][:1]  # every report: the same scenes
@@ -114,7 +117,39 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
                         "paper_params": None,
                         "run_params": [], "cells": metric_cells(refs),
                         "scenes": scene_cells([scene_rows(r, key) for r in sources])})
+    add_verdicts(out)
     return out
+
+
+def add_verdicts(rows: list[dict]) -> None:
+    """Each model row's paired verdicts (``pipelines.tables.verdicts``) against constant velocity, evaluated beside
+    each of its runs on the same scenes, and against PhysVarMix's row of its dataset; the per-scene rows they were
+    computed from are dropped from the row afterwards."""
+    models = [r for r in rows if r["kind"] == "model"]
+    physvarmix = {r["dataset"]: r for r in models if r["label"] == "PhysVarMix"}
+    for r in models:
+        against = {"constant velocity": r["constant_velocity_rows"]}
+        if r["dataset"] in physvarmix and physvarmix[r["dataset"]] is not r:
+            against["PhysVarMix"] = physvarmix[r["dataset"]]["runs_rows"]
+        r["verdicts"] = {name: verdict(r["runs_rows"], other) for name, other in against.items()}
+    for r in models:
+        del r["runs_rows"], r["constant_velocity_rows"]
+
+
+def verdict_lines(rows: list[dict]) -> list[str]:
+    """Markdown: each model row's verdicts, one line per row and reference (paired over scenes, p < 0.05)."""
+    judged = [(r, name, v) for r in rows if r["kind"] == "model" and r["runs"] for name, v in r["verdicts"].items()]
+    if not judged:
+        return []
+    lines = ["", "Paired verdicts (lower is better; each scene averaged over the row's seeds, then a sign test for "
+             "the rates, Wilcoxon for discomfort and L2, p < 0.05; `--`: no per-scene rows or other scenes):", "",
+             "| Model | Dataset | against | N | " + " | ".join(name for _, name in METRICS) + " |",
+             "|" + "---|" * (len(METRICS) + 4)]
+    for r, name, v in judged:
+        n = next((x[2] for x in v.values() if x is not None), "--")
+        lines.append(f"| {r['label']} | {r['dataset']} | {name} | {n} | "
+                     + " | ".join(verdict_text(v[m]) for m, _ in METRICS) + " |")
+    return lines
 
 
 def _millions(count: int | None) -> str:
@@ -138,7 +173,7 @@ def markdown(rows: list[dict]) -> str:
         seeds = ",".join(map(str, r["seeds"])) or r["status"] or "--"
         lines.append(f"| {r['label']} | {r['dataset']} | {r['table1_params']} | {_millions(r['paper_params'])} | "
                      f"{_run_params(r)} | {cells} | {seeds} | {_steps(r)} |")
-    return "\n".join(lines + caption(rows, latex=False)) + "\n"
+    return "\n".join(lines + caption(rows, latex=False) + verdict_lines(rows)) + "\n"
 
 
 def latex(rows: list[dict]) -> str:

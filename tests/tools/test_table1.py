@@ -133,3 +133,28 @@ def test_cells_carry_the_interval_over_the_pooled_scenes_of_all_seeds(tmp_path):
     assert "mean ± std (population) over training seeds" in md and "Wilson 95 % interval" in md
     tex = table1.latex(rows)
     assert f"(6/30, {100 * wilson.low:.1f}--{100 * wilson.high:.1f})" in tex and tex.startswith("% Cells:")
+
+
+def test_verdicts_pair_each_scene_averaged_over_seeds(tmp_path):
+    """BC-perturb fails none of 10 scenes where constant velocity fails 8 (sign test: 2 * 0.5^8 = 0.0078, better),
+    its L2 is lower on every scene (exact Wilcoxon, 10 of one sign: 2 / 2^10 = 0.00195, better); PhysVarMix fails
+    scenes 0-2 in seed 0 only (each a share 1/3 of seeds; 3 discordant scenes: p = 0.25, not separated from
+    BC-perturb) and ties constant velocity's L2 nowhere (worse on all 10: 0.00195)."""
+    cv = {"constant_velocity": ([1] * 8 + [0] * 2, [20.0 + i for i in range(10)]), "log_replay": ([0] * 10, [0.0] * 10)}
+    for seed in range(3):
+        report(tmp_path, "bc_perturb", "lyft", seed, 0.0, 1.0)
+        per_scene(tmp_path / "lyft" / "bc_perturb" / f"seed{seed}" / "closed_loop", [0] * 10,
+                  [1.0 + 0.1 * i for i in range(10)], cv)
+        report(tmp_path, "physvarmix", "lyft", seed, 10.0, 30.0)
+        per_scene(tmp_path / "lyft" / "physvarmix" / f"seed{seed}" / "closed_loop",
+                  [1] * 3 + [0] * 7 if seed == 0 else [0] * 10, [30.0 + i for i in range(10)], cv)
+    rows = table1.summarise(tmp_path, count_params=False)
+    bc, physvarmix = rows[1], rows[6]
+    assert bc["verdicts"]["constant velocity"]["collision_pct"] == ("better", pytest.approx(2 * 0.5 ** 8), 10)
+    assert bc["verdicts"]["constant velocity"]["l2_m"] == ("better", pytest.approx(2 / 2 ** 10), 10)
+    assert bc["verdicts"]["PhysVarMix"]["collision_pct"] == ("not separated", pytest.approx(0.25), 10)
+    assert physvarmix["verdicts"]["constant velocity"]["l2_m"] == ("worse", pytest.approx(2 / 2 ** 10), 10)
+    assert "PhysVarMix" not in physvarmix["verdicts"]  # not against itself
+    md = table1.markdown(rows)
+    assert "| BC-perturb | lyft | constant velocity | 10 | better (p 0.008) |" in md
+    assert "| BC-perturb | lyft | PhysVarMix | 10 | not separated (p 0.250) |" in md

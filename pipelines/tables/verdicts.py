@@ -1,0 +1,67 @@
+"""Table 1's paired verdicts: is a row better than, worse than, or not separated from a reference row (constant
+velocity, PhysVarMix) on each metric, at p < 0.05 on the same scenes?
+
+A row has one run per training seed, each scored on the same scenes as the reference. Pooling the seeds' rows
+would count every scene three times and overstate the evidence, so each scene's value is first averaged over the
+row's runs (a rate becomes the share of seeds that failed the scene), and the test is paired over scenes: for the
+rates an exact two-sided sign test on the scenes where the two rows differ (with one seed a side it is exactly
+McNemar's test), for L2 and discomfort Wilcoxon's signed-rank test on the per-scene differences.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from pipelines.closed_loop.report import MEAN_COLUMNS, distinct_seed_rows
+from pipelines.statistics import exact_mcnemar, wilcoxon_p
+
+ALPHA = 0.05
+# Table 1's metrics (report key) and their per_scene.csv columns.
+COLUMNS = {"collision_pct": "collision", "offroad_pct": "offroad", "discomfort_pct": "discomfort", "l2_m": "l2"}
+
+
+def scene_means(runs_rows: Sequence[pd.DataFrame]) -> pd.DataFrame:
+    """Per scene id, each metric's mean over the runs (each run's seeds reduced as its report's)."""
+    rows = pd.concat([distinct_seed_rows(r).groupby("scene_id")[list(COLUMNS.values())].mean() for r in runs_rows])
+    return rows.groupby(level=0).mean()
+
+
+def paired_p(a: np.ndarray, b: np.ndarray, column: str) -> float:
+    """Two-sided p of the paired per-scene values ``a`` and ``b``: a sign test for rates, Wilcoxon for means."""
+    diffs = a - b
+    if column in MEAN_COLUMNS:
+        return wilcoxon_p(diffs)
+    return exact_mcnemar(int((diffs > 0).sum()), int((diffs < 0).sum()))
+
+
+def verdict(row_runs: Sequence[pd.DataFrame | None], reference_runs: Sequence[pd.DataFrame | None]) -> dict:
+    """metric -> (verdict, p, scenes) of the row against the reference; ``None`` where a side has no per-scene rows
+    or the two were scored on different scenes (no pairing, no verdict)."""
+    if not row_runs or not reference_runs or any(r is None for r in [*row_runs, *reference_runs]):
+        return dict.fromkeys(COLUMNS)
+    a, b = scene_means(row_runs), scene_means(reference_runs)
+    if set(a.index) != set(b.index):
+        return dict.fromkeys(COLUMNS)
+    b = b.loc[a.index]
+    out = {}
+    for metric, column in COLUMNS.items():
+        if column not in a or column not in b:
+            out[metric] = None
+            continue
+        keep = a[column].notna() & b[column].notna()
+        x, y = a[column][keep].to_numpy(float), b[column][keep].to_numpy(float)
+        p = paired_p(x, y, column)
+        word = "not separated" if p >= ALPHA else "better" if x.mean() < y.mean() else "worse"
+        out[metric] = (word, p, int(keep.sum()))
+    return out
+
+
+def verdict_text(value: tuple[str, float, int] | None) -> str:
+    """``better (p 0.003)``, ``not separated (p 0.41)``, or ``--``."""
+    if value is None:
+        return "--"
+    word, p, _ = value
+    return f"{word} (p {p:.3f})" if p >= 0.001 else f"{word} (p < 0.001)"
