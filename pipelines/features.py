@@ -253,10 +253,18 @@ def build_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.n
     """The closed-loop input at frame ``t``: the newest frame's scene inputs (L = 1, no perturbation, as in
     validation), ``ego_state0`` and the frame itself (``origin`` (2,), ``heading`` ()) to map plans back."""
     origin, heading = sample_frame(scene, t, cfg)
-    out = frame_features(scene, np.array([t]), origin[None], np.array([heading]), cfg)
-    out["ego_state0"] = ego_state(scene, t, origin, heading)
-    out["origin"], out["heading"] = origin, np.float64(heading)
-    return out
+    return {**frame_features(scene, np.array([t]), origin[None], np.array([heading]), cfg),
+            **_ego_step(scene, t, origin, heading)}
+
+
+def build_ego_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.ndarray]:
+    """``build_step`` without the scene inputs: what a policy that reads only the ego's state needs."""
+    origin, heading = sample_frame(scene, t, cfg)
+    return _ego_step(scene, t, origin, heading)
+
+
+def _ego_step(scene: SceneArrays, t: int, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
+    return {"ego_state0": ego_state(scene, t, origin, heading), "origin": origin, "heading": np.float64(heading)}
 
 
 def _ego_features(scene, frames, origin, heading, cfg) -> np.ndarray:

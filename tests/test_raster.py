@@ -222,6 +222,8 @@ def test_the_closed_loop_raster_equals_the_loaders_raster_of_the_same_state(shar
 class Recording(ConstantVelocityPolicy):
     """Constant velocity, keeping every raster it is handed (frame -> [B, C, H, W])."""
 
+    scene_inputs = True  # it reads the raster
+
     def plan(self, inputs, t):
         self.seen[t] = inputs["raster"]
         return super().plan(inputs, t)

@@ -42,6 +42,7 @@ class ModelPolicy:
     baseline samples nothing (ego dropout and the latent noise are training's), so its plans ignore the seed."""
 
     deterministic = True
+    scene_inputs = True
 
     def __init__(self, model: nn.Module, step_s: float, device: str | torch.device = "cpu",
                  autocast: Callable[[], AbstractContextManager] = nullcontext) -> None:
@@ -207,6 +208,7 @@ class LogReplayPolicy:
     """The oracle: the logged ego poses of the next frames (``frame_s`` apart)."""
 
     deterministic = True
+    scene_inputs = False
 
     def __init__(self, frame_s: float, horizon_frames: int = 30) -> None:
         self.frame_s, self.horizon = frame_s, horizon_frames
@@ -228,6 +230,7 @@ class ConstantVelocityPolicy:
     """Straight ahead at the current speed along the current heading."""
 
     deterministic = True
+    scene_inputs = False
 
     def __init__(self, step_s: float, steps: int = 15) -> None:
         self.step_s, self.steps = step_s, steps

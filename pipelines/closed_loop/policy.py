@@ -33,6 +33,9 @@ class Policy(Protocol):
     # True when the executed plans do not depend on reset's seed (no sampling reaches them): evaluate.py then
     # simulates one seed, since more would repeat the same rollouts.
     deterministic: bool
+    # False when the policy reads only ``ego_state0``, ``origin`` and ``heading`` of the step's inputs: the simulator
+    # then skips the scene features (agents, lanes, crosswalks), most of a reference policy's simulation time.
+    scene_inputs: bool
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
         """Start a batch of scenes; ``seed`` seeds any sampling."""

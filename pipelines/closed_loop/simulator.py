@@ -23,7 +23,7 @@ from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policy import Plan, Policy
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
-from pipelines.features import FeatureConfig, build_step
+from pipelines.features import FeatureConfig, build_ego_step, build_step
 from pipelines.scene import SceneArrays
 
 # Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
@@ -106,9 +106,11 @@ class Simulator:
     def __init__(self, features: FeatureConfig, cfg: SimulationConfig = SimulationConfig()) -> None:
         self.features, self.cfg = features, cfg
 
-    def inputs(self, scenes: list, frames: list[int]) -> dict[str, np.ndarray]:
-        """Stacked ``build_step`` arrays of every scene at its frame."""
-        steps = [build_step(s, t, self.features) for s, t in zip(scenes, frames, strict=True)]
+    def inputs(self, scenes: list, frames: list[int], scene_inputs: bool = True) -> dict[str, np.ndarray]:
+        """Stacked ``build_step`` arrays of every scene at its frame (without ``scene_inputs``, only the frame and
+        the ego state: ``build_ego_step``)."""
+        build = build_step if scene_inputs else build_ego_step
+        steps = [build(s, t, self.features) for s, t in zip(scenes, frames, strict=True)]
         return {k: np.stack([step[k] for step in steps]) for k in steps[0]}
 
     def run(self, scenes: list[EvalScene], policy: Policy, seed: int, keep_plans: bool = False,
@@ -127,7 +129,7 @@ class Simulator:
         start = min(s.start for s in scenes)
         for t in range(frames - 1):
             at = [min(t, s.end - 1) for s in scenes]
-            inputs = self.inputs(live, at)
+            inputs = self.inputs(live, at, policy.scene_inputs)
             if on_step is not None:
                 on_step()
             tic = time.perf_counter()

@@ -140,6 +140,8 @@ def test_an_mpc_plans_kinematics_become_the_egos_state(shards):
     times = 0.2 * np.arange(1, 16)
 
     class Accelerating:
+        deterministic, scene_inputs = True, False  # reads the ego state only
+
         def reset(self, scenes, seed):
             pass
 
@@ -267,3 +269,23 @@ def test_a_checkpoint_of_another_dataset_is_evaluated_with_a_warning(cfg_eval, c
     same = tmp_path / "same"
     evaluate(cfg_eval(same, "lyft", f"ckpt={checkpoint}", "num_scenes=1", "simulation.horizon_s=1.0"))
     assert json.loads((same / "report.json").read_text())["warnings"] == []
+
+
+def test_a_policy_without_scene_inputs_drives_the_same_without_the_features(shards):
+    """Constant velocity reads only the ego's state, so the simulator skips the scene features for it: the same
+    rollout as with them, and the ego inputs equal build_step's."""
+    scenes = [replace(s, end=30) for s in load_scenes(shards / "lyft" / "train", 20, 13, 10, None, 2)]
+    simulator = Simulator(FeatureConfig())
+
+    class WithFeatures(ConstantVelocityPolicy):
+        scene_inputs = True
+
+    assert not ConstantVelocityPolicy.scene_inputs
+    lean = simulator.run(scenes, ConstantVelocityPolicy(0.2), seed=0)
+    full = simulator.run(scenes, WithFeatures(0.2), seed=0)
+    assert np.array_equal(lean.sim_pose, full.sim_pose)
+    live = [s.arrays for s in scenes]
+    ego, every = simulator.inputs(live, [12, 20], scene_inputs=False), simulator.inputs(live, [12, 20])
+    assert set(ego) == {"ego_state0", "origin", "heading"} and set(SCENE_KEYS) <= set(every)
+    for key in ego:
+        np.testing.assert_array_equal(ego[key], every[key])
