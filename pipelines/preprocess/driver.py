@@ -12,6 +12,7 @@ import hashlib
 import json
 import logging
 import re
+import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -32,7 +33,14 @@ from pipelines.preprocess.shards import (
     scene_tables,
     write_parquet,
 )
-from pipelines.preprocess.units import UnitResult, content_hash, part_digest
+from pipelines.preprocess.units import (
+    MAX_DANGLING_FRACTION,
+    UnitResult,
+    content_hash,
+    map_integrity,
+    part_digest,
+    too_dangling,
+)
 from pipelines.setting_checks import check_preprocess_settings
 
 log = logging.getLogger("preprocess")
@@ -100,7 +108,10 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
     result = UnitResult(unit.key, unit.split, fingerprint=fingerprint)
     try:
         if unit.split == MAP_SPLIT:
-            tables = map_tables(dataset.load_map(unit.params[0]))
+            record = dataset.load_map(unit.params[0])
+            tables = map_tables(record)
+            if "references" in record.meta:  # not for a missing map converted empty (allow_missing_map)
+                result.integrity = map_integrity(unit.source, record.meta["references"])
         else:
             records, result.skipped = dataset.read_unit(unit)
             tables = scene_tables(records, dataset.load_map(records[0].map_id)) if records else {}
@@ -172,6 +183,7 @@ def run(cfg: DictConfig) -> int:
             pending.append((unit, fingerprint))
         else:
             results[unit.key] = done
+            _check_map(done, raise_on_error)  # said on every run, and a rerun under raise fails again
     log.info("%s: %d units in this shard, %d already converted, %d to do", dataset.name, len(mine),
              len(results), len(pending))
     _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_error)
@@ -207,6 +219,7 @@ def _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_err
         bar.update()
         if result.skipped and raise_on_error:
             raise ConversionError(result.skipped[0][1])
+        _check_map(result, raise_on_error)
 
     try:
         if cfg.num_workers <= 1:
@@ -224,6 +237,18 @@ def _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_err
                     raise
     finally:
         bar.close()
+
+
+def _check_map(result: UnitResult, raise_on_error: bool) -> None:
+    """A map whose references name missing elements: one warning line on stderr (the manifest records the counts),
+    or under raise, when more than ``MAX_DANGLING_FRACTION`` of them dangle, one error line naming the file."""
+    warning = result.integrity.get("warning")
+    if warning is None:
+        return
+    if raise_on_error and too_dangling(result.integrity):
+        raise ConversionError(f"{warning} Stopped: on_error=raise refuses a map without references or with over "
+                              f"{MAX_DANGLING_FRACTION:.0%} of them dangling (skip converts it with this warning)")
+    tqdm.write(f"warning: {warning}", file=sys.stderr)
 
 
 def _source_hashes(out: Path, paths: list[Path]) -> list[dict]:
@@ -275,6 +300,8 @@ def write_manifests(out: Path, dataset: DatasetAdapter, units: list[Unit], probl
             "digests": {f"{table}/{part_file(r.key)}": digest for r in records for table, digest in r.digests.items()},
             "skipped": skipped,
         }
+        if split == MAP_SPLIT:  # per map unit: its references, those naming no element, the warning (units.py)
+            manifest["integrity"] = {r.key: r.integrity for r in records if r.integrity}
         # a unit whose record is current is not being converted anywhere: its unlisted parts can go too
         in_progress = {part_file(u.key) for u in planned
                        if u.key not in recorded or recorded[u.key].fingerprint != f"{u.fingerprint}:{chash}"}

@@ -18,6 +18,7 @@ class UnitResult:
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (input id, one-line reason)
     fingerprint: str = ""  # the unit's source fingerprint and config hash when it was converted
     digests: dict[str, dict] = field(default_factory=dict)  # table -> the part's {"size", "sha256"} as written
+    integrity: dict = field(default_factory=dict)  # a map unit's ``map_integrity`` ({} : not a map, or not checked)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True, indent=1)
@@ -27,6 +28,35 @@ class UnitResult:
         data = json.loads(text)
         data["skipped"] = [tuple(x) for x in data["skipped"]]
         return cls(**data)
+
+
+# Under on_error=raise a map fails when more than this fraction of its references dangle: the real Lyft map is
+# expected to hold none (l5kit looks up every lane's traffic controls by id and would raise KeyError), so 1 % leaves
+# room for a few stale ids of a release, while on the sample every cut losing 8 or more of its 228 elements dangles
+# 1.7 % or more (docs/failure-modes.md).
+MAX_DANGLING_FRACTION = 0.01
+
+
+def map_integrity(source: str, references: dict[str, dict[str, int]]) -> dict:
+    """A converted map's references to its own elements (a reader's ``meta["references"]``, per kind), totalled,
+    with a one-line warning when some name no element of the map: a file cut between elements still parses."""
+    total = sum(r["references"] for r in references.values())
+    dangling = sum(r["dangling"] for r in references.values())
+    warning = None
+    if not total:
+        warning = f"{source}: no element names another (0 references); is the map empty or cut?"
+    elif dangling:
+        kinds = ", ".join(f"{kind} {r['dangling']} of {r['references']}" for kind, r in references.items()
+                          if r["dangling"])
+        warning = (f"{source}: {dangling} of {total} references ({dangling / total:.1%}) name no element of the map "
+                   f"({kinds}); is it truncated or cut?")
+    return {"source": source, "references": total, "dangling": dangling, "by_kind": references, "warning": warning}
+
+
+def too_dangling(integrity: dict) -> bool:
+    """Whether more than ``MAX_DANGLING_FRACTION`` of a map's references dangle (fails under on_error=raise); a map
+    without any counts as cut too: an empty file parses as a map without elements."""
+    return integrity["dangling"] > MAX_DANGLING_FRACTION * integrity["references"] or not integrity["references"]
 
 
 def part_digest(path: Path) -> dict:

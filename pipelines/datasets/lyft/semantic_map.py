@@ -2,6 +2,10 @@
 
 Geometry follows l5kit: each element's vertices are cumulative cm deltas in the east-north-up frame at its
 geo-frame origin (altitude and bearing ignored), converted ENU -> ECEF -> world with ``inv(world_to_ecef)``.
+
+A file cut between elements still parses (a prefix of the repeated ``elements`` field is a valid MapFragment), so
+the record's ``meta["references"]`` counts, per kind, the ids its elements name and those naming no element of
+the map (``REFERENCE_KINDS``): the driver records them and fails or warns (docs/failure-modes.md).
 """
 
 from __future__ import annotations
@@ -18,6 +22,9 @@ from pipelines.scene import LightState, MapRecord, resample_polyline
 
 FACE_COLOURS = {"signal_red_face": LightState.RED, "signal_yellow_face": LightState.YELLOW,
                 "signal_green_face": LightState.GREEN}
+# every id an element read names: its lanes_ahead, adjacent_lane_change_left/right and traffic_controls (a lane),
+# face_states (a traffic light), traffic_lights (a crosswalk)
+REFERENCE_KINDS = ("successor", "left", "right", "traffic_control", "light_face", "crosswalk_light")
 
 
 @dataclass
@@ -46,6 +53,7 @@ def read_semantic_map(path: Path, world_to_ecef: np.ndarray, lane_points: int, c
     except Exception as err:  # protobuf raises DecodeError, or worse on garbage
         raise ValueError(f"{path}: not a Lyft semantic map ({type(err).__name__})") from None
     ecef_to_world = np.linalg.inv(world_to_ecef)
+    refs: dict[str, list[str]] = {kind: [] for kind in REFERENCE_KINDS}
     lanes, crosswalks = [], []
     face_light, face_colour, lane_lights, lights = {}, {}, {}, set()
     ahead, left_of, right_of = {}, {}, {}
@@ -65,6 +73,10 @@ def read_semantic_map(path: Path, world_to_ecef: np.ndarray, lane_points: int, c
             lane_lights[eid] = [c.id.decode("utf-8", errors="replace") for c in lane.traffic_controls]
             ahead[eid] = [_text(a) for a in lane.lanes_ahead]
             left_of[eid], right_of[eid] = _text(lane.adjacent_lane_change_left), _text(lane.adjacent_lane_change_right)
+            refs["successor"] += ahead[eid]
+            refs["left"] += [left_of[eid]] if left_of[eid] else []
+            refs["right"] += [right_of[eid]] if right_of[eid] else []
+            refs["traffic_control"] += lane_lights[eid]
         elif kind == "traffic_control_element":
             tce = element.element.traffic_control_element
             which = tce.WhichOneof("Type")
@@ -72,15 +84,20 @@ def read_semantic_map(path: Path, world_to_ecef: np.ndarray, lane_points: int, c
                 ring = _vertices(tce.points_x_deltas_cm, tce.points_y_deltas_cm, tce.points_z_deltas_cm,
                                  tce.geo_frame.origin, ecef_to_world)
                 crosswalks.append((eid, resample_polyline(np.vstack([ring, ring[:1]]), crosswalk_points)))
+                refs["crosswalk_light"] += map(_text, tce.pedestrian_crosswalk.traffic_lights)
             elif which == "traffic_light":
                 lights.add(eid)
-                for face in tce.traffic_light.face_states:
-                    face_light[face.id.decode("utf-8", errors="replace")] = eid
+                for face in map(_text, tce.traffic_light.face_states):
+                    face_light[face] = eid
+                    refs["light_face"].append(face)
             elif which in FACE_COLOURS:
                 face_colour[eid] = FACE_COLOURS[which]
     lane_lights = {k: [x for x in v if x in lights] for k, v in lane_lights.items()}
     record = attach_links(_record(map_id, lanes, crosswalks, lane_lights, lane_points, crosswalk_points),
                           ahead, left_of, right_of)
+    known = {_text(element.id) for element in fragment.elements}
+    record.meta["references"] = {kind: {"references": len(ids), "dangling": sum(i not in known for i in ids)}
+                                 for kind, ids in refs.items()}
     return LyftMap(record, face_light, face_colour, lane_lights)
 
 

@@ -23,6 +23,8 @@ Choices (the devkit's where it has one):
   predecessors those entering it. Left / right: the lanes of the same ``lane_group_fid`` whose ``lane_index`` is
   one less / one more (the map numbers lanes from the left); connectors have none. Links to lanes or connectors
   not in the record are dropped and counted (``pipelines.lane_graph.attach_links``).
+- ``meta["references"]``: per kind, the fids the reader looks up and how many name no row of their layer
+  (``_references``); the driver records them and fails or warns (docs/failure-modes.md).
 """
 
 from __future__ import annotations
@@ -230,9 +232,32 @@ def read_map(gpkg: Path, lane_points: int, crosswalk_points: int, map_id: str) -
         crosswalk_id=np.array([f"crosswalk_{f}" for f in crosswalks.fid[keep].tolist()], dtype=object),
         crosswalk_points=np.array(cross, np.float64).reshape(-1, crosswalk_points, 2),
         meta={"source": str(pkg.path), "crs": pkg.crs, "offset_boundary_sides": out.offset_sides,
-              "dropped_without_baseline": out.without_baseline},
+              "dropped_without_baseline": out.without_baseline,
+              "references": _references(lanes, connectors, widths, baselines, boundaries)},
     )
     return attach_links(record, *_lane_graph(lanes, connectors))
+
+
+def _references(lanes: _Layer, connectors: _Layer, widths: _Layer, baselines: _Layer,
+                boundaries: _Layer) -> dict[str, dict[str, int]]:
+    """Per kind, the non-null fids the reader looks up and those naming no row of their layer: connectors' entry
+    (successor) and exit (predecessor) lanes, lanes' and connector polygons' boundaries, the lane or connector a
+    baseline or connector polygon belongs to (owner)."""
+    lane_fids, connector_fids, boundary_fids = (set(x.fid.tolist()) for x in (lanes, connectors, boundaries))
+    sides = ("left_boundary_fid", "right_boundary_fid")
+    targets = {
+        "successor": [(connectors, "entry_lane_fid", lane_fids)],
+        "predecessor": [(connectors, "exit_lane_fid", lane_fids)],
+        "boundary": [(layer, side, boundary_fids) for layer in (lanes, widths) for side in sides],
+        "owner": [(baselines, "lane_fid", lane_fids), (baselines, "lane_connector_fid", connector_fids),
+                  (widths, "lane_connector_fid", connector_fids)],
+    }
+    out = {}
+    for kind, columns in targets.items():
+        fids = [(fid, known) for layer, column, known in columns
+                for fid in map(_fid_or_none, layer.columns.get(column, ())) if fid is not None]
+        out[kind] = {"references": len(fids), "dangling": sum(fid not in known for fid, known in fids)}
+    return out
 
 
 def _lane_graph(lanes: _Layer, connectors: _Layer) -> tuple[dict, dict, dict, dict]:
