@@ -6,6 +6,7 @@ import datetime
 import math
 import socket
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from shapely.geometry import LineString, Point, Polygon
 
 from modules.metrics.boxes import box_corners, boxes_intersect, footprint_boxes
 from modules.metrics.closed_loop import (
+    NUPLAN_COMFORT,
     CollisionRate,
     ComfortViolationRate,
     DiscomfortRate,
@@ -28,6 +30,9 @@ from modules.metrics.closed_loop import (
 )
 from modules.metrics.open_loop import NAMES, OpenLoopMetrics
 from pipelines.closed_loop.drivable import DrivableArea
+from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.scoring import RolloutScorer
+from pipelines.closed_loop.simulator import Rollout
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -301,6 +306,42 @@ def test_drivable_area_corner_threshold(outside, expected):
     assert not DrivableAreaRate().per_scene(corner_out, masked).item()
 
 
+def test_a_rollout_driven_off_the_drivable_area_scores_off_road():
+    """The scorer end to end on nuPlan's rear-axle footprint (5.176 x 2.297 m, centre 1.461 m ahead): three scenes
+    drive east, yawed 0.3 rad, and end with their outermost corner 0.31 m past the area's edge at x = 100 (off
+    road), 0.29 m past it (inside the 0.3 m margin) and 0.31 m past it only on a frame the mask drops; a fourth
+    drives the first scene's poses on a map whose area reaches x = 101. The corners are placed by an
+    independent transcription (np_corners of the centre 1.461 m ahead of the pose)."""
+    length, width, offset, yaw, frames = 5.176, 2.297, 1.461, 0.3, 12
+    reach = np_corners((offset * math.cos(yaw), offset * math.sin(yaw), yaw, length, width))[:, 0].max()
+    final = {"off": 100.31 - reach, "margin": 100.29 - reach}
+    pose = np.zeros((4, frames, 3))
+    pose[..., 1], pose[..., 2] = 50.0, yaw
+    for b, end in enumerate((final["off"], final["margin"], final["off"], final["off"])):
+        pose[b, :, 0] = end - 2.0 * np.arange(frames)[::-1]  # 2 m per frame, the last frame at ``end``
+    mask = np.ones((4, frames), bool)
+    mask[2, -1] = False
+    corners = np.stack([np_corners((x + offset * math.cos(h), y + offset * math.sin(h), h, length, width))
+                        for x, y, h in pose.reshape(-1, 3)]).reshape(4, frames, 4, 2)
+    np.testing.assert_allclose(corners[:, -1, :, 0].max(axis=-1), [100.31, 100.29, 100.31, 100.31], atol=1e-9)
+    assert (corners[:, :-1, :, 0] < 100.0).all()  # only the last frame leaves the area
+    areas = {"m": DrivableArea(shapely.box(0.0, 0.0, 100.0, 100.0)),
+             "wide": DrivableArea(shapely.box(0.0, 0.0, 101.0, 100.0))}
+    time_s = np.tile(0.1 * np.arange(frames), (4, 1))
+    rollout = Rollout(["off", "margin", "masked", "wide"], ["m", "m", "m", "wide"], 0, time_s, pose, pose.copy(),
+                      np.ones((4, frames), bool), mask, mask, np.zeros((4, frames, 1, 5)),
+                      np.zeros((4, frames, 1), bool), agent_category=np.full((4, frames, 1), -1, np.int8))
+    scorer = RolloutScorer(EgoFootprint(length, width, offset), 0.1, "drivable", drivable=areas)
+    outside = scorer.corner_outside(rollout)
+    np.testing.assert_allclose(outside[:, -1].max(axis=-1), [0.31, 0.29, 0.31, 0.0], atol=1e-9)
+    per_scene = scorer.update(rollout)
+    assert per_scene["offroad_drivable"].tolist() == [1.0, 0.0, 0.0, 0.0]
+    assert per_scene["offroad"].tolist() == [1.0, 0.0, 0.0, 0.0]
+    report = scorer.compute()
+    assert report["offroad_drivable_pct"] == 25.0 and report["offroad_pct"] == 25.0
+    assert report["offroad_lateral_pct"] == 0.0  # the log is the simulated path: off road only by the map
+
+
 # --- DiscomfortRate and L2Error ---------------------------------------------------------------------------------
 
 def test_discomfort_constant_acceleration_and_frames():
@@ -364,6 +405,125 @@ def test_comfort_violation_constant_acceleration():
     metric.update(pose, mask)
     expected = 100.0 * sum(c[2] for c in COMFORT_CASES) / len(COMFORT_CASES)
     assert metric.compute().item() == pytest.approx(expected)
+
+
+# nuPlan's ego_is_comfortable thresholds as the devkit publishes them (metric config ego_is_comfortable_statistics).
+PUBLISHED_COMFORT = {"min_lon_accel": -4.05, "max_lon_accel": 2.40, "max_abs_lat_accel": 4.89,
+                     "max_abs_yaw_rate": 0.95, "max_abs_yaw_accel": 1.93, "max_abs_lon_jerk": 4.13,
+                     "max_abs_mag_jerk": 8.37}
+SIGNAL_BOUNDS = {  # the signal of ComfortViolationRate.signals -> (lowest, highest) allowed value
+    "lon_accel": (PUBLISHED_COMFORT["min_lon_accel"], PUBLISHED_COMFORT["max_lon_accel"]),
+    **{name: (-PUBLISHED_COMFORT[key], PUBLISHED_COMFORT[key]) for name, key in (
+        ("lat_accel", "max_abs_lat_accel"), ("yaw_rate", "max_abs_yaw_rate"), ("yaw_accel", "max_abs_yaw_accel"),
+        ("lon_jerk", "max_abs_lon_jerk"), ("jerk", "max_abs_mag_jerk"))},
+}
+
+
+def polynomial_drive(frames: int, dt: float, x=(0.0, 0.0, 0.0), y=(0.0, 0.0, 0.0), yaw=(0.0, 0.0, 0.0),
+                     centre_s: float = 0.0) -> torch.Tensor:
+    """Poses [T, 3] whose x, y and yaw are cubics v t + a t^2 / 2 + j t^3 / 6 in t - centre_s, placed at a UTM-scale
+    origin. On these the 15-frame quadratic smoothing is exact: polyorder 2 fits a quadratic exactly (at the ends
+    too), and in a symmetric window a cubic's second derivative as well."""
+    t = dt * torch.arange(frames, dtype=torch.float64) - centre_s
+
+    def cubic(c):
+        return c[0] * t + c[1] * t**2 / 2 + c[2] * t**3 / 6
+
+    return torch.stack([660000.0 + cubic(x), 3.99e6 + cubic(y), cubic(yaw)], dim=-1)
+
+
+def circle_drive(frames: int, dt: float, speed: float, yaw_rate: float) -> torch.Tensor:
+    """Poses [T, 3] of a steady turn: constant speed and yaw rate, heading along the path (lateral acceleration
+    v r, jerk magnitude v r^2, no longitudinal acceleration or jerk, no yaw acceleration)."""
+    heading = 0.4
+    yaw = heading + yaw_rate * dt * torch.arange(frames, dtype=torch.float64)
+    radius = speed / yaw_rate
+    return torch.stack([660000.0 + radius * (torch.sin(yaw) - math.sin(heading)),
+                        3.99e6 - radius * (torch.cos(yaw) - math.cos(heading)), yaw], dim=-1)
+
+
+class ComfortCase(NamedTuple):
+    dt: float
+    pose: torch.Tensor  # [T, 3]
+    signal: str | None  # the signal the case is about
+    extreme: float | None  # its analytic extreme
+    breaks: bool  # whether that extreme is outside the signal's bound
+    rel: float  # how close the smoothed extreme is: exact on polynomials, within 1 % on turns (a sinusoid)
+
+
+def poly(frames, dt, signal, extreme, breaks, **motion) -> ComfortCase:
+    return ComfortCase(dt, polynomial_drive(frames, dt, **motion), signal, extreme, breaks, 1e-6)
+
+
+def turn(speed, yaw_rate, signal, extreme, breaks) -> ComfortCase:
+    return ComfortCase(0.1, circle_drive(41, 0.1, speed, yaw_rate), signal, extreme, breaks, 0.01)
+
+
+# Each breaking case has a twin a little under the same bound; both keep every other bound in truth. 10 Hz frames
+# (nuPlan's) except the jerks: a jerk the smoothing reproduces needs a constant-jerk stretch of 29 frames, which at
+# 10 Hz (2.8 s) takes the acceleration past its own bounds, so those run at 50 Hz.
+COMFORT_BOUND_CASES = {
+    "gentle_straight": poly(41, 0.1, None, None, False, x=(10.0, 0.5, 0.0)),
+    "gentle_turn": turn(8.0, 0.3, None, None, False),
+    "lon_accel_high": poly(41, 0.1, "lon_accel", 2.6, True, x=(10.0, 2.6, 0.0)),
+    "lon_accel_high_under": poly(41, 0.1, "lon_accel", 2.2, False, x=(10.0, 2.2, 0.0)),
+    "lon_accel_low": poly(41, 0.1, "lon_accel", -4.3, True, x=(20.0, -4.3, 0.0)),
+    "lon_accel_low_under": poly(41, 0.1, "lon_accel", -3.8, False, x=(20.0, -3.8, 0.0)),
+    "lat_accel": turn(15.0, 0.35, "lat_accel", 15.0 * 0.35, True),  # yaw rate 0.35, jerk 1.8
+    "lat_accel_under": turn(15.0, 0.3, "lat_accel", 15.0 * 0.3, False),
+    "yaw_rate": turn(2.0, 1.05, "yaw_rate", 1.05, True),  # lateral 2.1, jerk 2.2
+    "yaw_rate_under": turn(2.0, 0.85, "yaw_rate", 0.85, False),
+    # Standing, turning on the spot with a constant yaw acceleration for 0.8 s: the yaw rate peaks at 0.88 rad/s.
+    "yaw_accel": poly(9, 0.1, "yaw_accel", 2.2, True, yaw=(0.0, 2.2, 0.0), centre_s=0.4),
+    "yaw_accel_under": poly(9, 0.1, "yaw_accel", 1.7, False, yaw=(0.0, 1.7, 0.0), centre_s=0.4),
+    # Straight on at 10 m/s, the acceleration ramping from -2.2 to +0.2 m/s^2 in 0.56 s.
+    "lon_jerk": poly(29, 0.02, "lon_jerk", 4.4, True, x=(10.0, -1.0, 4.4), centre_s=0.28),
+    "lon_jerk_under": poly(29, 0.02, "lon_jerk", 3.8, False, x=(10.0, -1.0, 3.8), centre_s=0.28),
+    # A lateral acceleration ramp (-2.5 to +2.5 m/s^2) at a constant heading: jerk across the heading only.
+    "jerk": poly(29, 0.02, "jerk", 9.0, True, x=(10.0, 0.0, 0.0), y=(0.0, 0.0, 9.0), centre_s=0.28),
+    "jerk_under": poly(29, 0.02, "jerk", 7.8, False, x=(10.0, 0.0, 0.0), y=(0.0, 0.0, 7.8), centre_s=0.28),
+}
+
+
+def test_comfort_bounds_are_nuplans():
+    assert NUPLAN_COMFORT == {"lon_accel": (PUBLISHED_COMFORT["min_lon_accel"], PUBLISHED_COMFORT["max_lon_accel"]),
+                              **{name: high for name, (_, high) in SIGNAL_BOUNDS.items() if name != "lon_accel"}}
+
+
+@pytest.mark.parametrize("name", list(COMFORT_BOUND_CASES))
+def test_each_comfort_bound_fires_alone(name):
+    """Each of the six signals leaves its published bound on a drive made to break only that one and fires the
+    scene; the twin just under the bound and the gentle drives do not. The smoothed signal equals its analytic
+    extreme and every other signal stays inside its bound, so a bound that were not checked, or checked against
+    the wrong value or signal, fails its case."""
+    case = COMFORT_BOUND_CASES[name]
+    metric = ComfortViolationRate(case.dt)
+    signals = metric.signals(case.pose)
+    assert set(signals) == set(SIGNAL_BOUNDS)
+    outside = {key for key, value in signals.items()
+               if ((value < SIGNAL_BOUNDS[key][0]) | (value > SIGNAL_BOUNDS[key][1])).any()}
+    assert outside == ({case.signal} if case.breaks else set())
+    if case.signal is not None:
+        value = signals[case.signal]
+        got = value.min() if case.extreme < 0 else value.max()
+        assert got.item() == pytest.approx(case.extreme, rel=case.rel)
+    # padded with garbage frames the mask drops: the evaluated frames alone decide
+    padded = torch.cat([case.pose, torch.full((5, 3), 1e4, dtype=torch.float64)])[None]
+    mask = torch.ones(1, padded.shape[1], dtype=torch.bool)
+    mask[0, len(case.pose):] = False
+    assert metric.per_scene(padded, mask).tolist() == [case.breaks]
+    metric.update(padded, mask)
+    assert metric.compute().item() == (100.0 if case.breaks else 0.0)
+
+
+@pytest.mark.xfail(strict=True, reason="the smoothing's end windows fit one quadratic to x(t), y(t) over 1.5 s of "
+                   "the turn; projected on the turning heading that constant acceleration reads as +-2.6 m/s^2 "
+                   "longitudinal and 5.1 m/s^3 longitudinal jerk (reported, issue 26 item 8)")
+def test_a_steady_turn_inside_every_bound_is_comfortable():
+    """5 m/s at 0.9 rad/s: lateral 4.5 m/s^2, jerk 4.05 m/s^3, no longitudinal acceleration or jerk, all inside
+    nuPlan's bounds (which the devkit applies to the state's body-frame accelerations)."""
+    pose = circle_drive(41, 0.1, 5.0, 0.9)
+    assert not ComfortViolationRate(0.1).per_scene(pose[None], torch.ones(1, 41, dtype=torch.bool)).item()
 
 
 # --- DDP --------------------------------------------------------------------------------------------------------
