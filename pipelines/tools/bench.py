@@ -73,6 +73,8 @@ def bench_preprocess(work: Path) -> dict:
             build_sample(scene, int(rng.integers(scene.num_frames)), fcfg, 2.0, rng)
             samples += 1
         samples_per_s = samples / (time.perf_counter() - start)
+        checked_s, plain_s = verification_cost(splits)
+        loader_s = read_s + frames / samples_per_s  # an epoch of windows at stride 1: every part read once
         out[name] = {
             "frames": frames,
             "convert_frames_per_s_per_core": round(frames / convert_s, 1),
@@ -82,8 +84,33 @@ def bench_preprocess(work: Path) -> dict:
             "shard_to_source_ratio": round(shards / source, 3),
             "read_back_frames_per_s": round(frames / read_s, 1),
             "window_samples_per_s_one_core": round(samples_per_s, 1),
+            "verify_s": round(checked_s - plain_s, 4),
+            "verify_share_of_loader": round((checked_s - plain_s) / loader_s, 4),
         }
     return out
+
+
+def verification_cost(splits: list[Path], repeats: int = 5) -> tuple[float, float]:
+    """Median seconds to read every part of the splits checked (size, sha256, page CRCs: ``read_checked``) and
+    plainly (``pq.read_table``), interleaved so that load drifts hit both alike."""
+    import pyarrow.parquet as pq
+
+    from pipelines.preprocess.shard_reader import part_names, read_checked, read_manifest
+    from pipelines.preprocess.shards import SCENE_TABLES
+
+    parts = [(d, t, n, read_manifest(d).get("digests", {})) for d in splits for n in part_names(d)
+             for t in SCENE_TABLES]
+    checked, plain = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for d, t, n, digests in parts:
+            read_checked(d, t, n, digests)
+        checked.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        for d, t, n, _ in parts:
+            pq.read_table(d / t / n)
+        plain.append(time.perf_counter() - start)
+    return float(np.median(checked)), float(np.median(plain))
 
 
 def bench_raster(work: Path, seconds: float = 3.0) -> dict:
