@@ -189,7 +189,7 @@ def test_an_empty_split_or_one_without_a_batch_is_an_input_error(shards, tmp_pat
 
 def test_checkpoint_names_paste_into_hydra_overrides(checkpoint, tmp_path):
     names = sorted(p.name for p in checkpoint.parent.iterdir())
-    assert names == ["last.ckpt", "latest.ckpt", "step_000002.ckpt"]
+    assert names == ["final.ckpt", "last.ckpt", "latest.ckpt", "step_000002.ckpt"]
     for path in checkpoint.parent.iterdir():
         assert compose_config("train", [f"ckpt_path={path}"]).ckpt_path == str(path)
     # README: a path with `=` in it (another tool's checkpoint) goes in single quotes for Hydra

@@ -20,15 +20,10 @@ latest:  # the newest weights after every validation, and checkpoints/last.ckpt 
 step_seed:  # the global generators seeded per training batch from (seed, rank, step): resume is bit-identical
   _target_: pipelines.callbacks.step_seed.StepSeed
   seed: ${seed}
-final:  # checkpoints/final.ckpt and last.ckpt at the step the run ends on: checkpoints follow validation, so with a
-  # max_steps that val_check_interval does not divide (5 and 2) last.ckpt stayed at step 4 after "trained 5 steps"
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+final:  # checkpoints/final.ckpt and last.ckpt at the step the run ends on (pipelines/callbacks/final_checkpoint.py)
+  _target_: pipelines.callbacks.final_checkpoint.FinalCheckpoint
   dirpath: ${paths.run_dir}/checkpoints
-  filename: final
-  enable_version_counter: false
-  every_n_train_steps: ${trainer.max_steps}
-  save_top_k: 1
-  save_last: true
+  max_steps: ${trainer.max_steps}
 metrics_csv:  # <run>/metrics.csv: a row per validation, its step and every val/* metric
   _target_: pipelines.callbacks.metrics_csv.MetricsCSV
   path: ${paths.run_dir}/metrics.csv
