@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 import torch
 from test_model_physvarmix import batch_for, build, loss_of
@@ -70,3 +72,23 @@ def test_evaluate_with_the_ddp_4gpu_config_on_two_cpu_processes(shards, checkpoi
     report = json.loads((tmp_path / "report.json").read_text())
     assert (report["world_size"], report["precision"], report["num_scenes"]) == (2, "bf16-mixed", 2)
     assert report["l2_m"] > 0.0
+    # the same evaluation in one process: the two ranks' scenes, gathered, give the single-process report
+    single = tmp_path / "single"
+    proc = subprocess.run([sys.executable, "evaluate.py", f"ckpt={checkpoint}", f"paths.shards_dir={shards}",
+                           "trainer=ddp_4gpu", "trainer.accelerator=cpu", "trainer.devices=1", "trainer.num_nodes=1",
+                           "trainer.strategy=auto", "split=train", "num_scenes=2", "simulation.horizon_s=1.0",
+                           "wandb.enabled=false", "render.figures=0", "render.animations=0", f"hydra.run.dir={single}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    alone = json.loads((single / "report.json").read_text())
+    assert alone["world_size"] == 1
+    # counts exactly; values to 1e-6 relative: one process batches both scenes, each rank one, so the bf16 forward
+    # sums in another order (measured: L2 1.0e-8 m apart)
+    for key in ("collision_pct_failed", "offroad_pct_failed", "collision_pct_scenes"):
+        assert alone[key] == report[key], key
+    for key in ("collision_pct", "offroad_pct", "discomfort_pct", "l2_m"):
+        assert alone[key] == pytest.approx(report[key], rel=1e-6, abs=1e-9), key
+    ours, theirs = (pd.read_csv(folder / "per_scene.csv") for folder in (single, tmp_path))
+    assert ours.scene_id.tolist() == theirs.scene_id.tolist()
+    assert np.allclose(ours.select_dtypes("number"), theirs.select_dtypes("number"), rtol=1e-5, atol=1e-4,
+                       equal_nan=True)
