@@ -7,6 +7,12 @@ expected failure (missing shards, a bad setting, a foreign checkpoint) is one ``
 
 from __future__ import annotations
 
+import os
+
+# Read once, when torch loads its OpenMP runtime, so set before the imports below: threads that sleep at a
+# barrier instead of spinning (pipelines/cpu_runtime.py; an OMP_WAIT_POLICY in the environment wins).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import sys
 import time
 import warnings
@@ -26,6 +32,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from modules.lightning_module import read_checkpoint
 from pipelines.atomic import write_text_atomic
 from pipelines.config import CONF_DIR, hydra_entry
+from pipelines.cpu_runtime import keep_freed_memory, use_threads
 from pipelines.errors import InputError, one_line_errors
 from pipelines.run_config import read_run_config
 from pipelines.setting_checks import check_resumable, check_train_settings
@@ -164,6 +171,8 @@ def train(cfg: DictConfig) -> Path:
     """Train as configured; returns the run folder (``paths.run_dir``)."""
     run_dir = Path(cfg.paths.run_dir)
     check_train_settings(cfg)
+    use_threads(cfg.get("threads"))
+    keep_freed_memory()  # the steps reuse the heap, not page their working set in afresh (pipelines/cpu_runtime.py)
     L.seed_everything(cfg.seed, workers=True)
     shards = Path(cfg.datamodule.shards_dir)
     if not (shards / cfg.datamodule.train_split).is_dir():

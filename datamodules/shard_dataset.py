@@ -152,14 +152,20 @@ class ShardWindowDataset(IterableDataset):
         done = max(0, (n - original + workers - 1) // workers)  # batches k < n with k % W == original
         return self.worker_slices(workers)[original][done * self.batch_size:]
 
-    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+    def maps(self) -> dict[str, MapArrays]:
+        """The split's maps, loaded once per process (EpochDataLoader loads them before its workers fork, so
+        each new epoch's workers inherit them instead of reading them again)."""
         if self._maps is None:
             self._maps = load_maps(self.split_dir.parent, self.lane_points, self.crosswalk_points)
+        return self._maps
+
+    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+        maps = self.maps()
         loaded_part, scenes = -1, []
         for part, scene, t in self.my_samples():
             if part != loaded_part:
                 with unreadable_part(self.split_dir / "*" / self.index.parts[part]):
-                    scenes = [s for _, _, s in read_part(self.split_dir, self.index.parts[part], self._maps)]
+                    scenes = [s for _, _, s in read_part(self.split_dir, self.index.parts[part], maps)]
                 loaded_part = part
             rng = np.random.default_rng([self.seed, self.epoch, part, scene, t])
             sample = build_sample(scenes[scene], t, self.features, self.perturb_std, rng, self.per_position,
@@ -181,6 +187,8 @@ class EpochDataLoader(DataLoader):
         self._skip_batches = skip_batches  # the first epoch's batches already trained on (mid-epoch resume)
 
     def __iter__(self):
+        if self.num_workers:
+            self.dataset.maps()
         self.dataset.set_epoch(self._next_epoch)
         self.dataset.skip_batches, self.dataset.batch_size = self._skip_batches, self.batch_size
         self._next_epoch += 1

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
+from modules.attention import EncoderLayer
+
 if TYPE_CHECKING:
     from modules.batch import InputSpec
 
@@ -23,10 +25,9 @@ class TransformerSpec:
     dropout: float = 0.1
 
     def encoder(self, num_layers: int) -> nn.TransformerEncoder:
-        """Post-norm encoder stack (MHSA, Add & Norm, ReLU FFN, Add & Norm), as in the appendix."""
-        layer = nn.TransformerEncoderLayer(
-            self.d_model, self.num_heads, self.dim_feedforward, self.dropout, batch_first=True
-        )
+        """Post-norm encoder stack (MHSA, Add & Norm, ReLU FFN, Add & Norm), as in the appendix
+        (``modules.attention.EncoderLayer``: nn.TransformerEncoderLayer's results, trained without its copies)."""
+        layer = EncoderLayer(self.d_model, self.num_heads, self.dim_feedforward, self.dropout, batch_first=True)
         # No nested-tensor fast path: padded rows must go through the same arithmetic in train and eval.
         return nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
 

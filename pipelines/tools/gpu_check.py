@@ -70,14 +70,15 @@ def loader_rate(datamodule, seconds: float) -> float:
     return (count or len(first["sample_id"])) / (time.perf_counter() - start)
 
 
-def step_flops(module, batch: dict, device: torch.device) -> int:
-    """FLOPs of one bf16 training step (forward and backward) of the module on one batch."""
+def step_flops(module, batch: dict, device: torch.device, dtype: torch.dtype | None = torch.bfloat16) -> int:
+    """FLOPs of one training step (forward and backward) of the module on one batch, under ``dtype`` autocast
+    (None: none, float32)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     module.to(device).train()
     module.log_dict = lambda *args, **kwargs: None  # outside a Trainer
     batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-    with FlopCounterMode(display=False) as counter, torch.autocast(device.type, dtype=torch.bfloat16):
+    with FlopCounterMode(display=False) as counter, torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
         loss, _ = module._step(batch, "gpu_check")  # noqa: SLF001 - the LightningModule's own training computation
         loss.backward()
     return counter.get_total_flops()
