@@ -228,7 +228,10 @@ class MPCSmoother:
             (position_jac.mT @ position_jac + linear_jac.T @ linear_jac) * free[:, :, None] * free[:, None, :]
         )
         hessian = hessian + torch.diag_embed(1.0 - free + self.config.damping)
-        step = -torch.cholesky_solve((grad * free)[..., None], torch.linalg.cholesky(hessian))[..., 0]
+        # The damped system is positive definite for finite inputs; a non-finite reference (a corrupt batch, a
+        # diverged network) gives a NaN factor instead of an exception, so the loss is NaN and the step skipped.
+        factor = torch.linalg.cholesky_ex(hessian).L
+        step = -torch.cholesky_solve((grad * free)[..., None], factor)[..., 0]
         return step.view_as(controls)
 
     def _solve_batched(self, reference: Tensor, x0: Tensor) -> Tensor:

@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import lightning as L
+import pandas as pd
 import pytest
 import torch
 import wandb
-from hydra.utils import instantiate
-from train_helpers import TINY_MODEL, launch_overrides, train_config, two_rank_run
+from train_helpers import launch_overrides, train_config, two_rank_run
 
-from modules.summary import compose_model_config
 from pipelines.errors import InputError
 from train import train
 
@@ -103,16 +103,53 @@ def test_resume_mid_epoch_continues_the_data_order(shards, tmp_path, workers):
     assert resumed == straight
 
 
-def test_non_finite_losses_are_skipped_then_stop_the_run(monkeypatch):
-    overrides = [o.removeprefix("model.") for o in TINY_MODEL] + ["max_nonfinite_in_a_row=3"]
-    module = instantiate(compose_model_config(overrides), _convert_="all")
-    monkeypatch.setattr(module, "_step", lambda batch, stage: (torch.tensor(float("nan")), None))
-    monkeypatch.setattr(module, "log", lambda *args, **kwargs: None)
-    batch = {"frame_mask": torch.ones(2, 3, dtype=torch.bool)}
-    assert module.training_step(batch, 0) is None and module.training_step(batch, 1) is None
-    with pytest.raises(FloatingPointError, match="3 training steps in a row had a non-finite loss"):
-        module.training_step(batch, 2)
-    assert module.nonfinite_total == 3
+class PoisonBatches(L.Callback):
+    """Sets every floating-point tensor of the given batches (counted from 0 as they arrive) to NaN: a corrupt batch
+    through the real model and loss. Records per batch whether the weights moved and the non-finite count."""
+
+    def __init__(self, batches: list[int], path: str) -> None:
+        self.batches, self.path, self.before, self.seen = set(batches), Path(path), None, 0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        self.seen += 1
+        if self.seen - 1 in self.batches:
+            for value in batch.values():
+                if isinstance(value, torch.Tensor) and value.is_floating_point():
+                    value.fill_(float("nan"))
+        self.before = [p.detach().clone() for p in pl_module.parameters()]
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        moved = any(not torch.equal(a, p) for a, p in zip(self.before, pl_module.parameters(), strict=True))
+        finite = all(bool(torch.isfinite(p).all()) for p in pl_module.parameters())
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": trainer.global_step, "moved": moved, "finite": finite,
+                                "nonfinite_total": pl_module.nonfinite_total}) + "\n")
+
+
+def poisoned_run(shards: Path, run_dir: Path, batches: list[int], *overrides: str) -> list[dict]:
+    record = run_dir.parent / f"{run_dir.name}.jsonl"
+    train(train_config(shards, run_dir, "logger=csv", "+callbacks.poison._target_=test_train.PoisonBatches",
+                       f"+callbacks.poison.batches={batches}", f"+callbacks.poison.path={record}", *overrides))
+    return [json.loads(line) for line in record.read_text().splitlines()]
+
+
+def test_a_nan_batch_skips_its_step_and_training_goes_on(shards, tmp_path):
+    rows = poisoned_run(shards, tmp_path / "run", [1], "trainer.max_steps=4", "trainer.log_every_n_steps=1")
+    # The skipped batch leaves every weight as it was (no gradient, so AdamW passes over each parameter) but counts
+    # as one of max_steps: Lightning's step counter (and the learning-rate schedule) moves on.
+    assert [r["moved"] for r in rows] == [True, False, True, True]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert all(r["finite"] for r in rows)
+    assert [r["nonfinite_total"] for r in rows] == [0, 1, 1, 1]
+    logged = pd.read_csv(tmp_path / "run" / "csv" / "version_0" / "metrics.csv")["train/nonfinite_steps"].dropna()
+    assert logged.tolist() == [0.0, 1.0, 1.0, 1.0]
+
+
+def test_nan_batches_in_a_row_stop_the_run_with_a_clear_message(shards, tmp_path):
+    with pytest.raises(FloatingPointError, match="2 training steps in a row had a non-finite loss"):
+        poisoned_run(shards, tmp_path / "run", [1, 2], "trainer.max_steps=4", "model.max_nonfinite_in_a_row=2")
+    rows = [json.loads(line) for line in (tmp_path / "run.jsonl").read_text().splitlines()]
+    assert [r["moved"] for r in rows] == [True, False]  # the second NaN batch raised before its end hook
 
 
 def test_samples_split_exactly_over_ranks_and_workers(shards, monkeypatch):
