@@ -82,9 +82,15 @@ def part_file(key: str) -> str:
     return f"part-{key}.parquet"
 
 
+# Which splits are converted and which of them training reads: a unit's content does not depend on them, so adding
+# a split (the benchmark's test) keeps the units of the others.
+SPLIT_SELECTION_KEYS = ("splits", "train_split", "val_split", "test_split", "log_splits")
+
+
 def config_hash(dataset_cfg: dict, features: dict) -> str:
-    """What the shard contents depend on (not workers, shards or paths of the output)."""
-    text = json.dumps({"dataset": dataset_cfg, "features": features, "schema": SCHEMA_VERSION}, sort_keys=True)
+    """What the shard contents depend on (not workers, shards or paths of the output, nor the split selection)."""
+    content = {k: v for k, v in dataset_cfg.items() if k not in SPLIT_SELECTION_KEYS}
+    text = json.dumps({"dataset": content, "features": features, "schema": SCHEMA_VERSION}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

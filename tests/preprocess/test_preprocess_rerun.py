@@ -1,6 +1,6 @@
 """A rerun into the same output folder: the same settings keep every converted unit; a setting the shard contents
 depend on (``config_hash``) reconverts every unit, and the result equals a fresh conversion under the new setting;
-a setting they do not depend on (workers) keeps them."""
+a setting they do not depend on (workers, another split added) keeps them."""
 
 from __future__ import annotations
 
@@ -50,3 +50,12 @@ def test_a_changed_setting_reconverts_and_an_unchanged_one_keeps(tiny_sample, tm
     assert all(lanes.lane_geometry.shape[1] == 8 for lanes in load_maps(out, 8, 13).values())
     # nothing of the old setting is left: the tree equals a fresh conversion under the new one
     assert tree_digest(out) == tree_digest(convert(tiny_sample, tmp_path / "fresh", "features.lane_points=8"))
+
+
+def test_adding_a_split_keeps_the_converted_ones(tiny_sample, tmp_path):
+    out = convert(tiny_sample, tmp_path / "shards", "dataset.splits=[train]")
+    train_only = record_times(out)
+    convert(tiny_sample, tmp_path / "shards", "dataset.splits=[train,validate]")
+    both = record_times(out)
+    assert len(both) > len(train_only) and all(both[name] == t for name, t in train_only.items())
+    assert tree_digest(out / "train") == tree_digest(convert(tiny_sample, tmp_path / "fresh") / "train")
