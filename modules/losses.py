@@ -61,8 +61,17 @@ def mixture_nll(mu: Tensor, log_var: Tensor, pi: Tensor, target: Tensor, step_ma
     return _masked_mean(nll / steps.clamp_min(1), steps > 0)
 
 
+TRAJECTORY_LOSS_ON = ("smoothed", "top_mean")
+
+
 class PhysVarMixLoss(nn.Module):
-    """L = L_pos + w_yaw L_yaw + w_unc L_unc + w_KL L_KL + w_aux L_aux; returns every term and the total."""
+    """L = L_pos + w_yaw L_yaw + w_unc L_unc + w_KL L_KL + w_aux L_aux; returns every term and the total.
+
+    Two departures for the ring-road study (docs/ring-road.md), off by default: ``trajectory_loss_on="top_mean"``
+    takes L_pos and L_yaw on the most probable reference (the top mode's mean after the sector constraint) instead
+    of on every smoothed trajectory, so the MPC runs in closed loop but is not trained through;
+    ``aux_mean_detached`` stops L_aux's gradient into the mixture means (it then fits variances and weights only).
+    """
 
     def __init__(
         self,
@@ -70,21 +79,28 @@ class PhysVarMixLoss(nn.Module):
         unc_weight: float = 0.1,
         kl_weight: float = 0.01,
         aux_weight: float = 0.3,
+        trajectory_loss_on: str = "smoothed",
+        aux_mean_detached: bool = False,
     ) -> None:
         super().__init__()
+        if trajectory_loss_on not in TRAJECTORY_LOSS_ON:
+            raise ValueError(f"trajectory_loss_on must be one of {TRAJECTORY_LOSS_ON}, got {trajectory_loss_on!r}")
         self.weights = {"pos": 1.0, "yaw": yaw_weight, "unc": unc_weight, "kl": kl_weight, "aux": aux_weight}
+        self.trajectory_loss_on, self.aux_mean_detached = trajectory_loss_on, aux_mean_detached
 
     def forward(self, output: PhysVarMixOutput, target: Tensor, target_mask: Tensor) -> dict[str, Tensor]:
         """target [N, T, 3], target_mask [N, T], aligned with the output rows (batch.select_targets)."""
         rows = output.row_mask
         steps = target_mask & rows[:, None]
         mixture = output.mixture
+        trajectories = output.trajectories if self.trajectory_loss_on == "smoothed" else output.references[:, :1]
+        mu = mixture.mu.detach() if self.aux_mean_detached else mixture.mu
         terms = {
-            "pos": position_loss(output.trajectories, target, steps),
-            "yaw": yaw_loss(output.trajectories, target, steps),
+            "pos": position_loss(trajectories, target, steps),
+            "yaw": yaw_loss(trajectories, target, steps),
             "unc": uncertainty_loss(mixture.log_var, rows),
             "kl": categorical_kl_uniform(mixture.pi, rows),
-            "aux": mixture_nll(mixture.mu, mixture.log_var, mixture.pi, target, steps),
+            "aux": mixture_nll(mu, mixture.log_var, mixture.pi, target, steps),
         }
         terms["loss"] = sum(self.weights[name] * value for name, value in terms.items())
         return terms

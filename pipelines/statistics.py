@@ -103,3 +103,17 @@ def wilcoxon_p(diffs: Sequence[float] | np.ndarray) -> float:
     if not np.any(diffs != 0):
         return 1.0
     return float(stats.wilcoxon(diffs, zero_method="wilcox").pvalue)
+
+
+def t_interval(values: Sequence[float] | np.ndarray, confidence: float = 0.95) -> tuple[float, float, float, float]:
+    """(mean, lo, hi, p) of a few independent values (NaNs dropped): the mean, its Student-t interval and the
+    two-sided one-sample t-test p-value against 0. For differences paired by training seed, where each seed is
+    one independent run (the ring road's 100 rollouts of a seed are one path rotated); fewer than two values
+    give (mean, nan, nan, 1.0)."""
+    values = _finite(values)
+    if len(values) < 2:
+        return (float(values.mean()) if len(values) else math.nan), math.nan, math.nan, 1.0
+    mean, sem = float(values.mean()), float(values.std(ddof=1) / math.sqrt(len(values)))
+    half = float(stats.t.ppf(0.5 + confidence / 2, len(values) - 1)) * sem
+    p = 1.0 if sem == 0 and mean == 0 else 0.0 if sem == 0 else float(2 * stats.t.sf(abs(mean) / sem, len(values) - 1))
+    return mean, mean - half, mean + half, p

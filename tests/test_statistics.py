@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 from scipy.stats import binomtest
 
-from pipelines.statistics import bootstrap_interval, exact_mcnemar, paired_bootstrap, wilcoxon_p, wilson_interval
+from pipelines.statistics import (
+    bootstrap_interval,
+    exact_mcnemar,
+    paired_bootstrap,
+    t_interval,
+    wilcoxon_p,
+    wilson_interval,
+)
 
 COUNTS = [(0, 1), (0, 10), (1, 10), (5, 10), (6, 10), (10, 10), (3, 7), (17, 500), (250, 500), (499, 500)]
 
@@ -118,3 +125,14 @@ def test_wilcoxon_p_without_a_difference_is_one():
     assert wilcoxon_p([0.0, 0.0, 0.0]) == 1.0
     assert wilcoxon_p([np.nan]) == 1.0
     assert wilcoxon_p([1.0, 2.0, 0.0, np.nan, 3.0]) == wilcoxon_p([1.0, 2.0, 3.0])  # zeros and NaNs dropped
+
+
+def test_t_interval_is_the_textbook_interval_and_test():
+    # 10 values 1..10: mean 5.5, sd sqrt(55/6) = 3.0277, t(0.975, 9) = 2.2622 from the table: half width 2.1659
+    mean, lo, hi, p = t_interval(np.arange(1.0, 11.0))
+    assert mean == 5.5
+    assert (lo, hi) == pytest.approx((5.5 - 2.1659, 5.5 + 2.1659), abs=1e-3)
+    # t = 5.5 / (3.0277 / sqrt 10) = 5.7446 on 9 d.o.f.: two-sided p = 2.78e-4 (t table / scipy's ttest_1samp)
+    assert p == pytest.approx(2.78e-4, rel=1e-2)
+    assert t_interval([1.0, -1.0, 1.0, -1.0])[3] == pytest.approx(1.0)
+    assert t_interval([2.0])[1:] == (pytest.approx(float("nan"), nan_ok=True),) * 2 + (1.0,)

@@ -8,46 +8,17 @@ outputs/ring_road/<timestamp>/ (printed last; outputs/ring_road/latest points at
 from __future__ import annotations
 
 import time
-import warnings
 from pathlib import Path
 
-import lightning as L
 import torch
 from hydra.core.hydra_config import HydraConfig
-from hydra.utils import instantiate
-from lightning.pytorch.loggers import CSVLogger
 from omegaconf import DictConfig, OmegaConf
 
-from modules.ring_road.policy import RingPolicy
 from pipelines.config import hydra_entry
 from pipelines.errors import one_line_errors
-from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories, summarize
+from pipelines.ring_road.evaluation import radius_errors, summarize
+from pipelines.ring_road.methods import evaluate, train
 from pipelines.ring_road.report import discussion, write_outputs
-
-
-def train(name: str, method: DictConfig, cfg: DictConfig, run_dir: Path) -> RingPolicy:
-    """Fit one method from a fresh seed; its CSV log goes to run_dir/logs/<name>/."""
-    L.seed_everything(cfg.seed, verbose=False)
-    datamodule = instantiate(OmegaConf.merge(cfg.data, method.get("data", {})))
-    module = instantiate(method.module)
-    logger = CSVLogger(run_dir, name="logs", version=name)
-    trainer = instantiate(cfg.trainer, logger=logger)
-    with warnings.catch_warnings():  # the stream is generated in-process: no loader workers to add
-        warnings.filterwarnings("ignore", ".*does not have many workers.*")
-        trainer.fit(module, datamodule=datamodule)
-    return module.eval()
-
-
-def evaluate(module: RingPolicy, cfg: DictConfig) -> torch.Tensor:
-    """Closed-loop poses [R, steps + 1, 3] from the shared seeded starts; sampling seeded per method alike."""
-    e = cfg.evaluation
-    starts = start_histories(e.radius, e.repetitions, cfg.data.history_steps, e.seed)
-    generator = torch.Generator().manual_seed(e.seed)
-
-    def policy(history: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
-        return module.act(history, radius, generator)
-
-    return closed_loop(policy, starts, e.radius, e.steps)
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:

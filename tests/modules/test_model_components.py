@@ -11,13 +11,15 @@ from torch import distributions as D
 from modules.causal_network import CausalNetwork, SceneEmbeddingCache, mean_over_frames
 from modules.geometry import wrap_angle
 from modules.losses import (
+    PhysVarMixLoss,
     categorical_kl_uniform,
     mixture_nll,
     position_loss,
     uncertainty_loss,
     yaw_loss,
 )
-from modules.mixture_head import VariationalMixtureHead
+from modules.mixture_head import MixtureOutput, VariationalMixtureHead
+from modules.physvarmix import PhysVarMixOutput
 from modules.scene_encoder import PolylineEncoder, SceneEncoder, TransformerSpec
 
 SMALL = TransformerSpec(d_model=32, num_heads=4, dim_feedforward=64, dropout=0.0)
@@ -243,3 +245,26 @@ def test_mixture_nll_matches_torch_distributions() -> None:
     mask[1] = False  # a row with no valid step drops out
     expected = (-density.log_prob(target.flatten(1)) / 5)[[0, 2]].mean()
     assert torch.allclose(mixture_nll(mu, log_var, pi, target, mask), expected, atol=1e-5)
+
+
+def test_loss_switches_of_the_ring_road_study() -> None:
+    """top_mean: L_pos / L_yaw on references[:, :1] only (the smoothed states get no gradient from them);
+    aux_mean_detached: L_aux's value unchanged, no gradient into the means."""
+    g = generator()
+    mu = torch.randn(2, 6, 4, 3, generator=g, requires_grad=True)
+    mixture = MixtureOutput(mu, torch.randn(2, 6, 4, 3, generator=g), torch.softmax(torch.randn(2, 6, generator=g), -1))
+    references = torch.randn(2, 3, 4, 3, generator=g, requires_grad=True)
+    states = torch.randn(2, 3, 4, 9, generator=g, requires_grad=True)
+    output = PhysVarMixOutput(mixture, references, torch.ones(2, 3), states, torch.ones(2, dtype=torch.bool))
+    target, mask = torch.randn(2, 4, 3, generator=g), torch.ones(2, 4, dtype=torch.bool)
+    paper = PhysVarMixLoss()(output, target, mask)
+    assert paper["pos"] == position_loss(states[..., :3], target, mask)
+    top = PhysVarMixLoss(trajectory_loss_on="top_mean", aux_mean_detached=True)(output, target, mask)
+    assert top["pos"] == position_loss(references[:, :1], target, mask)
+    assert top["yaw"] == yaw_loss(references[:, :1], target, mask)
+    assert top["aux"] == paper["aux"]
+    top["loss"].backward()
+    assert states.grad is None and mu.grad is None
+    assert references.grad[:, 1:].abs().sum() == 0 and references.grad[:, 0].abs().sum() > 0
+    with pytest.raises(ValueError, match="trajectory_loss_on must be one of"):
+        PhysVarMixLoss(trajectory_loss_on="mean")
