@@ -31,7 +31,15 @@ from modules.baselines.td3_bc import (
     smoothed_action,
     soft_update,
 )
-from modules.baselines.td3_reward import RewardConfig, action_reward, transitions
+from modules.baselines.td3_reward import (
+    LOGGED,
+    NOISY,
+    PERTURBED,
+    RewardConfig,
+    TransitionConfig,
+    action_reward,
+    transitions,
+)
 from modules.batch import SCENE_KEYS, random_batch
 from modules.lightning_module import read_checkpoint
 from pipelines.closed_loop.scenes import load_scenes
@@ -401,3 +409,132 @@ def test_fit_start_refuses_ddp_without_unused_parameters_and_keeps_restored_stat
         module.on_fit_start()  # not fitted yet: it would read the training batches
     module.model.normaliser.fitted.fill_(True)
     module.on_fit_start()  # restored: nothing to read
+
+
+# --- perturbed transitions (issue 23 item 2) -----------------------------------------------------------------------
+def sample_batch(shards, frames=(40, 60, 80, 100, 120, 140, 160, 180)) -> tuple[dict, object, list[int]]:
+    """Real two-frame windows of a Lyft training scene (their newest frames ``frames``), collated."""
+    module = tiny_module()
+    features = compose_config("train", []).features
+    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    scene = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 1)[0].arrays
+    frames = [t for t in frames if t + 2 * 15 < scene.num_frames]
+    batch = default_collate([build_sample(scene, t, fc, 0.0, np.random.default_rng(0), per_position=True)
+                             for t in frames])
+    return batch, scene, frames
+
+
+def world_pose(scene, frame: int, local) -> np.ndarray:
+    """A pose (x, y, yaw) in the logged ego's frame at ``frame`` -> world."""
+    c, s = math.cos(scene.ego_yaw[frame]), math.sin(scene.ego_yaw[frame])
+    x, y, yaw = (float(v) for v in local)
+    return np.array([scene.ego_xy[frame, 0] + c * x - s * y, scene.ego_xy[frame, 1] + s * x + c * y,
+                     scene.ego_yaw[frame] + yaw])
+
+
+def test_perturbed_transitions_score_off_route_first_steps_against_the_logged_path(shards):
+    """Every row perturbed, every row's action moved sideways (noise std 4 m): each row's first step, taken to the
+    world through its state's frame, is off-route exactly where its distance to the logged path (shapely, on the
+    world log: the ego at s, its logged future, and the straight run behind s) exceeds 2 m, and its reward is the
+    progress less the penalties; some rows fire and some do not. s is frame 0 moved (not the log's), s' frame 1."""
+    batch, scene, frames = sample_batch(shards, frames=tuple(range(40, 200, 10)))
+    module = tiny_module()
+    tcfg = TransitionConfig.from_config({"perturbed_fraction": 1.0, "noisy_fraction": 1.0, "noise_lateral_std_m": 4.0})
+    fired, margins = [], []
+    for seed in range(5):  # 5 draws of every row: some first steps land within centimetres of the 2 m line
+        tr = transitions(batch, module.reward, tcfg, torch.Generator().manual_seed(seed))
+        assert bool(tr.valid.all()) and bool((tr.kind == NOISY).all())
+        for row, t in enumerate(frames):
+            s = t - 2
+            frame = world_pose(scene, s, tr.origin[row].numpy())  # the perturbed ego's frame in the world
+            c, sn = math.cos(frame[2]), math.sin(frame[2])
+            ax, ay = (float(v) for v in tr.action[row, 0, :2])
+            first = np.array([frame[0] + c * ax - sn * ay, frame[1] + sn * ax + c * ay])
+            log = scene.ego_xy[[s, *(s + 2 * np.arange(1, 16))]]
+            behind = scene.ego_xy[s] - 200.0 * np.array([math.cos(scene.ego_yaw[s]), math.sin(scene.ego_yaw[s])])
+            distance = shapely.LineString(np.vstack([behind, log])).distance(shapely.Point(first))
+            if abs(distance - 2.0) < 1e-3:
+                continue
+            assert float(tr.terms["offroute"][row]) == float(distance > 2.0), (seed, row, distance)
+            collided = float(tr.terms["collision"][row])
+            expected = float(tr.terms["progress_m"][row]) - 2.0 * (distance > 2.0) - 10.0 * collided
+            assert float(tr.reward[row]) == pytest.approx(expected, abs=1e-5)
+            fired.append(distance > 2.0)
+            margins.append(abs(distance - 2.0))
+            # s is frame 0 seen from the moved ego: not the logged frame's features
+            assert not torch.equal(tr.state["lanes"][row], batch["lanes"][row, 0])
+    assert any(fired) and not all(fired), fired
+    assert min(margins) < 0.2  # the indicator is checked close to its threshold
+
+
+def test_a_perturbed_state_is_its_scene_seen_from_the_moved_ego(shards):
+    """``reframe`` of frame 0 by a perturbed row's origin equals the feature builder's frame at that pose (the
+    scene's lanes, crosswalks and agents in the moved ego's frame), on the entities both select."""
+    from pipelines.features import frame_features
+
+    batch, scene, frames = sample_batch(shards, frames=(60,))
+    module = tiny_module()
+    features = compose_config("train", []).features
+    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    tcfg = TransitionConfig.from_config({"perturbed_fraction": 1.0})
+    tr = transitions(batch, module.reward, tcfg, torch.Generator().manual_seed(0))
+    assert int(tr.kind[0]) == PERTURBED
+    s = frames[0] - 2
+    pose = world_pose(scene, s, tr.origin[0].numpy())
+    expected = frame_features(scene, np.array([s]), pose[None, :2], np.array([pose[2]]), fc)
+    for key, width in (("lanes", 6), ("crosswalks", 4)):  # selected by distance from the origin: matched by content
+        ours = tr.state[key][0][batch[f"{key}_mask"][0, 0]][..., :width].numpy()
+        theirs = expected[key][0][expected[f"{key}_mask"][0]][..., :width]
+        if key == "lanes":
+            assert len(ours) >= 3
+        if len(ours) and len(theirs):
+            gap = np.abs(ours[:, None] - theirs[None]).reshape(len(ours), len(theirs), -1).max(axis=-1).min(axis=1)
+            assert (gap < 2e-3).mean() >= 0.8, gap
+    # agents are selected by their distance from the (unmoved) logged ego: the same slots
+    agents = batch["agents_mask"][0, 0].numpy()
+    assert agents.any() and np.array_equal(agents, expected["agents_mask"][0])
+    seen = expected["agents"][0][..., 6] > 0
+    np.testing.assert_allclose(tr.state["agents"][0].numpy()[seen], expected["agents"][0][seen], atol=2e-3)
+    np.testing.assert_allclose(tr.state["ego"][0].numpy()[:4], [0.0, 0.0, 1.0, 0.0], atol=1e-6)
+
+
+def test_the_perturbed_fraction_and_the_noisy_fraction_are_respected(shards):
+    batch, _, frames = sample_batch(shards)
+    module = tiny_module()
+    n = len(frames)
+    for fraction, noisy in ((0.5, 0.5), (0.25, 0.0), (1.0, 1.0)):
+        tcfg = TransitionConfig.from_config({"perturbed_fraction": fraction, "noisy_fraction": noisy})
+        tr = transitions(batch, module.reward, tcfg, torch.Generator().manual_seed(1))
+        perturbed = int((tr.kind != LOGGED).sum())
+        assert perturbed == round(fraction * n)
+        assert int((tr.kind == NOISY).sum()) == round(noisy * perturbed)
+        logged = tr.kind == LOGGED  # the other rows are the log's
+        assert torch.equal(tr.action[logged], batch["frame_target"][:, 0][logged])
+        assert torch.equal(tr.demonstrated, tr.valid & (tr.kind != NOISY))
+    with pytest.raises(InputError, match="perturbed_fraction must be from 0 to 1"):
+        TransitionConfig.from_config({"perturbed_fraction": 1.5})
+    with pytest.raises(InputError, match="model.transitions: .*unexpected keyword"):
+        TransitionConfig.from_config({"fraction": 0.5})
+
+
+def test_fraction_0_gives_the_logged_transitions_bit_for_bit(shards):
+    """perturbed_fraction 0 (the old behaviour, one override away): s, s' are the window's frames, the action
+    frame 0's logged future, the reward ``action_reward`` of it, exactly; nothing random is drawn."""
+    batch, _, _ = sample_batch(shards)
+    module = tiny_module("model.transitions.perturbed_fraction=0")
+    assert module.transition_cfg.perturbed_fraction == 0.0
+    generator = torch.Generator().manual_seed(5)
+    state_before = generator.get_state()
+    tr = transitions(batch, module.reward, module.transition_cfg, generator)
+    assert torch.equal(generator.get_state(), state_before) and tr.kind is None
+    for key in SCENE_KEYS:
+        assert torch.equal(tr.state[key], batch[key][:, 0]) and torch.equal(tr.next_state[key], batch[key][:, 1])
+    action = batch["frame_target"][:, 0]
+    assert torch.equal(tr.action, action)
+    reward, collided, terms = action_reward(action, batch["frame_ego_state0"][:, 0, :2], action[..., :2],
+                                            action[:, 0], batch["agents"][:, 1], batch["agents_mask"][:, 1],
+                                            module.reward)
+    assert torch.equal(tr.reward, reward) and torch.equal(tr.done, collided.float())
+    for name, value in terms.items():
+        assert torch.equal(tr.terms[name], value)
+    assert torch.equal(tr.valid, batch["frame_mask"][:, 0] & batch["frame_target_mask"][:, 0].all(dim=1))

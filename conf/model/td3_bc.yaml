@@ -56,6 +56,16 @@ reward:  # modules.baselines.td3_reward.RewardConfig: ours (docs/baselines.md), 
   agent_sizes: [[4.5, 1.9], [0.6, 0.6], [1.8, 0.7]]  # length, width (m): vehicle, pedestrian, cyclist (no extents in the batch)
 footprint: ${footprint}  # the dataset's ego box (conf/footprint)
 
+transitions:  # modules.baselines.td3_reward.TransitionConfig: training rows from states off the log (docs/baselines.md)
+  perturbed_fraction: 0.5  # share of the eligible rows replaced by a perturbed start with its refit action (0: the log's only)
+  noisy_fraction: 0.5  # share of those whose action is the refit moved sideways (leaves the path; critic only)
+  noise_lateral_std_m: 2.0  # the sideways move, N(0, this^2) m
+  step_s: 0.2  # the plan step (the refit's dt, s''s velocity)
+  perturb:  # pipelines.perturbation.EgoPerturbation: BC-perturb's offsets and refit (conf/model/bc_perturb.yaml)
+    lateral_std: 0.5
+    longitudinal_std: 1.5
+    yaw_std: 0.5235987755982988  # pi / 6
+
 normalise:  # StateNormaliser: mean / std per feature channel estimated at fit start
   batches: 20  # training batches of the estimate
 

@@ -1,6 +1,7 @@
 """TD3+BC (Fujimoto and Gu, *A Minimalist Approach to Offline Reinforcement Learning*, 2021; docs/baselines.md):
 offline RL on the shards' transitions (``modules/baselines/td3_reward.py``: s at t - 0.2 s, the logged future as
-the action, s' at t, a reward from the logs).
+the action, s' at t, a reward from the logs), in training a share of them replaced by perturbed starts with
+BC-perturb's refit or a noisy action (``model.transitions``; the noisy rows train the critics only).
 
 - State: the scene of a frame in the ego's frame with the ego's velocity (``ego_mode: full``), every feature
   channel normalised by its mean and std over the valid entries of the first training batches (``StateNormaliser``,
@@ -29,7 +30,13 @@ from lightning.pytorch.strategies import DDPStrategy
 from torch import Tensor, nn
 
 from modules.baselines.bc_perturb import BCPerturb, TrajectoryOutput
-from modules.baselines.td3_reward import CATEGORY_COLUMN, RewardConfig, Transitions, transitions
+from modules.baselines.td3_reward import (
+    CATEGORY_COLUMN,
+    RewardConfig,
+    TransitionConfig,
+    Transitions,
+    transitions,
+)
 from modules.batch import SCENE_KEYS, InputSpec, PhysVarMixBatch
 from modules.planning_module import PlanningModule, lr_factor
 from modules.scene_encoder import SceneEncoder, TransformerSpec
@@ -217,7 +224,8 @@ class TD3BCModule(PlanningModule):
     def __init__(self, inputs: Mapping[str, Any], transformer: Mapping[str, Any], encoder: Mapping[str, Any],
                  head: Mapping[str, Any], critic: Mapping[str, Any], td3: Mapping[str, Any],
                  reward: Mapping[str, Any], footprint: Mapping[str, Any], normalise: Mapping[str, Any],
-                 optim: Mapping[str, Any], max_nonfinite_in_a_row: int = 20) -> None:
+                 optim: Mapping[str, Any], max_nonfinite_in_a_row: int = 20,
+                 transitions: Mapping[str, Any] | None = None) -> None:
         super().__init__(optim, max_nonfinite_in_a_row)
         self.save_hyperparameters()
         self.automatic_optimization = False
@@ -232,6 +240,9 @@ class TD3BCModule(PlanningModule):
         if self.td3.policy_freq < 1:
             raise InputError(f"model.td3.policy_freq must be >= 1, got {self.td3.policy_freq}")
         self.reward = RewardConfig.from_config(reward, footprint)
+        # The training transitions' perturbed share (td3_reward.TransitionConfig; None: the logged ones only,
+        # as a checkpoint from before the setting); validation scores the logged transitions.
+        self.transition_cfg = TransitionConfig.from_config(transitions)
         self.normalise_batches = int(normalise["batches"])
         self.register_buffer("critic_updates", torch.zeros((), dtype=torch.long))  # resumes the actor's cadence
 
@@ -254,9 +265,12 @@ class TD3BCModule(PlanningModule):
             y = critic_target(tr.reward, tr.done, q1_next, q2_next, self.td3.discount)
         q1, q2 = self.model.critic.values(self.model.critic.embed(state), action)
         loss = masked_mean((q1 - y).square(), tr.valid) + masked_mean((q2 - y).square(), tr.valid)
-        return {"critic_loss": loss, "q1": masked_mean(q1.detach(), tr.valid), "target_q": masked_mean(y, tr.valid),
-                "reward": masked_mean(tr.reward, tr.valid),
-                **{name: masked_mean(value, tr.valid) for name, value in tr.terms.items()}}
+        out = {"critic_loss": loss, "q1": masked_mean(q1.detach(), tr.valid), "target_q": masked_mean(y, tr.valid),
+               "reward": masked_mean(tr.reward, tr.valid),
+               **{name: masked_mean(value, tr.valid) for name, value in tr.terms.items()}}
+        if tr.kind is not None:  # the share of perturbed (refit or noisy) rows among the valid ones
+            out["perturbed"] = masked_mean((tr.kind > 0).to(tr.reward.dtype), tr.valid)
+        return out
 
     def actor_terms(self, tr: Transitions, state: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """TD3+BC's actor loss on the current critic (its state embedding without gradient: only the action's
@@ -265,7 +279,7 @@ class TD3BCModule(PlanningModule):
         with torch.no_grad():
             h = self.model.critic.embed(state)
         q_pi, _ = self.model.critic.values(h, pi)
-        return actor_objective(q_pi, pi, tr.action / self.model.scale, tr.valid, self.td3.alpha)
+        return actor_objective(q_pi, pi, tr.action / self.model.scale, tr.demonstrated, self.td3.alpha)
 
     def _step(self, batch: PhysVarMixBatch, stage: str) -> tuple[Tensor, TrajectoryOutput]:
         """Validation: both losses without updates; ``loss`` is the actor's (the policy's objective)."""
@@ -279,7 +293,7 @@ class TD3BCModule(PlanningModule):
     # --- training ---------------------------------------------------------------------------------------------
     def training_step(self, batch: PhysVarMixBatch, batch_idx: int) -> None:
         critic_opt, actor_opt = self.optimizers()
-        tr = transitions(batch, self.reward)
+        tr = transitions(batch, self.reward, self.transition_cfg)
         state = self.model.normaliser(tr.state)
         terms = self.critic_terms(tr, state)
         finite = self.finite_everywhere(terms["critic_loss"])
