@@ -85,8 +85,12 @@ demo: sample preprocess train ## the whole main job on the sample: sample, prepr
 test: $(STAMP) ## run the test suite
 	$(PY) -m pytest
 
-bench: $(STAMP) ## run the benchmarks and write JSON to outputs/bench/
+# make bench also converts a generated set at 1x, 2x and 4x (200 Lyft scenes + 24 nuPlan logs at 1x, three
+# conversions each: 15-20 minutes on the shared 2-core machine, docs/shards.md); QUICK=1 leaves that out.
+# PREPROCESS_BENCH_ARGS="..." passes options to python -m pipelines.tools.preprocess_bench.
+bench: $(STAMP) ## run the benchmarks and write JSON to outputs/bench/ (QUICK=1: without preprocessing at scale)
 	$(PY) -m pipelines.tools.bench
+	$(if $(QUICK),,$(PY) -m pipelines.tools.preprocess_bench $(PREPROCESS_BENCH_ARGS))
 
 # GPU nodes: their own Python with CUDA torch; the project's packages a GPU image may lack come as wheels made by
 # make gpu-wheels (on a machine that reaches the registry) and are installed, only where missing, into GPU_SITE.

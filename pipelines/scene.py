@@ -16,11 +16,22 @@ import numpy as np
 
 
 class Category(IntEnum):
-    """Agent classes shared by both datasets (feature value = the integer)."""
+    """Object classes shared by both datasets, numbered as the nuPlan devkit's ``TrackedObjectType``
+    (nuplan/common/actor_state/tracked_objects_types.py). Agents (0-2) feed the model (feature value = the
+    integer); the static objects (3-6, the devkit's ``STATIC_OBJECT_TYPES``) are stored apart from the agents
+    (``SceneRecord`` / ``SceneArrays`` ``static_*``) and are no model input: only the metrics see them."""
 
     VEHICLE = 0
     PEDESTRIAN = 1
-    CYCLIST = 2
+    CYCLIST = 2  # the devkit's BICYCLE
+    TRAFFIC_CONE = 3
+    BARRIER = 4
+    CZONE_SIGN = 5
+    GENERIC_OBJECT = 6
+
+
+AGENT_CATEGORIES = frozenset({Category.VEHICLE, Category.PEDESTRIAN, Category.CYCLIST})
+STATIC_CATEGORIES = frozenset({Category.TRAFFIC_CONE, Category.BARRIER, Category.CZONE_SIGN, Category.GENERIC_OBJECT})
 
 
 class LightState(IntEnum):
@@ -53,6 +64,17 @@ class SceneRecord:
     light_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (L,)
     light_lane: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (L,) lane id str
     light_state: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))  # (L,) LightState
+    # Static objects (Category 3-6), frame-indexed rows sorted by frame then track, apart from the agents so the
+    # model's inputs stay the agents'; empty: none (Lyft has none)
+    static_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (S,)
+    static_track: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (S,) unique within the scene
+    static_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (S, 2) float64 box centre
+    static_yaw: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # (S,)
+    static_extent: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # (S, 2) length, width
+    static_category: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))  # (S,) Category 3-6
+    # The scenario's route: roadblock ids (nuPlan ``scene.roadblock_ids``, the map's lane group / lane group
+    # connector fids as strings, in driving order). None: the dataset has no routes (Lyft); (): the scene has none.
+    route_roadblocks: tuple[str, ...] | None = None
 
     @property
     def num_frames(self) -> int:
@@ -78,6 +100,12 @@ class MapRecord:
     lane_predecessors: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) tuple[str, ...]
     lane_left_id: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) str | None
     lane_right_id: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) str | None
+    # What nuPlan's metrics need, per lane; empty arrays = not known for any lane (Lyft): NaN / None when stored.
+    lane_speed_limit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) m/s, NaN where none
+    lane_polygon: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) shapely Polygon | None
+    lane_roadblock: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) str | None
+    intersection_id: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (K,) str
+    intersection_polygon: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (K,) shapely Polygon
 
     @classmethod
     def empty(cls, map_id: str, points: int, crosswalk_points: int) -> MapRecord:
@@ -107,10 +135,25 @@ class SceneArrays:
     ego_kinematics: np.ndarray  # (F, 7) world-frame vx, vy, ax, ay, unwrapped yaw, yaw rate, yaw acceleration
     # (E, 3) int32 rows (relation, lane, linked lane) over ``lanes``' rows (pipelines/lane_graph.py RELATIONS)
     lane_links: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
+    # Static objects (Category 3-6: cones, barriers, construction-zone signs, generic objects), rows sorted by frame;
+    # no model input (the agent arrays above hold agents only). Empty: none (Lyft has none).
+    static_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (S,)
+    static_track: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (S,)
+    static_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (S, 2) float64
+    static_yaw: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # (S,)
+    static_extent: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # (S, 2) length, width
+    static_category: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))  # (S,) Category 3-6
+    # The scenario's route: roadblock ids in driving order (``MapArrays.lane_roadblock`` values); () where none
+    route_roadblocks: tuple[str, ...] = ()
 
     @property
     def num_frames(self) -> int:
         return len(self.ego_xy)
+
+    def static_rows(self, frame: int) -> slice:
+        """The rows of the static arrays observed at ``frame``."""
+        lo, hi = np.searchsorted(self.static_frame, [frame, frame + 1])
+        return slice(int(lo), int(hi))
 
 
 @dataclass
@@ -122,6 +165,13 @@ class MapArrays:
     lane_index: dict[str, int]
     crosswalks: np.ndarray  # (M, Q, 2)
     lane_links: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))  # (E, 3) over the map's lanes
+    # Per map lane (rows of ``lane_geometry``), for nuPlan's metrics; empty arrays: an older caller gave none. Lyft
+    # stores none of these: NaN / None for every lane, no intersections.
+    lane_speed_limit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) m/s, NaN where none
+    lane_polygons: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) shapely Polygon | None
+    lane_roadblock: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (N,) str | None
+    intersections: np.ndarray = field(default_factory=lambda: np.zeros(0, object))  # (K,) shapely Polygon
+    intersection_ids: tuple[str, ...] = ()  # (K,)
 
 
 def finite_difference_velocity(frame: np.ndarray, track: np.ndarray, xy: np.ndarray,

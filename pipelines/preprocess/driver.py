@@ -38,6 +38,7 @@ from pipelines.preprocess.units import (
     UnitResult,
     content_hash,
     map_integrity,
+    missing_route_warning,
     part_digest,
     too_dangling,
 )
@@ -118,10 +119,12 @@ def convert_unit(unit: Unit, cfg_json: str, features_json: str, out: str, finger
             tables = map_tables(record)
             if "references" in record.meta:  # not for a missing map converted empty (allow_missing_map)
                 result.integrity = map_integrity(unit.source, record.meta["references"])
+            result.warnings = list(record.meta.get("warnings", []))
         else:
             records, result.skipped = dataset.read_unit(unit)
             tables = scene_tables(records, dataset.load_map(records[0].map_id)) if records else {}
             result.frames = sum(r.num_frames for r in records)
+            result.warnings = missing_route_warning(unit.source, records)
     except ValueError as err:  # a source-level problem: the whole unit is skipped with its reason
         result.skipped = [(unit.source, str(err))]
         tables = {}
@@ -225,6 +228,8 @@ def _run_pending(pending, dataset_cfg, features, out, cfg, results, raise_on_err
         bar.update()
         if result.skipped and raise_on_error:
             raise ConversionError(result.skipped[0][1])
+        for warning in result.warnings:  # once, when the unit converts; the manifest keeps them
+            tqdm.write(f"warning: {warning}", file=sys.stderr)
         _check_map(result, raise_on_error)
 
     try:
@@ -305,6 +310,7 @@ def write_manifests(out: Path, dataset: DatasetAdapter, units: list[Unit], probl
             "parts": parts,
             "digests": {f"{table}/{part_file(r.key)}": digest for r in records for table, digest in r.digests.items()},
             "skipped": skipped,
+            "warnings": sorted(w for r in records for w in r.warnings),
         }
         if split == MAP_SPLIT:  # per map unit: its references, those naming no element, the warning (units.py)
             manifest["integrity"] = {r.key: r.integrity for r in records if r.integrity}

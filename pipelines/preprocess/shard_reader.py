@@ -12,22 +12,34 @@ import hashlib
 import json
 import re
 from collections.abc import Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import shapely
 
 from pipelines.errors import InputError
 from pipelines.features import index_scene
 from pipelines.lane_graph import link_edges
-from pipelines.preprocess.shards import MAP_TABLES, SCENE_TABLES, SCHEMAS
+from pipelines.preprocess.shards import MAP_TABLES, SCENE_TABLES, SCHEMA_VERSION, SCHEMAS
 from pipelines.scene import MapArrays, SceneArrays
 
 
 def _points(column, width: int) -> np.ndarray:
     flat = column.combine_chunks().flatten().to_numpy(zero_copy_only=False)
     return flat.reshape(-1, width // 2, 2) if len(flat) else np.zeros((0, width // 2, 2))
+
+
+def _geometries(column) -> np.ndarray:
+    """A WKB column as an object array of shapely geometries (None where null)."""
+    out = np.empty(len(column), object)
+    values = column.to_pylist()
+    present = [i for i, v in enumerate(values) if v is not None]
+    if present:
+        out[present] = shapely.from_wkb([values[i] for i in present])
+    return out
 
 
 def read_checked(split_dir: Path, table: str, name: str, digests: dict[str, dict]) -> pa.Table:
@@ -58,12 +70,14 @@ def load_maps(dataset_dir: Path, lane_points: int, crosswalk_points: int) -> dic
     maps_dir = Path(dataset_dir) / "maps"
     names = part_names(maps_dir, MAP_TABLES)
     digests = read_manifest(maps_dir).get("digests", {})
-    lanes, crosswalks = (pa.concat_tables([SCHEMAS[t].empty_table()] + [read_checked(maps_dir, t, n, digests)
-                                                                        for n in names]) for t in MAP_TABLES)
+    lanes, crosswalks, intersections = (
+        pa.concat_tables([SCHEMAS[t].empty_table()] + [read_checked(maps_dir, t, n, digests) for n in names])
+        for t in MAP_TABLES)
     out = {}
     lane_maps = lanes.column("map_id").to_numpy(zero_copy_only=False)
     cw_maps = crosswalks.column("map_id").to_numpy(zero_copy_only=False)
-    for map_id in sorted(set(lane_maps) | set(cw_maps)):
+    area_maps = intersections.column("map_id").to_numpy(zero_copy_only=False)
+    for map_id in sorted(set(lane_maps) | set(cw_maps) | set(area_maps)):
         sel = np.flatnonzero(lane_maps == map_id)
         part = lanes.take(sel)
         geometry = np.concatenate([_points(part.column(c), 2 * lane_points)
@@ -73,8 +87,15 @@ def load_maps(dataset_dir: Path, lane_points: int, crosswalk_points: int) -> dic
         cw = crosswalks.take(np.flatnonzero(cw_maps == map_id))
         links = link_edges(index, *(part.column(c).to_pylist()
                                     for c in ("successor_ids", "predecessor_ids", "left_id", "right_id")))
-        out[map_id] = MapArrays(geometry, part.column("has_light").to_numpy(zero_copy_only=False).astype(bool),
-                                index, _points(cw.column("points_xy"), 2 * crosswalk_points), links)
+        areas = intersections.take(np.flatnonzero(area_maps == map_id))
+        out[map_id] = MapArrays(
+            geometry, part.column("has_light").to_numpy(zero_copy_only=False).astype(bool), index,
+            _points(cw.column("points_xy"), 2 * crosswalk_points), links,
+            lane_speed_limit=part.column("speed_limit_mps").to_numpy(zero_copy_only=False).astype(np.float64),
+            lane_polygons=_geometries(part.column("polygon_wkb")),
+            lane_roadblock=np.array(part.column("roadblock_id").to_pylist(), dtype=object).reshape(-1),
+            intersections=_geometries(areas.column("polygon_wkb")),
+            intersection_ids=tuple(areas.column("intersection_id").to_pylist()))
     return out
 
 
@@ -93,6 +114,10 @@ def read_manifest(split_dir: Path) -> dict:
     if not isinstance(manifest, dict) or not isinstance(manifest.get("parts"), list):
         raise InputError(f"{path}: the manifest lists no part files (written before they were listed): rerun "
                          "`make preprocess`, which resumes and rewrites the manifests")
+    version = manifest.get("schema_version", SCHEMA_VERSION)  # hand-made manifests (tests) may leave it out
+    if version != SCHEMA_VERSION:
+        raise InputError(f"{path}: shards of schema {version}, this code reads schema {SCHEMA_VERSION} "
+                         "(docs/shards.md): rerun `make preprocess`, which converts them again")
     if manifest.get("lost"):
         raise InputError(f"{split_dir}: preprocessing lost this split ({manifest['lost']}); fix the source "
                          "and rerun `make preprocess`")
@@ -118,19 +143,20 @@ def read_part(split_dir: Path, name: str, maps: dict[str, MapArrays],
               margin_m: float = 80.0) -> Iterator[tuple[str, str, SceneArrays]]:
     """(scene id, map id, scene) for the scenes of one part file, indexed for sample building."""
     digests = read_manifest(split_dir).get("digests", {})
-    tables = {t: read_checked(split_dir, t, name, digests) for t in ("scenes", "frames", "agents", "traffic_lights")}
+    tables = {t: read_checked(split_dir, t, name, digests) for t in SCENE_TABLES}
     scenes = tables["scenes"].to_pydict()
     cols = {t: {c: tables[t].column(c).to_numpy(zero_copy_only=False) for c in tables[t].column_names}
-            for t in ("frames", "agents", "traffic_lights")}
+            for t in SCENE_TABLES if t != "scenes"}
     bounds = {t: _scene_bounds(cols[t]["scene_id"]) for t in cols}
     for i, scene_id in enumerate(scenes["scene_id"]):
         m = maps[scenes["map_id"][i]]
         f = _slice(cols["frames"], bounds["frames"].get(scene_id))
         a = _slice(cols["agents"], bounds["agents"].get(scene_id))
         lt = _slice(cols["traffic_lights"], bounds["traffic_lights"].get(scene_id))
+        st = _slice(cols["static_objects"], bounds["static_objects"].get(scene_id))
         light_lane = np.array([m.lane_index.get(x, -1) for x in lt["lane_id"]], np.int64)
         keep = light_lane >= 0
-        yield scene_id, scenes["map_id"][i], index_scene(
+        scene = index_scene(
             ego_xy=np.column_stack([f["ego_x"], f["ego_y"]]), ego_yaw=f["ego_yaw"],
             timestamp_ns=f["timestamp_ns"], goal=(scenes["goal_x"][i], scenes["goal_y"][i]),
             agent_frame=a["frame_index"], agent_track=a["track_id"], agent_xy=np.column_stack([a["x"], a["y"]]),
@@ -139,6 +165,11 @@ def read_part(split_dir: Path, name: str, maps: dict[str, MapArrays],
             light_frame=lt["frame_index"][keep], light_lane_index=light_lane[keep],
             light_state=lt["state"][keep], lane_geometry=m.lane_geometry, lane_has_light=m.lane_has_light,
             crosswalks=m.crosswalks, margin_m=margin_m, lane_links=m.lane_links)
+        yield scene_id, scenes["map_id"][i], replace(
+            scene, static_frame=st["frame_index"], static_track=st["track_id"],
+            static_xy=np.column_stack([st["x"], st["y"]]), static_yaw=st["yaw"],
+            static_extent=np.column_stack([st["length"], st["width"]]), static_category=st["category"],
+            route_roadblocks=tuple(scenes["route_roadblock_ids"][i] or ()))
 
 
 def _scene_bounds(scene_ids: np.ndarray) -> dict[str, tuple[int, int]]:

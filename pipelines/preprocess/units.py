@@ -19,6 +19,7 @@ class UnitResult:
     fingerprint: str = ""  # the unit's source fingerprint and config hash when it was converted
     digests: dict[str, dict] = field(default_factory=dict)  # table -> the part's {"size", "sha256"} as written
     integrity: dict = field(default_factory=dict)  # a map unit's ``map_integrity`` ({} : not a map, or not checked)
+    warnings: list[str] = field(default_factory=list)  # one line each, said when the unit converts (stored data kept)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True, indent=1)
@@ -28,6 +29,16 @@ class UnitResult:
         data = json.loads(text)
         data["skipped"] = [tuple(x) for x in data["skipped"]]
         return cls(**data)
+
+
+def missing_route_warning(source: str, records: list) -> list[str]:
+    """One line for a unit whose scenes have no route where the dataset has routes (a nuPlan scene's
+    ``roadblock_ids`` NULL or empty): they are stored with an empty route. None for Lyft (no routes at all)."""
+    missing = [r.scene_id for r in records if r.route_roadblocks is not None and not r.route_roadblocks]
+    if not missing:
+        return []
+    return [f"{source}: {len(missing)} of {len(records)} scenes have no route (scene.roadblock_ids NULL or empty; "
+            f"first {missing[0]}): stored with an empty route"]
 
 
 # Under on_error=raise a map fails when more than this fraction of its references dangle: the real Lyft map is

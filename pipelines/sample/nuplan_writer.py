@@ -46,6 +46,7 @@ from pipelines.datasets.nuplan.schema import (
 )
 from pipelines.sample.city import AgentKind, Lane, RoadMap, Signal, SimulatedCity, Tracks
 from pipelines.sample.scenes import Span, cut_spans
+from pipelines.sample.street_objects import WorkZone, box, work_zone
 
 MAP_ORDER = ("us-nv-las-vegas-strip", "us-ma-boston", "us-pa-pittsburgh-hazelwood", "sg-one-north")
 MAP_ORIGINS: dict[str, tuple[float, float]] = {  # where the city origin sits in each map's UTM zone
@@ -86,6 +87,11 @@ CATEGORY_OF_KIND = {
     AgentKind.UNKNOWN: "generic_object",
 }
 STATUS_OF_SIGNAL = {Signal.GREEN: "green", Signal.YELLOW: "yellow", Signal.RED: "red"}
+# The release leaves some speed limits unmapped (speed_limit_mps NULL): the sample leaves out those of every lane and
+# connector of one roadblock (lane group / lane group connector) in UNMAPPED_SPEED_EVERY, by its fid.
+UNMAPPED_SPEED_EVERY = 5
+WORK_ZONE_EVERY = 2  # logs 0, 2, 4, ... pass a road-works site (cones, barriers, a czone sign) on their route
+WORK_ZONE_CONFIDENCE = 0.9
 
 Row = tuple
 Tables = dict[str, list[Row]]
@@ -231,6 +237,11 @@ def _area_layer(name: str, areas: dict[str, np.ndarray], fids: dict[str, int]) -
     return Layer(name, [shapely.Polygon(ring) for ring in areas.values()], {"fid": [fids[i] for i in areas]})
 
 
+def _speed_limit(index: MapIndex, lane: Lane) -> float | None:
+    """``speed_limit_mps`` as the map holds it: the lane's limit, or None (NULL) for the unmapped roadblocks."""
+    return None if index.group_of(lane) % UNMAPPED_SPEED_EVERY == 0 else lane.speed_limit_mps
+
+
 def _lane_layers(index: MapIndex) -> list[Layer]:
     """Lanes, connectors, their baseline paths and per-connector polygons."""
     lanes = [lane for lane in index.lanes if not lane.is_connector]
@@ -248,7 +259,7 @@ def _lane_layers(index: MapIndex) -> list[Layer]:
                 "lane_index": [lane.lane_index for lane in lanes],
                 "left_boundary_fid": [boundary[lane.left_boundary_id] for lane in lanes],
                 "right_boundary_fid": [boundary[lane.right_boundary_id] for lane in lanes],
-                "speed_limit_mps": [lane.speed_limit_mps for lane in lanes],
+                "speed_limit_mps": [_speed_limit(index, lane) for lane in lanes],
             },
         ),
         Layer(
@@ -259,7 +270,7 @@ def _lane_layers(index: MapIndex) -> list[Layer]:
                 "exit_lane_fid": [index.lane(lane.predecessors[0]) for lane in connectors],
                 "entry_lane_fid": [index.lane(lane.successors[0]) for lane in connectors],
                 "lane_group_connector_fid": [index.group_of(lane) for lane in connectors],
-                "speed_limit_mps": [lane.speed_limit_mps for lane in connectors],
+                "speed_limit_mps": [_speed_limit(index, lane) for lane in connectors],
                 "traffic_light_stop_line_fids": [
                     str(stop[lane.signal_id]) if lane.signal_id else "" for lane in connectors
                 ],
@@ -673,6 +684,10 @@ def _log_tables(city: SimulatedCity, index: MapIndex, plan: LogPlan) -> Tables:
         "traffic_light_status": _traffic_light_rows(city, index, key, clock, lidar_tokens, at_sweep.xy),
     }
     tables.update(_object_rows(city, plan, key, clock, lidar_tokens, at_sweep.xy))
+    if plan.index % WORK_ZONE_EVERY == 0:
+        zone = work_zone(plan.rng(2), at_sweep.xy, _static_boxes(city.tracks))
+        for table, rows in _work_zone_rows(zone, city, plan, key, lidar_tokens, at_sweep.xy).items():
+            tables[table] = tables[table] + rows
     return {table: tables[table] for table in TABLES}
 
 
@@ -898,6 +913,50 @@ def _object_rows(
             boxes.yaw,
             tracks.confidence.astype(np.float64)[boxes.agent],
         ),
+    }
+
+
+def _static_boxes(tracks: Tracks) -> list[shapely.Polygon]:
+    """The boxes of the city's static agents (parked cars, street furniture), where they stand."""
+    static = np.flatnonzero(tracks.parked | (tracks.kind == AgentKind.UNKNOWN))
+    return [box(tracks.position[0, n], float(tracks.yaw[0, n]), float(tracks.extent[n, 0]), float(tracks.extent[n, 1]))
+            for n in static.tolist()]
+
+
+def _work_zone_rows(zone: WorkZone, city: SimulatedCity, plan: LogPlan, key: tuple, lidar_tokens: list[bytes],
+                    ego_xy: np.ndarray) -> Tables:
+    """track and lidar_box rows of a road-works site (appended after the city's agents, tokens of their own keys):
+    each object is a track of its static category, boxed at every sweep that has it within ``BOX_RADIUS_M``."""
+    near = np.linalg.norm(zone.position[None] - ego_xy[:, None], axis=-1) <= BOX_RADIUS_M  # (sweeps, objects)
+    obj, sweep = np.nonzero(near.T)  # grouped by object, sweeps in time order: chains are consecutive rows
+    category_of = dict(zip(CATEGORIES, _tokens((city.seed, "category"), len(CATEGORIES)), strict=True))
+    track_tokens = _tokens((*key, "work_zone_track"), len(zone.category))
+    box_tokens = _tokens((*key, "work_zone_box"), len(obj))
+    same = np.concatenate([obj[1:] == obj[:-1], [False]])
+    next_box = np.where(same, np.arange(len(obj)) + 1, -1)
+    prev_box = np.concatenate([[-1], np.where(same[:-1], np.arange(len(obj) - 1), -1)])
+    xy, extent = zone.position[obj] + plan.origin, zone.extent[obj]
+    return {
+        "track": [(track_tokens[n], category_of[zone.category[n]], float(zone.extent[n, 1]), float(zone.extent[n, 0]),
+                   float(zone.extent[n, 2])) for n in np.unique(obj).tolist()],  # objects the log sees
+        "lidar_box": _rows(
+            box_tokens,
+            _pick(lidar_tokens, sweep),
+            [track_tokens[n] for n in obj.tolist()],
+            _pick(box_tokens, next_box),
+            _pick(box_tokens, prev_box),
+            xy[:, 0],
+            xy[:, 1],
+            extent[:, 2] / 2,
+            extent[:, 1],
+            extent[:, 0],
+            extent[:, 2],
+            0.0,
+            0.0,
+            0.0,
+            np.angle(np.exp(1j * zone.yaw[obj])),
+            WORK_ZONE_CONFIDENCE,
+        ) if len(obj) else [],
     }
 
 

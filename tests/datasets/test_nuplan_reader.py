@@ -5,11 +5,9 @@ resampling rule or mapping shows up. Bad inputs are copies of a small generated 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import shutil
-import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +15,7 @@ import pyogrio
 import pyogrio.raw
 import pytest
 import shapely
+from sqlite_helpers import changed_copy, query
 
 from pipelines.datasets.nuplan import schema
 from pipelines.datasets.nuplan.map_reader import drivable_area, read_map, resolve_map
@@ -59,22 +58,6 @@ def read(log_db):
 @pytest.fixture(scope="session")
 def map_path(nuplan_root, read) -> Path:
     return resolve_map(nuplan_root / "maps", read[2])
-
-
-def query(db: Path, sql: str, params: tuple = ()) -> list[tuple]:
-    with contextlib.closing(sqlite3.connect(db)) as conn:
-        return conn.execute(sql, params).fetchall()
-
-
-def broken_copy(src: Path, dst_dir: Path, *statements: str) -> Path:
-    """A copy of ``src`` under ``dst_dir`` with ``statements`` applied."""
-    dst = dst_dir / src.name
-    shutil.copyfile(src, dst)
-    with contextlib.closing(sqlite3.connect(dst)) as conn:
-        for sql in statements:
-            conn.execute(sql)
-        conn.commit()
-    return dst
 
 
 def tokens_sql(tokens: list[bytes]) -> str:
@@ -158,7 +141,7 @@ def test_ego_poses_are_the_nearest_lidar_pcs(read, log_db):
 
 
 def test_yaw_uses_the_normalised_quaternion(read, log_db, tmp_path):
-    scaled = broken_copy(log_db, tmp_path, "UPDATE ego_pose SET qw = 3 * qw, qx = 3 * qx, qy = 3 * qy, "
+    scaled = changed_copy(log_db, tmp_path, "UPDATE ego_pose SET qw = 3 * qw, qx = 3 * qx, qy = 3 * qy, "
                                            "qz = 3 * qz")
     for a, b in zip(read[0], read_log(scaled, "mini", RATE_HZ, 1)[0], strict=True):
         np.testing.assert_allclose(b.ego_yaw, a.ego_yaw, rtol=0, atol=1e-12)
@@ -214,7 +197,7 @@ def test_agent_frames_sorted_and_tracks_unique_per_frame(read):
 
 def test_traffic_lights_map_to_connector_lanes(read, log_db, map_path, tmp_path):
     """Every status (the sample has no unknown: set some); duplicates keep the highest; NULL lanes go."""
-    db = broken_copy(log_db, tmp_path, "UPDATE traffic_light_status SET status = 'unknown' WHERE token IN "
+    db = changed_copy(log_db, tmp_path, "UPDATE traffic_light_status SET status = 'unknown' WHERE token IN "
                                        "(SELECT token FROM traffic_light_status ORDER BY token LIMIT 2000)",
                      "INSERT INTO traffic_light_status SELECT randomblob(8), lidar_pc_token, "
                      "lane_connector_id, 'yellow' FROM traffic_light_status "
@@ -257,7 +240,7 @@ def test_resampling_survives_dropped_and_jittered_rows(log_db, tmp_path):
     gap = [p[1] for p in pcs[100:112]]  # 0.6 s without any sweep
     sparse = [p[1] for p in pcs[200:300:7]]
     shifted = [p[1] for p in pcs[300:400:3]]
-    db = broken_copy(log_db, tmp_path, f"DELETE FROM lidar_pc WHERE token IN ({tokens_sql(gap + sparse)})",
+    db = changed_copy(log_db, tmp_path, f"DELETE FROM lidar_pc WHERE token IN ({tokens_sql(gap + sparse)})",
                      f"UPDATE lidar_pc SET timestamp = timestamp + 21000 WHERE token IN ({tokens_sql(shifted)})")
     rec = record_of(read_log(db, "mini", RATE_HZ, 1)[0], "scene-0001")
     stamps = [p[0] for p in scene_pcs(db, "scene-0001")]
@@ -289,7 +272,7 @@ def test_not_a_sqlite_file(tmp_path):
     ("ALTER TABLE lidar_box DROP COLUMN length", "table lidar_box lacks column(s) length"),
 ])
 def test_missing_table_or_column(log_db, tmp_path, statement, message):
-    db = broken_copy(log_db, tmp_path, statement)
+    db = changed_copy(log_db, tmp_path, statement)
     with pytest.raises(ValueError) as err:
         read_log(db, "mini", RATE_HZ, 1)
     assert str(err.value) == f"{db}: {message}"
@@ -299,7 +282,7 @@ def test_missing_table_or_column(log_db, tmp_path, statement, message):
 def test_bad_ego_pose_skips_the_scene(log_db, tmp_path, value):
     first = scene_pcs(log_db, "scene-0002")[0][1]
     pose = f"(SELECT ego_pose_token FROM lidar_pc WHERE token = {tokens_sql([first])})"
-    db = broken_copy(log_db, tmp_path, f"UPDATE ego_pose SET x = {value} WHERE token = {pose}")
+    db = changed_copy(log_db, tmp_path, f"UPDATE ego_pose SET x = {value} WHERE token = {pose}")
     records, skipped, _ = read_log(db, "mini", RATE_HZ, 1)
     scene_id = f"{db.stem}/scene-0002"
     assert skipped == [(scene_id, f"{db}: scene {scene_id} has NaN, inf or missing ego poses (1 of 200 frames)")]
@@ -308,7 +291,7 @@ def test_bad_ego_pose_skips_the_scene(log_db, tmp_path, value):
 
 def test_short_scene_is_skipped(log_db, tmp_path):
     keep = [p[1] for p in scene_pcs(log_db, "scene-0003")[:30]]  # 1.5 s: 15 frames at 10 Hz
-    db = broken_copy(log_db, tmp_path, f"DELETE FROM lidar_pc WHERE token NOT IN ({tokens_sql(keep)}) AND "
+    db = changed_copy(log_db, tmp_path, f"DELETE FROM lidar_pc WHERE token NOT IN ({tokens_sql(keep)}) AND "
                                        "scene_token = (SELECT token FROM scene WHERE name = 'scene-0003')")
     records, skipped, _ = read_log(db, "mini", RATE_HZ, 20)
     scene_id = f"{db.stem}/scene-0003"
@@ -344,7 +327,7 @@ def test_not_a_geopackage(tmp_path):
 
 
 def test_layer_in_another_crs_is_refused(map_path, tmp_path):
-    gpkg = broken_copy(map_path, tmp_path,
+    gpkg = changed_copy(map_path, tmp_path,
                        "UPDATE meta SET value = 'EPSG:4326' WHERE key = 'projectedCoordSystem'")
     crs = query(map_path, "SELECT value FROM meta WHERE key = 'projectedCoordSystem'")[0][0]
     with pytest.raises(ValueError) as err:
@@ -354,7 +337,7 @@ def test_layer_in_another_crs_is_refused(map_path, tmp_path):
 
 
 def test_expected_errors_are_one_line(log_db, tmp_path):
-    db = broken_copy(log_db, tmp_path, "DROP TABLE scene", "DROP TABLE category")
+    db = changed_copy(log_db, tmp_path, "DROP TABLE scene", "DROP TABLE category")
     with pytest.raises(ValueError) as err:
         read_log(db, "mini", RATE_HZ, 1)
     assert "\n" not in str(err.value) and str(err.value).startswith(str(db))

@@ -105,7 +105,7 @@ def test_map_cut_between_elements_is_counted_and_warned_once(sample_root, tmp_pa
     lanes = sum(e.element.WhichOneof("element") == "lane" for e in map_pb.MapFragment.FromString(pb.read_bytes())
                 .elements)
     manifest = json.loads((tmp_path / "out/lyft/maps/manifest.json").read_text())
-    assert manifest["rows"] == {"lanes": lanes, "crosswalks": 0} and manifest["skipped"] == []
+    assert manifest["rows"] == {"lanes": lanes, "crosswalks": 0, "intersections": 0} and manifest["skipped"] == []
 
     with pytest.raises(ConversionError) as err:  # a rerun under raise: the map unit is done, and still fails
         convert(sample_root, pb, tmp_path / "out", "raise")

@@ -193,6 +193,7 @@ CATEGORY = {
     AgentKind.UNKNOWN: "generic_object",
 }
 STATUS = {Signal.GREEN: "green", Signal.YELLOW: "yellow", Signal.RED: "red"}
+WORK_ZONE = {"traffic_cone": (0.4, 0.4, 0.7), "barrier": (2.0, 0.45, 1.0), "czone_sign": (0.6, 0.3, 1.8)}  # l, w, h
 
 # Devkit SQL (nuplan/database/nuplan_db/nuplan_scenario_queries.py, v1.2.2), verbatim apart from layout.
 DEVKIT_AGENTS = """
@@ -436,7 +437,7 @@ def test_devkit_queries_answer(logs: list[Log]) -> None:
         if busiest:
             agents = log.rows(DEVKIT_AGENTS, (busiest[0][0],))
             assert len(agents) == busiest[0][1]
-            assert {a["category_name"] for a in agents} <= set(CATEGORY.values())
+            assert {a["category_name"] for a in agents} <= set(CATEGORY.values()) | set(WORK_ZONE)
     assert any(log.rows("SELECT 1 FROM lidar_box LIMIT 1") for log in logs), "no agent boxes in any log"
 
 
@@ -478,7 +479,8 @@ def test_boxes_are_the_agents_near_the_ego(logs: list[Log], sample_city: Simulat
         boxes = log.rows(
             "SELECT lb.lidar_pc_token, lb.x, lb.y, lb.yaw, lb.vx, lb.vy, lb.length, c.name "
             "FROM lidar_box AS lb JOIN track AS t ON t.token = lb.track_token "
-            "JOIN category AS c ON c.token = t.category_token"
+            "JOIN category AS c ON c.token = t.category_token "
+            f"WHERE c.name NOT IN ({', '.join(repr(n) for n in WORK_ZONE)})"  # the writer's road works, below
         )
         assert len(boxes) == near.sum()
         for box in boxes[:: max(1, len(boxes) // 500)]:
@@ -654,3 +656,73 @@ def test_bad_sizes_raise_value_error(
     with pytest.raises(ValueError):
         write_nuplan(sample_city, tmp_path, num_logs, scenes_per_log)
     assert not any(tmp_path.iterdir())
+
+
+def oriented_boxes(xy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """Shapely boxes of centres, headings and sizes."""
+    ahead = np.stack([np.cos(yaw), np.sin(yaw)], -1)[:, None]
+    left = np.stack([-np.sin(yaw), np.cos(yaw)], -1)[:, None]
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]])[None]
+    corners = (xy[:, None] + signs[..., :1] * (np.asarray(length)[:, None, None] / 2) * ahead
+               + signs[..., 1:] * (np.asarray(width)[:, None, None] / 2) * left)
+    return shapely.polygons(corners)
+
+
+def test_some_logs_pass_road_works_on_the_verge(release: Path, logs: list[Log], sample_city: SimulatedCity) -> None:
+    """Logs 0, 2, ... hold a road-works site (a czone sign, cones, a barrier) near their route: static boxes of the
+    devkit's static categories with their sizes, off every lane and connector of the map, never touching any agent
+    of the city at any sweep; the other logs hold none."""
+    tracks = sample_city.tracks
+    for k, log in enumerate(logs):
+        rows = log.rows(
+            "SELECT t.token, c.name, lb.x, lb.y, lb.yaw, lb.length, lb.width, lb.height, lb.vx, lb.vy, lp.timestamp "
+            "FROM lidar_box AS lb JOIN track AS t ON t.token = lb.track_token "
+            "JOIN category AS c ON c.token = t.category_token JOIN lidar_pc AS lp ON lp.token = lb.lidar_pc_token "
+            f"WHERE c.name IN ({', '.join(repr(n) for n in WORK_ZONE)}) ORDER BY lp.timestamp"
+        )
+        if k % 2:
+            assert rows == [], log.path.name
+            continue
+        names = {row["name"] for row in rows}
+        assert names == set(WORK_ZONE), log.path.name
+        objects: dict[bytes, set] = {}
+        for row in rows:
+            objects.setdefault(row["token"], set()).add((row["name"], row["x"], row["y"], row["yaw"]))
+            assert (row["length"], row["width"], row["height"]) == WORK_ZONE[row["name"]]
+            assert row["vx"] == row["vy"] == 0.0
+        assert all(len(seen) == 1 for seen in objects.values())  # static: one pose per track
+        assert 3 <= len(objects) <= 7
+        poses = np.array([next(iter(seen))[1:] for seen in objects.values()]) - [*log.origin, 0.0]
+        sizes = np.array([WORK_ZONE[next(iter(seen))[0]] for seen in objects.values()])
+        zone = oriented_boxes(poses[:, :2], poses[:, 2], sizes[:, 0], sizes[:, 1])
+        path = map_path(release, log.map_name)
+        lanes = np.concatenate([read_layer(path, layer)[1] for layer in
+                                ("lanes_polygons", "gen_lane_connectors_scaled_width_polygons")])
+        lanes = shapely.transform(lanes, lambda xy, origin=log.origin: xy - origin)
+        assert not shapely.intersects(zone[:, None], lanes[None]).any()  # on the verge, off the carriageway
+        pos, yaw, _, present = tracks.sample(log.sim_s([row[0] for row in log.rows("SELECT timestamp FROM "
+                                                                                    "lidar_pc")]))
+        for i in range(0, len(pos), 10):  # every 0.5 s
+            seen = np.flatnonzero(present[i])
+            agents = oriented_boxes(pos[i, seen], yaw[i, seen], tracks.extent[seen, 0], tracks.extent[seen, 1])
+            assert not shapely.intersects(zone[:, None], agents[None]).any(), (log.path.name, i)
+
+
+def test_some_speed_limits_are_unmapped(release: Path, sample_city: SimulatedCity) -> None:
+    """speed_limit_mps is NULL for every lane and connector of some roadblocks (as the release leaves some unmapped);
+    the others carry their city lane's limit."""
+    lanes = nuplan_road_map(sample_city.road_map).lanes
+    for name in MAPS:
+        lane_of = city_lane_of_baseline(release, name, sample_city)
+        nulls, total = 0, 0
+        for layer, group in (("lanes_polygons", "lane_group_fid"), ("lane_connectors", "lane_group_connector_fid")):
+            fids, _, fields = read_layer(map_path(release, name), layer)
+            by_group: dict[int, set[bool]] = {}
+            for fid, limit, roadblock in zip(fids, fields["speed_limit_mps"], fields[group], strict=True):
+                unmapped = limit is None or np.isnan(limit)
+                by_group.setdefault(int(roadblock), set()).add(unmapped)
+                if not unmapped:
+                    assert limit == lanes[lane_of[int(fid)]].speed_limit_mps
+                nulls, total = nulls + unmapped, total + 1
+            assert all(len(v) == 1 for v in by_group.values())  # a roadblock is mapped or not, whole
+        assert 0 < nulls < total / 2, name

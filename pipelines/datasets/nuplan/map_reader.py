@@ -18,6 +18,13 @@ Choices (the devkit's where it has one):
 - ``lane_has_light``: connectors with a non-empty ``traffic_light_stop_line_fids`` (the devkit's
   ``has_traffic_lights``); a map is read once, not per log, so status rows do not enter it. Lanes: False.
 - crosswalks: the polygon's exterior ring, closed, resampled to ``crosswalk_points``; ids ``crosswalk_<fid>``.
+- what nuPlan's metrics need, per kept lane (the devkit's map API: ``NuPlanLane`` / ``NuPlanLaneConnector``): the
+  speed limit, ``speed_limit_mps`` of ``lanes_polygons`` / ``lane_connectors`` (NULL or a missing column: NaN, and
+  one warning line in ``meta["warnings"]``); the polygon as the release stores it, the ``lanes_polygons`` geometry
+  of a lane and the ``gen_lane_connectors_scaled_width_polygons`` geometry of a connector (None without one), not
+  rebuilt from the boundaries; the roadblock id, ``lane_group_fid`` of a lane and ``lane_group_connector_fid`` of a
+  connector, as a string (the devkit's ``get_roadblock_id``; None where NULL). The ``intersections`` layer's
+  polygons, ids ``intersection_<fid>``.
 - the lane graph (the devkit's edges): a connector's predecessor is its ``exit_lane_fid`` lane (the lane it leaves)
   and its successor its ``entry_lane_fid`` lane; a lane's successors are the connectors leaving it, its
   predecessors those entering it. Left / right: the lanes of the same ``lane_group_fid`` whose ``lane_index`` is
@@ -42,6 +49,7 @@ from pipelines.datasets.nuplan.schema import MAPS_JSON, META_LAYER, PROJECTED_CR
 from pipelines.lane_graph import attach_links
 from pipelines.scene import MapRecord, resample_polyline
 
+SPEED_LIMIT = "speed_limit_mps"  # lanes_polygons and lane_connectors (the devkit's NuPlanLane.speed_limit_mps)
 DEFAULT_LANE_WIDTH_M = 3.7  # a US lane (12 ft): only when an object has neither boundary nor polygon
 DRIVABLE_LAYERS = ("road_segments", "intersections", "generic_drivable_areas", "carpark_areas")
 
@@ -157,15 +165,23 @@ class _Lanes:
     left: list[np.ndarray] = field(default_factory=list)
     right: list[np.ndarray] = field(default_factory=list)
     has_light: list[bool] = field(default_factory=list)
+    speed_limit: list[float] = field(default_factory=list)
+    polygon: list[shapely.Geometry | None] = field(default_factory=list)
+    roadblock: list[str | None] = field(default_factory=list)
     offset_sides: int = 0
     without_baseline: int = 0
 
     def add(self, ident: str, baseline: shapely.Geometry | None, left: shapely.Geometry | None,
             right: shapely.Geometry | None, polygon: shapely.Geometry | None, has_light: bool,
-            points: int) -> None:
+            points: int, speed_limit: object = None, roadblock: object = None) -> None:
         if baseline is None or shapely.is_empty(baseline):
             self.without_baseline += 1
             return
+        limit = _float_or_nan(speed_limit)
+        self.speed_limit.append(limit)
+        self.polygon.append(polygon if polygon is not None and not shapely.is_empty(polygon) else None)
+        fid = _fid_or_none(roadblock)
+        self.roadblock.append(None if fid is None else str(fid))
         lft, lft_offset = _side(baseline, left, polygon, 1.0, points)
         rgt, rgt_offset = _side(baseline, right, polygon, -1.0, points)
         self.ids.append(ident)
@@ -174,6 +190,16 @@ class _Lanes:
         self.right.append(rgt)
         self.has_light.append(has_light)
         self.offset_sides += lft_offset + rgt_offset
+
+
+def _float_or_nan(value: object) -> float:
+    """A nullable REAL column's value (pyogrio gives NaN or None for NULL); NaN for NULL, text or inf (the devkit
+    takes any other value as the limit)."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return float("nan")
+    return value if np.isfinite(value) else float("nan")
 
 
 def _by_fid(layer: _Layer, column: str) -> dict[int, shapely.Geometry]:
@@ -189,26 +215,31 @@ def _by_fid(layer: _Layer, column: str) -> dict[int, shapely.Geometry]:
 def read_map(gpkg: Path, lane_points: int, crosswalk_points: int, map_id: str) -> MapRecord:
     """Lanes and connectors (centre + boundaries resampled to ``lane_points``) and crosswalks of one map."""
     pkg = _GeoPackage(gpkg)
-    lanes = pkg.layer("lanes_polygons", ("left_boundary_fid", "right_boundary_fid"), ("lane_group_fid", "lane_index"))
-    connectors = pkg.layer("lane_connectors", ("traffic_light_stop_line_fids",), ("exit_lane_fid", "entry_lane_fid"),
-                           geometry=False)
+    lanes = pkg.layer("lanes_polygons", ("left_boundary_fid", "right_boundary_fid"),
+                      ("lane_group_fid", "lane_index", SPEED_LIMIT))
+    connectors = pkg.layer("lane_connectors", ("traffic_light_stop_line_fids",),
+                           ("exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", SPEED_LIMIT), geometry=False)
     widths = pkg.layer("gen_lane_connectors_scaled_width_polygons", ("lane_connector_fid",),
                        ("left_boundary_fid", "right_boundary_fid"))
     baselines = pkg.layer("baseline_paths", ("lane_fid", "lane_connector_fid"))
     boundaries = pkg.layer("boundaries")
     crosswalks = pkg.layer("crosswalks")
+    intersections = pkg.layer("intersections")
 
     boundary = dict(zip(boundaries.fid.tolist(), boundaries.geometry, strict=True))
     lane_baseline = _by_fid(baselines, "lane_fid")
     connector_baseline = _by_fid(baselines, "lane_connector_fid")
     out = _Lanes()
     sides = (lanes.columns["left_boundary_fid"], lanes.columns["right_boundary_fid"])
-    for fid, polygon, left, right in zip(lanes.fid.tolist(), lanes.geometry, *sides, strict=True):
+    extra = (_column(lanes, SPEED_LIMIT), _column(lanes, "lane_group_fid"))
+    for fid, polygon, left, right, limit, group in zip(lanes.fid.tolist(), lanes.geometry, *sides, *extra,
+                                                       strict=True):
         out.add(lane_id(fid), lane_baseline.get(fid), boundary.get(_fid_or_none(left)),
-                boundary.get(_fid_or_none(right)), polygon, False, lane_points)
+                boundary.get(_fid_or_none(right)), polygon, False, lane_points, limit, group)
     width_row = {_fid_or_none(c): i for i, c in enumerate(widths.columns["lane_connector_fid"])}
-    for fid, stop_lines in zip(connectors.fid.tolist(), connectors.columns["traffic_light_stop_line_fids"],
-                               strict=True):
+    extra = (connectors.columns["traffic_light_stop_line_fids"], _column(connectors, SPEED_LIMIT),
+             _column(connectors, "lane_group_connector_fid"))
+    for fid, stop_lines, limit, group in zip(connectors.fid.tolist(), *extra, strict=True):
         row = width_row.get(fid)
         sides = [None, None]
         for k, column in enumerate(("left_boundary_fid", "right_boundary_fid")):
@@ -216,12 +247,13 @@ def read_map(gpkg: Path, lane_points: int, crosswalk_points: int, map_id: str) -
                 sides[k] = boundary.get(_fid_or_none(widths.columns[column][row]))
         polygon = widths.geometry[row] if row is not None else None
         has_light = isinstance(stop_lines, str) and stop_lines.strip() != ""
-        out.add(connector_id(fid), connector_baseline.get(fid), *sides, polygon, has_light, lane_points)
+        out.add(connector_id(fid), connector_baseline.get(fid), *sides, polygon, has_light, lane_points, limit, group)
 
     rings = shapely.get_exterior_ring(crosswalks.geometry)
     keep = ~shapely.is_missing(rings) & ~shapely.is_empty(rings)
     cross = [resample_polyline(shapely.get_coordinates(r), crosswalk_points) for r in rings[keep]]
     shape = (-1, lane_points, 2)
+    areas = ~shapely.is_missing(intersections.geometry) & ~shapely.is_empty(intersections.geometry)
     record = MapRecord(
         map_id=map_id,
         lane_id=np.array(out.ids, dtype=object),
@@ -233,9 +265,38 @@ def read_map(gpkg: Path, lane_points: int, crosswalk_points: int, map_id: str) -
         crosswalk_points=np.array(cross, np.float64).reshape(-1, crosswalk_points, 2),
         meta={"source": str(pkg.path), "crs": pkg.crs, "offset_boundary_sides": out.offset_sides,
               "dropped_without_baseline": out.without_baseline,
-              "references": _references(lanes, connectors, widths, baselines, boundaries)},
+              "references": _references(lanes, connectors, widths, baselines, boundaries),
+              "warnings": _speed_limit_warnings(pkg.path, out.speed_limit, lanes, connectors)},
+        lane_speed_limit=np.array(out.speed_limit, np.float64),
+        lane_polygon=_objects(out.polygon),
+        lane_roadblock=_objects(out.roadblock),
+        intersection_id=np.array([f"intersection_{f}" for f in intersections.fid[areas].tolist()], dtype=object),
+        intersection_polygon=_objects(list(intersections.geometry[areas])),
     )
     return attach_links(record, *_lane_graph(lanes, connectors))
+
+
+def _column(layer: _Layer, name: str) -> np.ndarray:
+    """An optional column's values, all None where the layer lacks it."""
+    return layer.columns[name] if name in layer.columns else np.full(len(layer.fid), None, object)
+
+
+def _objects(values: list) -> np.ndarray:
+    """A 1-D object array of ``values`` (np.array would unpack geometries or tuples)."""
+    out = np.empty(len(values), object)
+    out[:] = values
+    return out
+
+
+def _speed_limit_warnings(path: Path, limits: list[float], lanes: _Layer, connectors: _Layer) -> list[str]:
+    """One line when some kept lanes or connectors have no speed limit (stored NaN), none when all have one."""
+    absent = [name for name, layer in (("lanes_polygons", lanes), ("lane_connectors", connectors))
+              if SPEED_LIMIT not in layer.columns]
+    missing = int(np.isnan(np.asarray(limits, np.float64)).sum())
+    if not missing:
+        return []
+    why = f"no {SPEED_LIMIT} column in {' and '.join(absent)}" if absent else f"{SPEED_LIMIT} NULL"
+    return [f"{path}: {missing} of {len(limits)} lanes and lane connectors have no speed limit ({why}): stored NaN"]
 
 
 def _references(lanes: _Layer, connectors: _Layer, widths: _Layer, baselines: _Layer,

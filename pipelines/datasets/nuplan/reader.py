@@ -12,10 +12,16 @@ Choices:
   metrics share a frame; the box centre is ``schema.REAR_AXLE_TO_CENTER`` ahead) and yaw of the normalised
   quaternion.
 - agents: ``lidar_box -> track -> category``; vehicle, bicycle and pedestrian become VEHICLE, CYCLIST and
-  PEDESTRIAN; static categories (traffic_cone, barrier, czone_sign, generic_object) are dropped, as are boxes
-  with a non-finite x, y or yaw. Track ids are 0, 1, ... per scene in order of first appearance (by frame,
-  then track rowid), unique within the scene. Extent is the box's own (length, width); velocity comes from
-  finite differences of positions (as for Lyft), not the stored vx, vy.
+  PEDESTRIAN; boxes with a non-finite x, y or yaw are dropped. Track ids are 0, 1, ... per scene in order of first
+  appearance (by frame, then track rowid), unique within the scene. Extent is the box's own (length, width);
+  velocity comes from finite differences of positions (as for Lyft), not the stored vx, vy.
+- static objects: the boxes of the devkit's static categories (traffic_cone, barrier, czone_sign, generic_object:
+  its ``STATIC_OBJECT_TYPES``) become the record's ``static_*`` rows (Category 3-6), read by the same rules as the
+  agents (own track ids 0, 1, ... per scene); they are kept apart from the agents, so the model's inputs are the
+  agents' alone. Other category names are dropped.
+- route: ``scene.roadblock_ids``, the release's space-separated roadblock ids (the devkit's
+  ``get_roadblock_ids_for_lidarpc_token_from_db`` splits it on " "), as a tuple of strings; NULL, empty or
+  non-text is an empty route (the driver warns once per log).
 - lights: ``traffic_light_status`` at the chosen lidar_pcs, lane ``connector_<lane_connector_id>`` (the
   map reader's id); green, yellow, red map to their LightState and anything else (unknown) to UNKNOWN; two
   rows for one connector in a frame keep the higher priority (red > yellow > green > unknown).
@@ -35,15 +41,19 @@ import pandas as pd
 
 from pipelines.datasets.adapter import SceneError
 from pipelines.datasets.nuplan.map_reader import connector_id
-from pipelines.scene import Category, LightState, SceneRecord, finite_difference_velocity
+from pipelines.scene import STATIC_CATEGORIES, Category, LightState, SceneRecord, finite_difference_velocity
 
 AGENT_CATEGORIES = {"vehicle": Category.VEHICLE, "bicycle": Category.CYCLIST,
                     "pedestrian": Category.PEDESTRIAN}
+STATIC_OBJECT_CATEGORIES = {"traffic_cone": Category.TRAFFIC_CONE, "barrier": Category.BARRIER,
+                            "czone_sign": Category.CZONE_SIGN, "generic_object": Category.GENERIC_OBJECT}
+BOX_CATEGORIES = {**AGENT_CATEGORIES, **STATIC_OBJECT_CATEGORIES}  # every category name the reader keeps
+STATIC_CODES = np.array(sorted(int(c) for c in STATIC_CATEGORIES))
 LIGHT_STATES = {"green": LightState.GREEN, "yellow": LightState.YELLOW, "red": LightState.RED,
                 "unknown": LightState.UNKNOWN}
 USED_COLUMNS: dict[str, tuple[str, ...]] = {  # every table and column the reader touches, checked up front
     "log": ("map_version",),
-    "scene": ("token", "name"),
+    "scene": ("token", "name"),  # and roadblock_ids where present (a log without the column has no routes)
     "lidar_pc": ("token", "ego_pose_token", "scene_token", "timestamp"),
     "ego_pose": ("token", "x", "y", "qw", "qx", "qy", "qz"),
     "lidar_box": ("lidar_pc_token", "track_token", "x", "y", "yaw", "length", "width"),
@@ -136,6 +146,7 @@ class _Scene:
     timestamp_us: np.ndarray  # (F,) int64
     xy: np.ndarray  # (F, 2)
     yaw: np.ndarray  # (F,)
+    route: tuple[str, ...] = ()  # scene.roadblock_ids
     first: int = 0  # global index of its first frame over all kept scenes
 
 
@@ -161,19 +172,27 @@ def read_log(path: Path, split: str, rate_hz: float, min_frames: int
     return records, skipped, map_name
 
 
-def _scene_ids(conn: sqlite3.Connection, path: Path) -> dict[int, str]:
-    """scene rowid -> ``<log>/<name>``, the token's hex where the name is empty or shared."""
-    rows = conn.execute("SELECT rowid, token, name FROM scene").fetchall()
-    names = [name if isinstance(name, str) and name else None for _, _, name in rows]
+def _scene_ids(conn: sqlite3.Connection, path: Path) -> tuple[dict[int, str], dict[int, tuple[str, ...]]]:
+    """scene rowid -> ``<log>/<name>`` (the token's hex where the name is empty or shared), and scene rowid ->
+    its route (``roadblock_ids`` split on whitespace; () where NULL, empty or not text)."""
+    has_route = "roadblock_ids" in {row[1] for row in conn.execute("PRAGMA table_info(scene)")}
+    rows = conn.execute(f"SELECT rowid, token, name, {'roadblock_ids' if has_route else 'NULL'} FROM scene").fetchall()
+    names = [name if isinstance(name, str) and name else None for _, _, name, _ in rows]
     counts = pd.Series(names, dtype=object).value_counts()
-    return {rowid: f"{path.stem}/{name if name is not None and counts[name] == 1 else bytes(token).hex()}"
-            for (rowid, token, _), name in zip(rows, names, strict=True)}
+    ids = {rowid: f"{path.stem}/{name if name is not None and counts[name] == 1 else bytes(token).hex()}"
+           for (rowid, token, _, _), name in zip(rows, names, strict=True)}
+    return ids, {rowid: route_roadblocks(roadblocks) for rowid, _, _, roadblocks in rows}
+
+
+def route_roadblocks(value: object) -> tuple[str, ...]:
+    """A ``scene.roadblock_ids`` value as roadblock ids: the release separates them by single spaces."""
+    return tuple(value.split()) if isinstance(value, str) else ()
 
 
 def _scenes(conn: sqlite3.Connection, path: Path, rate_hz: float, min_frames: int
             ) -> tuple[list[_Scene], list[tuple[str, str]]]:
     """Resample every scene's lidar_pcs and check its poses; returns kept scenes and skip reasons."""
-    scene_ids = _scene_ids(conn, path)
+    scene_ids, routes = _scene_ids(conn, path)
     joins = ("FROM lidar_pc AS lp JOIN scene AS s ON s.token = lp.scene_token "
              "LEFT JOIN ego_pose AS e ON e.token = lp.ego_pose_token WHERE typeof(lp.timestamp) = 'integer'")
     clock = _array(conn, f"SELECT s.rowid, lp.rowid, lp.timestamp {joins}", 3, np.int64)
@@ -191,7 +210,7 @@ def _scenes(conn: sqlite3.Connection, path: Path, rate_hz: float, min_frames: in
             skipped.append((scene_id, f"{path}: scene {scene_id} has no lidar_pc rows"))
             continue
         pick = lo + resample_by_time(clock[lo:hi, 2], rate_hz)
-        scene = _Scene(scene_id, clock[pick, 1], clock[pick, 2], pose[pick, :2], yaw[pick])
+        scene = _Scene(scene_id, clock[pick, 1], clock[pick, 2], pose[pick, :2], yaw[pick], routes[rowid])
         try:
             _check_scene(scene, path, rate_hz, min_frames)
         except SceneError as err:
@@ -219,7 +238,8 @@ def _check_scene(scene: _Scene, path: Path, rate_hz: float, min_frames: int) -> 
 def _agents_and_lights(conn: sqlite3.Connection, kept: list[_Scene]) -> tuple[np.ndarray, np.ndarray]:
     """Agent boxes and light states at the chosen lidar_pcs of the kept scenes, keyed by global frame.
 
-    Returns (n, 8) [frame, track rowid, category, x, y, yaw, length, width] sorted by frame and track, and
+    Returns (n, 8) [frame, track rowid, category, x, y, yaw, length, width] sorted by frame and track (agents and
+    static objects alike: ``_record`` splits them by category), and
     (m, 3) int [frame, connector fid, LightState] sorted by frame and connector, one row per pair.
     """
     conn.execute("CREATE TEMP TABLE chosen (token BLOB PRIMARY KEY, frame INTEGER NOT NULL) WITHOUT ROWID")
@@ -227,10 +247,10 @@ def _agents_and_lights(conn: sqlite3.Connection, kept: list[_Scene]) -> tuple[np
                      [(scene.first + i, int(pc)) for scene in kept for i, pc in enumerate(scene.lidar_pc)])
     conn.execute("CREATE TEMP TABLE agent_track (token BLOB PRIMARY KEY, id INTEGER NOT NULL, "
                  "category INTEGER NOT NULL) WITHOUT ROWID")
-    case = " ".join(f"WHEN ? THEN {int(cat)}" for cat in AGENT_CATEGORIES.values())
+    case = " ".join(f"WHEN ? THEN {int(cat)}" for cat in BOX_CATEGORIES.values())
     conn.execute(f"INSERT INTO agent_track SELECT t.token, t.rowid, CASE cat.name {case} END FROM track AS t "
                  f"JOIN category AS cat ON cat.token = t.category_token WHERE cat.name IN "
-                 f"({', '.join('?' * len(AGENT_CATEGORIES))})", (*AGENT_CATEGORIES, *AGENT_CATEGORIES))
+                 f"({', '.join('?' * len(BOX_CATEGORIES))})", (*BOX_CATEGORIES, *BOX_CATEGORIES))
     boxes = _array(conn, f"SELECT c.frame, a.id, a.category, "
                    f"{', '.join(_real('b.' + c) for c in ('x', 'y', 'yaw', 'length', 'width'))} "
                    "FROM lidar_box AS b JOIN chosen AS c ON c.token = b.lidar_pc_token "
@@ -251,7 +271,8 @@ def _agents_and_lights(conn: sqlite3.Connection, kept: list[_Scene]) -> tuple[np
 def _record(scene: _Scene, boxes: np.ndarray, lights: np.ndarray, map_name: str, path: Path) -> SceneRecord:
     lo, hi = scene.first, scene.first + len(scene.timestamp_us)
     a0, a1 = np.searchsorted(boxes[:, 0], [lo, hi])
-    rows = boxes[a0:a1]
+    static = np.isin(boxes[a0:a1, 2], STATIC_CODES)
+    rows, statics = boxes[a0:a1][~static], boxes[a0:a1][static]
     frame = (rows[:, 0] - lo).astype(np.int32)
     track = pd.factorize(rows[:, 1])[0].astype(np.int64)  # 0, 1, ... in order of first appearance
     xy = rows[:, 3:5].copy()
@@ -275,4 +296,11 @@ def _record(scene: _Scene, boxes: np.ndarray, lights: np.ndarray, map_name: str,
         light_frame=(light[:, 0] - lo).astype(np.int32),
         light_lane=np.array([connector_id(c) for c in light[:, 1].tolist()], dtype=object),
         light_state=light[:, 2].astype(np.int8),
+        static_frame=(statics[:, 0] - lo).astype(np.int32),
+        static_track=pd.factorize(statics[:, 1])[0].astype(np.int64),
+        static_xy=statics[:, 3:5].copy(),
+        static_yaw=statics[:, 5].astype(np.float32),
+        static_extent=statics[:, 6:8].astype(np.float32),
+        static_category=statics[:, 2].astype(np.int8),
+        route_roadblocks=scene.route,
     )
