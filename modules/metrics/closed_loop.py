@@ -210,13 +210,22 @@ class ComfortViolationRate(_SceneRate):
         self.dt = dt
 
     def signals(self, pose: Tensor) -> dict[str, Tensor]:
-        """The smoothed signals of one scene's evaluated poses [T, 3]."""
+        """The smoothed signals of one scene's evaluated poses [T, 3].
+
+        The accelerations are the body frame's, as the devkit's state has them: the smoothed world velocity turned
+        into the pose's frame (u), then a = du/dt + yaw_rate x u. Projecting a smoothed world acceleration on the
+        heading instead reads a steady turn's end windows, where one quadratic is fitted to 1.5 s of arc, as
+        +-2.6 m/s^2 longitudinal."""
         yaw = _unwrap(pose[:, 2])
-        acc = torch.stack([savgol(pose[:, i], self.dt, 2) for i in (0, 1)], dim=-1)
         c, s = torch.cos(yaw), torch.sin(yaw)
-        lon, lat = acc[:, 0] * c + acc[:, 1] * s, -acc[:, 0] * s + acc[:, 1] * c
+        vel = torch.stack([savgol(pose[:, i], self.dt, 1, polyorder=3) for i in (0, 1)], dim=-1)
+        u_lon, u_lat = vel[:, 0] * c + vel[:, 1] * s, -vel[:, 0] * s + vel[:, 1] * c
+        yaw_rate = savgol(yaw, self.dt, 1)
+        lon = savgol(u_lon, self.dt, 1) - yaw_rate * u_lat
+        lat = savgol(u_lat, self.dt, 1) + yaw_rate * u_lon
+        acc = torch.stack([lon * c - lat * s, lon * s + lat * c], dim=-1)  # back in the world frame
         jerk = torch.stack([savgol(acc[:, i], self.dt, 1) for i in (0, 1)], dim=-1)
-        return {"lon_accel": lon, "lat_accel": lat, "yaw_rate": savgol(yaw, self.dt, 1),
+        return {"lon_accel": lon, "lat_accel": lat, "yaw_rate": yaw_rate,
                 "yaw_accel": savgol(yaw, self.dt, 2), "lon_jerk": savgol(lon, self.dt, 1), "jerk": jerk.norm(dim=-1)}
 
     def per_scene(self, pose: Tensor, mask: Tensor) -> Tensor:

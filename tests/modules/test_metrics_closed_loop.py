@@ -516,14 +516,18 @@ def test_each_comfort_bound_fires_alone(name):
     assert metric.compute().item() == (100.0 if case.breaks else 0.0)
 
 
-@pytest.mark.xfail(strict=True, reason="the smoothing's end windows fit one quadratic to x(t), y(t) over 1.5 s of "
-                   "the turn; projected on the turning heading that constant acceleration reads as +-2.6 m/s^2 "
-                   "longitudinal and 5.1 m/s^3 longitudinal jerk (reported, issue 26 item 8)")
 def test_a_steady_turn_inside_every_bound_is_comfortable():
     """5 m/s at 0.9 rad/s: lateral 4.5 m/s^2, jerk 4.05 m/s^3, no longitudinal acceleration or jerk, all inside
-    nuPlan's bounds (which the devkit applies to the state's body-frame accelerations)."""
+    nuPlan's bounds (which the devkit applies to the state's body-frame accelerations). Projecting the smoothed
+    world acceleration on the heading read the end windows as +-2.6 m/s^2 longitudinal and fired the scene."""
     pose = circle_drive(41, 0.1, 5.0, 0.9)
-    assert not ComfortViolationRate(0.1).per_scene(pose[None], torch.ones(1, 41, dtype=torch.bool)).item()
+    metric = ComfortViolationRate(0.1)
+    signals = metric.signals(pose)
+    assert signals["lon_accel"].abs().max() < 0.1 and signals["lon_jerk"].abs().max() < 0.1
+    assert signals["lat_accel"].median().item() == pytest.approx(4.5, rel=0.01)
+    # the 1.5 s smoothing window spans 1.35 rad of the acceleration's rotation: its derivative reads 4.5 % low
+    assert signals["jerk"].median().item() == pytest.approx(4.05, rel=0.06)
+    assert not metric.per_scene(pose[None], torch.ones(1, 41, dtype=torch.bool)).item()
 
 
 # --- DDP --------------------------------------------------------------------------------------------------------
