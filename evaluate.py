@@ -31,6 +31,7 @@ from modules.lightning_module import load_checkpoint
 from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.nuplan_score import NuplanScorer, fallback_warnings, merge_fallbacks, require_polygons
 from pipelines.closed_loop.policies import MODEL_POLICIES, ConstantVelocityPolicy, LogReplayPolicy
 from pipelines.closed_loop.policy import Policy
 from pipelines.closed_loop.reactive import IDMConfig
@@ -42,6 +43,7 @@ from pipelines.config import hydra_entry
 from pipelines.errors import InputError, one_line_errors
 from pipelines.features import feature_config
 from pipelines.open_loop import constant_velocity_predictor, log_replay_predictor, model_predictor, score_open_loop
+from pipelines.preprocess.shard_reader import load_maps
 from pipelines.run_config import read_run_config, run_config_beside, run_dataset, run_seed
 from pipelines.scene import frames_per_future_step
 from pipelines.setting_checks import is_integer
@@ -235,11 +237,12 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
         drivable = {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in {s.map_id for s in mine}}
     simulator, footprint = make_simulator(sim_cfg, fc, frame_s)
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
+    nuplan = nuplan_scorer(cfg, fc, footprint, split_dir, mine, drivable) if sim_cfg.get("nuplan_score") else None
     policy = make_policy(meta["policy"], model, fabric, step_s, frame_s)
     meta = {**meta, "deterministic": policy.deterministic, "simulated_seeds": simulated_seeds(cfg, policy)}
-    run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0)
+    run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0, nuplan=nuplan)
     reference_runs = {name: _simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s), mine,
-                                      scorer_args, fabric.device, keep_first=False)
+                                      scorer_args, fabric.device, keep_first=False, nuplan=nuplan)
                       for name in REFERENCES if name != meta["policy"]}
     references = {name: summarise(r.per_seed) for name, r in reference_runs.items()}
     reference_rows = [{"policy": name, **row} for name, r in reference_runs.items() for row in r.rows]
@@ -249,10 +252,15 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
         reference_rows = [row for part in reference_parts for row in part]
     write_rollouts(run.tables, run_dir / "rollouts" / f"part-{rank:03d}.parquet")
     gathered = [run.rows]
+    fallbacks = [{} if nuplan is None else nuplan.fallbacks]
     if world > 1:
         gathered = [None] * world
         torch.distributed.all_gather_object(gathered, run.rows)
+        fallbacks = [None] * world
+        torch.distributed.all_gather_object(fallbacks, {} if nuplan is None else nuplan.fallbacks)
     if rank == 0:
+        # every rank's nuPlan-score fallbacks, one line each in report.json's and report.md's warnings
+        meta["warnings"] = [*meta["warnings"], *fallback_warnings(merge_fallbacks(fallbacks), len(scenes))]
         meta = {**meta, "num_scenes": len(scenes), "offroad": sim_cfg.offroad,
                 "reactive_agents": sim_cfg.reactive_agents,
                 "scene_steps_per_s": run.scene_steps / max(run.wall_s, 1e-9),
@@ -264,6 +272,17 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
         write_report(run_dir, summary, meta, per_scene, figures, references, reference_per_scene)
         if cfg.wandb.enabled:
             _log_wandb(cfg, run_dir, summary, figures)
+
+
+def nuplan_scorer(cfg: DictConfig, fc, footprint: EgoFootprint, split_dir: Path, scenes: list,
+                  drivable: dict[str, DrivableArea] | None) -> NuplanScorer:
+    """nuPlan's closed-loop score (``simulation.nuplan_score``) on the maps of this rank's scenes: the shards'
+    lanes with the release's drivable area (read here when the off-road definition did not read it)."""
+    map_ids = sorted({s.map_id for s in scenes})
+    maps = load_maps(split_dir.parent, fc.lane_points, fc.crosswalk_points)
+    require_polygons(maps, map_ids)  # Lyft: a one-line error before the release's drivable area is looked for
+    drivable = drivable or {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in map_ids}
+    return NuplanScorer.from_maps(maps, {m: d.geometry for m, d in drivable.items()}, footprint, map_ids)
 
 
 def simulated_seeds(cfg: DictConfig, policy: Policy) -> list[int]:
@@ -287,20 +306,21 @@ class RankRun:
 
 
 def _simulate(cfg: DictConfig, simulator: Simulator, policy: Policy, scenes: list, scorer_args: tuple,
-              device: torch.device, keep_first: bool) -> RankRun:
+              device: torch.device, keep_first: bool, nuplan: NuplanScorer | None = None) -> RankRun:
     """Every seed over this rank's scenes, in batches of ``batch_scenes``; the first seed only for a deterministic
-    policy (``simulated_seeds``), whose other seeds would repeat its rollouts."""
+    policy (``simulated_seeds``), whose other seeds would repeat its rollouts. ``nuplan``: nuPlan's score per
+    scene too."""
     seeds = simulated_seeds(cfg, policy)
     batches = [scenes[i: i + cfg.batch_scenes] for i in range(0, len(scenes), cfg.batch_scenes)]
     total = len(seeds) * sum(max(s.end for s in b) - 1 for b in batches)
     bar = tqdm(total=total, desc=f"closed loop ({cfg.dataset.name})", unit="step", disable=not keep_first)
     run = RankRun()
     for seed in seeds:
-        scorer = RolloutScorer(*scorer_args, **cfg.simulation.metrics).to(device)
+        scorer = RolloutScorer(*scorer_args, **cfg.simulation.metrics, nuplan=nuplan).to(device)
         for i, batch in enumerate(batches):
             keep = keep_first and run.kept is None and i == 0
             rollout = simulator.run(batch, policy, seed, keep_plans=keep, on_step=bar.update)
-            values = scorer.update(rollout)
+            values = scorer.update(rollout, batch)
             run.rows += [{"scene_id": sid, "seed": seed, **{k: float(v[b]) for k, v in values.items()}}
                          for b, sid in enumerate(rollout.scene_ids)]
             run.tables.append(rollout_table(rollout))

@@ -353,36 +353,50 @@ def _nearest(dist: np.ndarray, radius: float, count: int) -> tuple[np.ndarray, n
     return order, np.isfinite(np.take_along_axis(dist, order, axis=1))
 
 
-def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]:
-    n, p = len(frames), cfg.lane_points
+def lane_arrays(chosen: np.ndarray, lights: np.ndarray, ok: np.ndarray, origin: np.ndarray, heading: np.ndarray,
+                cfg: FeatureConfig) -> dict[str, np.ndarray]:
+    """The lanes inputs from the chosen lanes' world geometry [n, k, P, 6] and light one-hots [n, k, 4] (``ok``:
+    which of the k are real), in each row's frame: the per-scene builder's and ``StepBatch``'s common last step."""
+    n, k, p = chosen.shape[0], chosen.shape[1], cfg.lane_points
     feats = np.zeros((n, cfg.max_lanes, p, 10), np.float32)
     mask = np.zeros((n, cfg.max_lanes), bool)
-    order, ok = np.zeros((n, 0), np.int64), np.zeros((n, 0), bool)
-    if len(scene.lanes):
-        order, ok = _nearest(_min_distances(scene.lanes[:, :, 0:2], origin), cfg.lane_radius_m, cfg.max_lanes)
-    k = order.shape[1]
-    chosen = scene.lanes[order].reshape(n, k, p, 3, 2)  # only the selected lanes are transformed
-    picked = to_frames(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
-    lights = np.take_along_axis(scene.light_onehot[frames], order[:, :, None], axis=1)  # (n, k, 4)
-    feats[:, :k, :, :6] = picked
+    feats[:, :k, :, :6] = to_frames(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
     feats[:, :k, :, 6:] = lights[:, :, None]
     feats[:, :k][~ok] = 0.0
     mask[:, :k] = ok
-    out = {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.repeat(mask[:, :, None], p, axis=2)}
+    return {"lanes": feats, "lanes_mask": mask, "lanes_point_mask": np.repeat(mask[:, :, None], p, axis=2)}
+
+
+def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]:
+    n = len(frames)
+    order, ok = np.zeros((n, 0), np.int64), np.zeros((n, 0), bool)
+    if len(scene.lanes):
+        order, ok = _nearest(_min_distances(scene.lanes[:, :, 0:2], origin), cfg.lane_radius_m, cfg.max_lanes)
+    chosen = scene.lanes[order]  # only the selected lanes are transformed
+    lights = np.take_along_axis(scene.light_onehot[frames], order[:, :, None], axis=1)  # (n, k, 4)
+    out = lane_arrays(chosen, lights, ok, origin, heading, cfg)
     if cfg.lane_graph:
         out.update(lane_adjacency(scene.lane_links, order, ok, len(scene.lanes), cfg.max_lanes))
     return out
 
 
 def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:
-    n, q = len(origin), cfg.crosswalk_points
+    if not len(scene.crosswalks):
+        return crosswalk_arrays(None, None, len(origin), cfg)
+    pts = to_frames(scene.crosswalks[None], origin, heading)  # (n, M, Q, 2)
+    order, ok = _nearest(_min_distances(scene.crosswalks, origin), cfg.crosswalk_radius_m, cfg.max_crosswalks)
+    return crosswalk_arrays(np.take_along_axis(pts, order[:, :, None, None], axis=1), ok, len(origin), cfg)
+
+
+def crosswalk_arrays(picked: np.ndarray | None, ok: np.ndarray | None, n: int,
+                     cfg: FeatureConfig) -> dict[str, np.ndarray]:
+    """The crosswalks inputs of n rows from the chosen rings in each row's frame [n, k, Q, 2] (``ok``: which of the
+    k are real; None: no crosswalk near any row): the per-scene builder's and ``StepBatch``'s common last step."""
+    q = cfg.crosswalk_points
     feats = np.zeros((n, cfg.max_crosswalks, q, 5), np.float32)
     mask = np.zeros((n, cfg.max_crosswalks), bool)
-    if len(scene.crosswalks):
-        pts = to_frames(scene.crosswalks[None], origin, heading)  # (n, M, Q, 2)
-        order, ok = _nearest(_min_distances(scene.crosswalks, origin), cfg.crosswalk_radius_m, cfg.max_crosswalks)
-        k = order.shape[1]
-        picked = np.take_along_axis(pts, order[:, :, None, None], axis=1)
+    if picked is not None:
+        k = picked.shape[1]
         step = np.diff(picked, axis=2, append=picked[:, :, :1])
         f = np.concatenate([picked, step, np.ones(picked.shape[:3] + (1,))], axis=-1)
         feats[:, :k] = np.where(ok[:, :, None, None], f, 0.0)
@@ -418,3 +432,209 @@ def ego_state(scene: SceneArrays, t: int, origin: np.ndarray, heading: float) ->
     v = rotate_into_frames(k[None, None, 0:2], yaw)[0, 0]
     a = rotate_into_frames(k[None, None, 2:4], yaw)[0, 0]
     return np.array([xy[0], xy[1], wrap_to_pi(k[4] - heading), v[0], v[1], k[5], a[0], a[1], k[6]], np.float32)
+
+
+class StepBatch:
+    """``build_step`` for a fixed batch of scenes at once (the closed loop's scenes of a rollout): ``step`` equals
+    stacking the per-scene ``build_step`` outputs exactly (the same float operations, vectorised over scenes;
+    ``tests/closed_loop/test_step_batch.py``). What a rollout does not change is padded once here: the agent
+    tables (each scene's slot rows offset into the concatenated agent arrays), the lanes and their lights, the
+    crosswalks, the goals. The ego (and, with reactive agents, the agent arrays ``agent_xy`` / ``agent_yaw`` /
+    ``agent_velocity`` here, which the simulator's scenes then view) is read at every step: ``step``'s ego arrays
+    [B, F, ...] are the current state of the scenes (padded frames unread)."""
+
+    def __init__(self, scenes: list[SceneArrays], cfg: FeatureConfig) -> None:
+        self.scenes, self.cfg = list(scenes), cfg
+        n, frames = len(scenes), max(s.num_frames for s in scenes)
+        self.index = np.arange(n)
+        self.goal = np.stack([np.asarray(s.goal, np.float64) for s in scenes])
+        counts = np.array([len(s.agent_xy) for s in scenes])
+        self.agent_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self.agent_xy = np.concatenate([s.agent_xy for s in scenes])
+        self.agent_yaw = np.concatenate([s.agent_yaw for s in scenes])
+        self.agent_velocity = np.concatenate([s.agent_velocity for s in scenes])
+        self.agent_category = np.concatenate([s.agent_category for s in scenes])
+        self.slot = np.full((n, frames, max(s.slot.shape[1] for s in scenes)), -1, np.int64)
+        for b, s in enumerate(scenes):
+            self.slot[b, : s.num_frames, : s.slot.shape[1]] = np.where(s.slot >= 0, s.slot + self.agent_offset[b], -1)
+        self.has_agents = len(self.agent_xy) > 0 and self.slot.shape[2] > 0
+        self.lanes, self.lane_valid = _padded([s.lanes for s in scenes], (cfg.lane_points, 6))
+        self.lanes_xy = np.ascontiguousarray(self.lanes[..., 0:2])
+        self.lane_boxes = _bounding_boxes(self.lanes_xy)
+        self.light = np.zeros((n, frames, self.lanes.shape[1], 4), np.float32)
+        for b, s in enumerate(scenes):
+            self.light[b, : s.num_frames, : len(s.lanes)] = s.light_onehot
+        self.crosswalks, self.crosswalk_valid = _padded([s.crosswalks for s in scenes], (cfg.crosswalk_points, 2))
+        self.crosswalk_boxes = _bounding_boxes(self.crosswalks)
+
+        self.static_agents = True  # False (the simulator's reactive agents): the agent arrays move in the rollout
+        self._table = None
+
+    def _agent_rows(self, rows: np.ndarray) -> np.ndarray:
+        """(..., 6) float64 x, y, vx, vy, yaw, category of the agent rows ``rows``: one gather from a table made
+        once (exact: float32 and int8 widen to float64 without rounding), or four while the agents move."""
+        if not self.static_agents:
+            return np.concatenate([self.agent_xy[rows], self.agent_velocity[rows].astype(np.float64),
+                                   self.agent_yaw[rows][..., None].astype(np.float64),
+                                   self.agent_category[rows][..., None].astype(np.float64)], axis=-1)
+        if self._table is None:
+            self._table = np.column_stack([self.agent_xy, self.agent_velocity.astype(np.float64),
+                                           self.agent_yaw.astype(np.float64), self.agent_category.astype(np.float64)])
+        return self._table[rows]
+
+    def step(self, frames: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray, ego_kinematics: np.ndarray,
+             scene_inputs: bool = True) -> dict[str, np.ndarray]:
+        """Every scene's ``build_step`` at its frame (``frames`` [B]), stacked; without ``scene_inputs`` only
+        ``build_ego_step``'s keys. The ego arrays are [B, F, 2], [B, F], [B, F, 7]."""
+        cfg, b, t = self.cfg, self.index, np.asarray(frames, np.int64)
+        origin = ego_xy[b, t]  # (B, 2)
+        if cfg.frame == "goal":
+            to_goal = self.goal - origin
+            heading = np.arctan2(to_goal[:, 1], to_goal[:, 0])
+        else:
+            heading = ego_yaw[b, t].astype(np.float64)
+        ego = {"ego_state0": self._ego_state(ego_xy[b, t], ego_yaw[b, t], ego_kinematics[b, t], origin, heading),
+               "origin": origin, "heading": heading}
+        if not scene_inputs:
+            return ego
+        scene = {"ego": self._ego(t, origin, heading, ego_xy, ego_yaw, ego_kinematics),
+                 **self._agents(t, origin, heading, ego_xy), **self._lanes(t, origin, heading),
+                 **self._crosswalks(origin, heading)}
+        out = {key: value[:, None] for key, value in scene.items()}  # build_step's frame axis (L = 1)
+        if cfg.raster is not None:  # the newest frame's only: no frame axis
+            out["raster"] = np.stack([rasterise(s, int(f), o, float(h), cfg.raster)
+                                      for s, f, o, h in zip(self.scenes, t, origin, heading, strict=True)])
+        return {**out, **ego}
+
+    @staticmethod
+    def _ego_state(xy, yaw, k, origin, heading) -> np.ndarray:
+        """``ego_state`` of every scene (rows of xy (B, 2), yaw (B,), kinematics k (B, 7))."""
+        local = to_frames(xy[:, None], origin, heading)[:, 0]
+        v = rotate_into_frames(k[:, None, 0:2], yaw)[:, 0]
+        a = rotate_into_frames(k[:, None, 2:4], yaw)[:, 0]
+        return np.column_stack([local[:, 0], local[:, 1], wrap_to_pi(k[:, 4] - heading), v[:, 0], v[:, 1], k[:, 5],
+                                a[:, 0], a[:, 1], k[:, 6]]).astype(np.float32)
+
+    def _ego(self, t, origin, heading, ego_xy, ego_yaw, ego_kinematics) -> np.ndarray:
+        cfg, b = self.cfg, self.index
+        if cfg.ego_mode == "history":
+            past = t[:, None] - cfg.future_stride * np.arange(cfg.ego_history)[None]  # (B, H)
+            rows = np.maximum(past, 0)
+            xy = to_frames(ego_xy[b[:, None], rows], origin, heading)
+            yaw = ego_yaw[b[:, None], rows] - heading[:, None]
+            poses = np.stack([xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw), np.ones_like(yaw)], axis=-1)
+            return (poses * (past >= 0)[..., None]).reshape(len(t), -1).astype(np.float32)
+        ego = np.zeros((len(t), 7), np.float32)
+        if cfg.ego_mode == "goal":
+            ego[:, 0:2] = to_frames(self.goal[:, None], origin, heading)[:, 0]
+            ego[:, 2] = 1.0
+            return ego
+        if cfg.ego_mode not in ("full", "position"):
+            raise InputError(f"ego_mode must be goal, full or position, got {cfg.ego_mode!r}")
+        ego[:, 0:2] = to_frames(ego_xy[b, t][:, None], origin, heading)[:, 0]
+        ego[:, 6] = 1.0
+        if cfg.ego_mode == "full":
+            yaw = ego_yaw[b, t] - heading
+            ego[:, 2:6] = np.column_stack([np.cos(yaw), np.sin(yaw),
+                                           rotate_into_frames(ego_kinematics[b, t][:, None, 0:2], heading)[:, 0]])
+        return ego
+
+    def _agents(self, t, origin, heading, ego_xy) -> dict[str, np.ndarray]:
+        cfg, b = self.cfg, self.index
+        n, h, a = len(t), cfg.history_frames, cfg.max_agents
+        feats = np.zeros((n, a, h, 7), np.float32)
+        mask = np.zeros((n, a), bool)
+        if not self.has_agents:
+            return {"agents": feats, "agents_mask": mask}
+        now = self.slot[b, t]  # (B, K)
+        present = now >= 0
+        dist = np.linalg.norm(self.agent_xy[np.where(present, now, 0)] - ego_xy[b, t][:, None], axis=-1)
+        dist = np.where(present & (dist <= cfg.agent_radius_m), dist, np.inf)
+        order, chosen_ok = _first_finite(dist, a)  # build_step's order, less the columns no scene uses
+        k = order.shape[1]
+        hist = t[:, None] - np.arange(h - 1, -1, -1)[None, :]  # (B, h), oldest first
+        rows = self.slot[b[:, None, None], np.maximum(hist, 0)[:, None, :], order[:, :, None]]  # (B, k, h)
+        seen = (rows >= 0) & (hist >= 0)[:, None, :] & chosen_ok[:, :, None]
+        agent = self._agent_rows(np.where(seen, rows, 0))  # (B, k, h, 6)
+        c, s = np.cos(heading)[:, None, None], np.sin(heading)[:, None, None]
+        d = agent[..., 0:2] - origin[:, None, None]
+        yaw = agent[..., 4] - heading[:, None, None]
+        out = feats[:, :k]
+        out[..., 0] = c * d[..., 0] + s * d[..., 1]
+        out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+        out[..., 2], out[..., 3] = np.cos(yaw), np.sin(yaw)
+        out[..., 4] = c * agent[..., 2] + s * agent[..., 3]
+        out[..., 5] = -s * agent[..., 2] + c * agent[..., 3]
+        out[..., 6] = agent[..., 5] + 1.0
+        out[~seen] = 0.0
+        mask[:, :k] = chosen_ok
+        return {"agents": feats, "agents_mask": mask}
+
+    def _lanes(self, t, origin, heading) -> dict[str, np.ndarray]:
+        cfg, b = self.cfg, self.index
+        dist = _point_distances(self.lanes_xy, self.lane_valid, self.lane_boxes, origin, cfg.lane_radius_m)
+        order, ok = _first_finite(np.where(dist <= cfg.lane_radius_m, dist, np.inf), cfg.max_lanes)
+        out = lane_arrays(self.lanes[b[:, None], order], self.light[b, t][b[:, None], order], ok, origin, heading, cfg)
+        if cfg.lane_graph:
+            graphs = [lane_adjacency(s.lane_links, order[i: i + 1], ok[i: i + 1], len(s.lanes), cfg.max_lanes)
+                      for i, s in enumerate(self.scenes)]
+            out.update({key: np.concatenate([g[key] for g in graphs]) for key in ADJACENCY_KEYS})
+        return out
+
+    def _crosswalks(self, origin, heading) -> dict[str, np.ndarray]:
+        cfg, b = self.cfg, self.index
+        if not self.crosswalks.shape[1]:
+            return crosswalk_arrays(None, None, len(origin), cfg)
+        dist = _point_distances(self.crosswalks, self.crosswalk_valid, self.crosswalk_boxes, origin,
+                                cfg.crosswalk_radius_m)
+        order, ok = _first_finite(np.where(dist <= cfg.crosswalk_radius_m, dist, np.inf), cfg.max_crosswalks)
+        return crosswalk_arrays(to_frames(self.crosswalks[b[:, None], order], origin, heading), ok, len(origin), cfg)
+
+
+def _padded(polylines: list[np.ndarray], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-scene polylines (N_b, *shape) padded into (B, max N_b, *shape) zeros, and which are real (B, N)."""
+    width = max(len(p) for p in polylines)
+    shape = next((p.shape[1:] for p in polylines if len(p)), shape)
+    out = np.zeros((len(polylines), width, *shape))
+    valid = np.zeros((len(polylines), width), bool)
+    for b, p in enumerate(polylines):
+        out[b, : len(p)] = p
+        valid[b, : len(p)] = True
+    return out, valid
+
+
+def _bounding_boxes(polylines: np.ndarray) -> np.ndarray:
+    """(B, N, 4) x min, y min, x max, y max of polylines (B, N, P, 2)."""
+    return np.concatenate([polylines.min(axis=2), polylines.max(axis=2)], axis=-1)
+
+
+def _point_distances(polylines: np.ndarray, valid: np.ndarray, boxes: np.ndarray, origin: np.ndarray,
+                     radius: float) -> np.ndarray:
+    """(B, N) ``_min_distances`` of each scene's polylines (B, N, P, 2) from its own origin (B, 2), for the ones
+    whose bounding box comes within ``radius`` (+ 1 m) of it; inf for the others (farther than ``radius``) and the
+    padding. One origin per scene makes ``_min_distances``' reference point the origin itself, so its
+    |p|^2 - 2 p.o + |o|^2 is |p - o|^2 exactly (o = 0): the same numbers."""
+    gap = np.maximum(boxes[..., 0:2] - origin[:, None], 0.0) + np.maximum(origin[:, None] - boxes[..., 2:4], 0.0)
+    scene, row = np.nonzero(valid & ((gap * gap).sum(axis=-1) <= (radius + 1.0) ** 2))
+    d = polylines[scene, row] - origin[scene][:, None]  # (C, P, 2)
+    dist = np.full(valid.shape, np.inf)
+    dist[scene, row] = np.sqrt(np.maximum((d * d).sum(axis=-1).min(axis=1), 0.0))
+    return dist
+
+
+def _first_finite(dist: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """``_nearest``'s order and validity (distances already inf beyond the radius), cut to the columns some
+    scene fills: the finite ones come first, so the columns after the most any scene has are all invalid (their
+    features are zeros either way)."""
+    order = np.argsort(dist, axis=1, kind="stable")[:, :count]
+    ok = np.isfinite(np.take_along_axis(dist, order, axis=1))
+    used = int(ok.sum(axis=1).max(initial=0))
+    return order[:, :used], ok[:, :used]
+
+
+def build_steps(scenes: list[SceneArrays], frames, cfg: FeatureConfig, scene_inputs: bool = True) -> dict:
+    """``build_step`` of each scene at its frame, stacked (one ``StepBatch`` call: tests, one-off batches)."""
+    ego_xy, _ = _padded([s.ego_xy for s in scenes], (2,))
+    ego_yaw, _ = _padded([s.ego_yaw[:, None] for s in scenes], (1,))
+    kinematics, _ = _padded([s.ego_kinematics for s in scenes], (7,))
+    return StepBatch(scenes, cfg).step(np.asarray(frames), ego_xy, ego_yaw[..., 0], kinematics, scene_inputs)

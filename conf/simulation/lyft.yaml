@@ -13,6 +13,7 @@ idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit
   corridor_m: 0.5
   min_travel_m: 1.0
 footprint: ${footprint}   # conf/footprint/lyft.yaml
+nuplan_score: false       # nuPlan's closed-loop score: needs nuPlan's lane polygons, speed limits, roadblocks (Lyft has none)
 offroad: lateral          # the paper's (after UrbanDriver): lateral deviation from the logged path
 metrics:
   lateral_m: 2.0          # off-road: lateral deviation from the logged ego path

@@ -13,6 +13,8 @@ idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit
   corridor_m: 0.5
   min_travel_m: 1.0
 footprint: ${footprint}   # conf/footprint/nuplan.yaml: the Pacifica
+nuplan_score: true        # nuPlan's closed-loop score per scene (CLS-NR with log-replayed agents): report.json's cls_nr,
+                          # per_scene.csv's nuplan_* columns (pipelines/closed_loop/nuplan_score.py, docs/evaluation.md)
 offroad: drivable         # drivable_area_compliance: a footprint corner > 0.3 m outside the drivable area
 metrics:
   lateral_m: 2.0

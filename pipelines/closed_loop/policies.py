@@ -214,16 +214,18 @@ class LogReplayPolicy:
         self.frame_s, self.horizon = frame_s, horizon_frames
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
-        self.scenes = scenes
+        """The logged poses of every scene, padded into one array [B, F, 3] (gathered at once per plan)."""
+        self.last = np.array([s.arrays.num_frames - 1 for s in scenes])
+        self.log = np.zeros((len(scenes), int(self.last.max()) + 1, 3))
+        for b, s in enumerate(scenes):
+            self.log[b, : s.arrays.num_frames] = np.column_stack([s.arrays.ego_xy, s.arrays.ego_yaw])
 
     def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
         pass
 
     def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
-        frames = t + np.arange(1, self.horizon + 1)
-        poses = np.stack([np.column_stack([s.arrays.ego_xy[idx], s.arrays.ego_yaw[idx]])
-                          for s in self.scenes for idx in [np.minimum(frames, s.arrays.num_frames - 1)]])
-        return Plan(self.frame_s * np.arange(1, self.horizon + 1), poses)
+        frames = np.minimum(t + np.arange(1, self.horizon + 1)[None], self.last[:, None])  # held at the scene's end
+        return Plan(self.frame_s * np.arange(1, self.horizon + 1), self.log[np.arange(len(self.last))[:, None], frames])
 
 
 class ConstantVelocityPolicy:

@@ -1,7 +1,9 @@
 """What an evaluation writes: report.json (means and std over seeds, scene-level counts and intervals, and the
 reference policies' on the same scenes and seeds), report.md (rows in Table 1's columns, the model's beside the
 references, the secondary metrics, figures), per_scene.csv, per_scene_references.csv, and the rollouts as a
-Parquet table. Open-loop reports have the open-loop columns instead."""
+Parquet table. Open-loop reports have the open-loop columns instead. Where per_scene.csv has nuPlan's score
+(``nuplan_score``, ``pipelines.closed_loop.nuplan_score``), the report gains ``cls_nr`` (``cls_path_idm`` with
+reactive agents) and the mean of every sub-metric (``nuplan_summary``)."""
 
 from __future__ import annotations
 
@@ -34,6 +36,52 @@ SECONDARY = (("offroad_lateral_pct", "Off-road, 2 m lateral %"), ("offroad_l5kit
 MEAN_COLUMNS = ("l2", "discomfort")
 RATE_COLUMNS = tuple(key.removesuffix("_pct") for key, _ in TABLE1 + SECONDARY
                      if key.endswith("_pct") and key.removesuffix("_pct") not in MEAN_COLUMNS)
+
+
+# nuPlan's closed-loop score: per_scene.csv's columns (pipelines/closed_loop/nuplan_score.py), averaged over scenes.
+# Kept apart from the torch-free report readers' imports: the names are repeated here, checked equal in a test.
+NUPLAN_SCORE = "nuplan_score"
+NUPLAN_SUB_METRICS = (
+    ("nuplan_no_at_fault_collisions", "No at-fault collisions"),
+    ("nuplan_drivable_area_compliance", "Drivable area"),
+    ("nuplan_driving_direction_compliance", "Driving direction"),
+    ("nuplan_making_progress", "Making progress"),
+    ("nuplan_progress", "Progress"),
+    ("nuplan_ttc", "TTC"),
+    ("nuplan_speed_limit", "Speed limit"),
+    ("nuplan_comfort", "Comfort"),
+)
+
+
+def cls_key(reactive_agents: bool) -> str:
+    """The report key of nuPlan's score: ``cls_nr`` with log-replayed agents (the devkit's CLS-NR agents), else
+    ``cls_path_idm`` (agents with IDM along their logged paths: not the devkit's CLS-R, whose IDM agents follow the
+    lane graph)."""
+    return "cls_path_idm" if reactive_agents else "cls_nr"
+
+
+def nuplan_summary(per_scene: pd.DataFrame, key: str = "cls_nr") -> dict:
+    """nuPlan's score of a run's per-scene rows (every rank's, gathered): ``key`` and ``key_std``, the mean over
+    seeds of each seed's mean over scenes (the devkit's final score is the plain mean over scenarios) and its
+    standard deviation over seeds; ``key_scene_mean``, ``key_scenes`` and ``key_ci``, the mean of the per-scene
+    scores of ``distinct_seed_rows`` and its bootstrap 95 % interval over scenes; each sub-metric's mean over
+    scenes (a multiplier's is the share of scenes passing it) with ``_std`` over seeds. Scenes without a score (NaN:
+    too short to score) are left out. Empty without a ``nuplan_score`` column."""
+    if NUPLAN_SCORE not in per_scene:
+        return {}
+    out: dict = {}
+    by_seed = per_scene.groupby("seed", sort=True)
+    for column, name in ((NUPLAN_SCORE, key), *((c, c) for c, _ in NUPLAN_SUB_METRICS)):
+        if column not in per_scene:
+            continue
+        means = by_seed[column].mean().dropna().to_numpy(float)
+        out[name] = float(means.mean()) if len(means) else None
+        out[f"{name}_std"] = float(means.std(ddof=1)) if len(means) > 1 else 0.0
+    values = distinct_seed_rows(per_scene)[NUPLAN_SCORE].dropna().to_numpy(float)
+    out[f"{key}_scene_mean"] = float(values.mean()) if len(values) else None
+    out[f"{key}_scenes"] = len(values)
+    out[f"{key}_ci"] = _finite_or_none(bootstrap_interval(values))
+    return out
 
 
 def report_key(column: str) -> str:
@@ -151,6 +199,39 @@ def _uncertainty_note(summary: dict) -> list[str]:
             f"(the cell's value pools frames) and its bootstrap 95 % interval; {rows}.", ""]
 
 
+def _score(value: float | None, std: float | None = None) -> str:
+    if value is None:
+        return "–"
+    return f"{value:.3f}" if std is None else f"{value:.3f} ± {std:.3f}"
+
+
+def _nuplan_rows(summary: dict, meta: dict, references: dict[str, dict]) -> list[str]:
+    """The section of nuPlan's closed-loop score: the score with its scene interval and every sub-metric, for the
+    run and the references; nothing when the run has no score."""
+    key = cls_key(bool(meta.get("reactive_agents")))
+    if key not in summary:
+        return []
+    label = "CLS-NR" if key == "cls_nr" else "CLS, IDM agents on their logged paths (not CLS-R)"
+    lines = [f"## nuPlan's closed-loop score ({label})", "",
+             "Per scene, the devkit's score (docs/nuplan-metrics.md): the product of the four multipliers times "
+             "(5 progress + 5 TTC + 4 speed limit + 2 comfort) / 16; the cell is the mean over scenes, ± the "
+             "standard deviation over seeds, in brackets the scenes and the bootstrap 95 % interval over scenes. "
+             "Sub-metrics are means over scenes (for the four multipliers: the share of scenes passing). Poses are "
+             "placed on the plan: no LQR tracker, no lane-graph IDM agents (docs/evaluation.md).", "",
+             f"| Method | {label} | " + " | ".join(name for _, name in NUPLAN_SUB_METRICS) + " |",
+             "|---|---|" + "---|" * len(NUPLAN_SUB_METRICS)]
+    rows = [(f"**{meta['policy']}**", summary)] + [(f"{name} (reference)", ref) for name, ref in references.items()]
+    for name, values in rows:
+        if key not in values:
+            continue
+        cell = _score(values[key], values.get(f"{key}_std"))
+        if f"{key}_ci" in values:
+            cell += f" ({values[f'{key}_scenes']} scenes, 95 % CI {_interval(values[f'{key}_ci'], 3)})"
+        lines.append(f"| {name} | {cell} | " + " | ".join(_score(values.get(c)) for c, _ in NUPLAN_SUB_METRICS)
+                     + " |")
+    return [*lines, ""]
+
+
 def _rows(summary: dict[str, float], meta: dict, references: dict[str, dict[str, float]],
           columns: tuple[tuple[str, str], ...]) -> list[str]:
     """The table of the run's row and, below it, the reference policies' rows (same scenes and seeds)."""
@@ -186,7 +267,8 @@ def markdown(summary: dict[str, float], meta: dict, figures: list[str],
              "|" + "---|" * sum(k in summary for k, _ in SECONDARY),
              "| " + " | ".join(_cell(summary, k) for k, _ in SECONDARY if k in summary) + " |", "",
              f"Off-road is `{meta['offroad']}` for this dataset. Speed: {meta['scene_steps_per_s']:.1f} scene-steps/s, "
-             f"{100 * meta['simulator_share']:.1f} % of the wall time outside the policy.", ""]
+             f"{100 * meta['simulator_share']:.1f} % of the wall time outside the policy.", "",
+             *_nuplan_rows(summary, meta, references)]
     lines += [f"![{Path(f).stem}]({f})" for f in figures]
     return "\n".join(lines) + "\n"
 
@@ -195,7 +277,11 @@ def summary_line(report: dict) -> str:
     """One line for the terminal: the run's Table 1 (or open-loop) columns, and the first reference's."""
     columns = OPEN_LOOP if report.get("mode") == "open_loop" else TABLE1
     def values(summary: dict) -> str:
-        return ", ".join(f"{label} {summary[key]:.2f}" for key, label in columns if key in summary)
+        text = ", ".join(f"{label} {summary[key]:.2f}" for key, label in columns if key in summary)
+        for key, label in (("cls_nr", "CLS-NR"), ("cls_path_idm", "CLS (path IDM)")):
+            if summary.get(key) is not None:
+                text += f", {label} {summary[key]:.3f}"
+        return text
     where = f"{report['mode']} {report['dataset']}/{report['split']}, {len(report['seeds'])} seed(s)"
     line = f"{report['policy']} ({where}): {values(report)}"
     for name, ref in list(report.get("references", {}).items())[:1]:
@@ -215,12 +301,14 @@ def write_report(run_dir: Path, summary: dict[str, float], meta: dict, per_scene
     references' rows, ``reference_per_scene`` with a ``policy`` column), the run's and each reference's summary
     gain their scene-level counts and intervals (``scene_intervals``) and the rows are written beside."""
     references = dict(references or {})
+    key = cls_key(bool(meta.get("reactive_agents")))
     if per_scene is not None:
-        summary = {**summary, **scene_intervals(per_scene)}
+        summary = {**summary, **scene_intervals(per_scene), **nuplan_summary(per_scene, key)}
         _write_csv(per_scene, run_dir / "per_scene.csv")
     if reference_per_scene is not None:
         for name, rows in reference_per_scene.groupby("policy"):
-            references[name] = {**references[name], **scene_intervals(rows.drop(columns="policy"))}
+            rows = rows.drop(columns="policy")
+            references[name] = {**references[name], **scene_intervals(rows), **nuplan_summary(rows, key)}
         _write_csv(reference_per_scene, run_dir / "per_scene_references.csv")
     report = {**summary, **meta, "references": references}
     write_text_atomic(run_dir / "report.json", json.dumps(report, indent=1, sort_keys=True) + "\n")

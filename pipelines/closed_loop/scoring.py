@@ -1,5 +1,7 @@
 """Scores rollouts with the closed-loop metrics: one set of torchmetrics per seed (they reduce over DDP
-ranks in ``compute``), and the per-scene values for the per-scene table."""
+ranks in ``compute``), and the per-scene values for the per-scene table; with a ``NuplanScorer``, nuPlan's
+closed-loop score and its sub-metrics per scene too (``nuplan_*`` columns: they are means over scenes, which the
+report takes from the gathered per-scene rows, not from a torchmetric)."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from modules.metrics.closed_loop import (
 from modules.metrics.l5kit_collision import L5KitFailureRate, l5kit_failed_under
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.nuplan_score import NuplanScorer
 from pipelines.closed_loop.simulator import Rollout
 
 # l5kit's closed-loop accounting (modules/metrics/l5kit_collision.py): the scenes counted under each collision
@@ -30,18 +33,20 @@ L5KIT = {"collision_l5kit_front": "collision_front", "collision_l5kit_rear": "co
 class RolloutScorer:
     """Metric names are the report's keys without ``_pct`` / ``_m``; ``offroad`` is the dataset's primary
     definition (``lateral`` for Lyft, ``drivable`` for nuPlan); ``l5kit_horizon_frames`` cuts l5kit's accounting
-    to a scene's first evaluated frames (50: l5kit's notebooks; None: the whole scene)."""
+    to a scene's first evaluated frames (50: l5kit's notebooks; None: the whole scene); ``nuplan`` adds nuPlan's
+    closed-loop score per scene (``pipelines.closed_loop.nuplan_score``; ``update`` then needs the scenes)."""
 
     def __init__(self, footprint: EgoFootprint, frame_s: float, offroad: str,
                  drivable: dict[str, DrivableArea] | None = None, lateral_m: float = 2.0,
                  l5kit_m: float = 4.0, drivable_m: float = 0.3, discomfort_mps2: float = 3.0,
-                 l5kit_horizon_frames: int | None = None) -> None:
+                 l5kit_horizon_frames: int | None = None, nuplan: NuplanScorer | None = None) -> None:
         if offroad not in ("lateral", "drivable"):
             raise ValueError(f"offroad must be lateral or drivable, got {offroad!r}")
         if offroad == "drivable" and not drivable:
             raise ValueError("offroad=drivable needs the maps' drivable areas")
         self.footprint, self.offroad, self.drivable = footprint, offroad, drivable or {}
         self.l5kit_horizon_frames = l5kit_horizon_frames
+        self.nuplan = nuplan
         self.device = torch.device("cpu")
         self.metrics = {
             "collision": CollisionRate(footprint.length, footprint.width, footprint.centre_offset),
@@ -100,8 +105,11 @@ class RolloutScorer:
                                               f.centre_offset)).numpy()
         return np.stack([self.drivable[m].outside_m(c) for m, c in zip(rollout.map_ids, corners, strict=True)])
 
-    def update(self, rollout: Rollout) -> dict[str, np.ndarray]:
-        """Add a rollout to the metrics; returns its per-scene values (rates as 0/1, means as values)."""
+    def update(self, rollout: Rollout, scenes: list | None = None) -> dict[str, np.ndarray]:
+        """Add a rollout to the metrics; returns its per-scene values (rates as 0/1, means as values; with
+        ``nuplan``, the ``nuplan_*`` columns of the rollout's ``scenes``, the ``EvalScene``s it simulated)."""
+        if self.nuplan is not None and scenes is None:
+            raise ValueError("nuPlan's score needs the rollout's scenes: update(rollout, scenes)")
         args = self.arguments(rollout)
         per_scene = {}
         for name, metric in self.metrics.items():
@@ -111,6 +119,8 @@ class RolloutScorer:
         per_scene["first_collision_s"] = np.where(
             first >= 0, rollout.time_s[np.arange(len(first)), np.maximum(first, 0)], np.nan)
         per_scene["offroad"] = per_scene[f"offroad_{self.offroad}"]
+        if self.nuplan is not None:
+            per_scene.update(self.nuplan.score(rollout, scenes))
         return per_scene
 
     def compute(self) -> dict[str, float]:

@@ -3,8 +3,9 @@
 
 All scenes of a batch step together. Each frame, every scene's simulated state goes through the same
 feature builder as the shards (``pipelines.features.build_step`` on the scene with its ego replaced by the
-simulated one), the policy plans (or only observes, between replanning frames), and the ego moves to the
-plan's pose one frame later (linear interpolation on the plan's time grid: the plan's first step is
+simulated one; computed for all scenes at once by ``pipelines.features.StepBatch``, which gives the same arrays),
+the policy plans (or only observes, between replanning frames), and the ego moves to the plan's pose one frame
+later (linear interpolation on the plan's time grid: the plan's first step is
 executed). The ego's history, velocities and accelerations are the simulated ones: an MPC plan's own
 (interpolated like the poses: its controls act on the accelerations, which reach the positions later), or
 backward differences of the simulated poses for plans of poses only; from the log's state at the start.
@@ -23,7 +24,7 @@ from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policy import Plan, Policy
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
-from pipelines.features import FeatureConfig, build_ego_step, build_step
+from pipelines.features import FeatureConfig, StepBatch, build_ego_step, build_step
 from pipelines.scene import SceneArrays
 
 # Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
@@ -108,7 +109,7 @@ class Simulator:
 
     def inputs(self, scenes: list, frames: list[int], scene_inputs: bool = True) -> dict[str, np.ndarray]:
         """Stacked ``build_step`` arrays of every scene at its frame (without ``scene_inputs``, only the frame and
-        the ego state: ``build_ego_step``)."""
+        the ego state: ``build_ego_step``), one scene at a time: the reference ``run``'s ``StepBatch`` equals."""
         build = build_step if scene_inputs else build_ego_step
         steps = [build(s, t, self.features) for s, t in zip(scenes, frames, strict=True)]
         return {k: np.stack([step[k] for step in steps]) for k in steps[0]}
@@ -120,16 +121,24 @@ class Simulator:
         began = time.perf_counter()
         policy_s = 0.0
         frames = max(s.end for s in scenes)
-        live = [self._live(s.arrays) for s in scenes]
+        live, ego = self._live(scenes)
+        steps = StepBatch(live, self.features)
+        if self.cfg.reactive_agents:  # the agents move in the step builder's arrays, which the scenes view
+            live = [replace(a, **{k: getattr(steps, k)[o: o + len(a.agent_xy)]
+                                  for k in ("agent_xy", "agent_yaw", "agent_velocity")})
+                    for a, o in zip(live, steps.agent_offset, strict=True)]
+            steps.scenes, steps.static_agents = live, False
         reactive = [ReactiveAgents(a, s.start, self.cfg.frame_s, self.cfg.idm) if self.cfg.reactive_agents else None
                     for a, s in zip(live, scenes, strict=True)]
         log_pose, log_valid, time_s = self._log(scenes, frames)
         policy.reset(scenes, seed)
         plan, planned_at, plans = None, 0, {}
         start = min(s.start for s in scenes)
+        ends = np.array([s.end for s in scenes])
+        index = np.arange(len(scenes))
         for t in range(frames - 1):
-            at = [min(t, s.end - 1) for s in scenes]
-            inputs = self.inputs(live, at, policy.scene_inputs)
+            at = np.minimum(t, ends - 1)
+            inputs = steps.step(at, *ego, policy.scene_inputs)
             if on_step is not None:
                 on_step()
             tic = time.perf_counter()
@@ -144,33 +153,40 @@ class Simulator:
             else:
                 policy.observe(inputs, t)
             policy_s += time.perf_counter() - tic
-            current = np.stack([np.append(a.ego_xy[f], a.ego_yaw[f]) for a, f in zip(live, at, strict=True)])
-            kinematics = np.stack([a.ego_kinematics[f, KINEMATICS] for a, f in zip(live, at, strict=True)])
+            current = np.column_stack([ego[0][index, at], ego[1][index, at]])
+            kinematics = ego[2][index, at][:, KINEMATICS]
             nxt, nxt_kin = _interpolate(plan, current, kinematics, (t + 1 - planned_at) * self.cfg.frame_s)
-            for b, s in enumerate(scenes):
-                if t + 1 < s.end:
-                    if reactive[b] is not None:
-                        self._move_agents(reactive[b], live[b], t)
-                    self._advance(live[b], t + 1, nxt[b], None if nxt_kin is None else nxt_kin[b])
+            moving = np.flatnonzero(t + 1 < ends)
+            for b in moving:
+                if reactive[b] is not None:
+                    self._move_agents(reactive[b], live[b], t)
+            self._advance(ego, moving, t + 1, nxt[moving], None if nxt_kin is None else nxt_kin[moving])
         sim_pose = np.zeros_like(log_pose)
         for b, a in enumerate(live):
             n = min(frames, a.num_frames)
             sim_pose[b, :n] = np.column_stack([a.ego_xy[:n], a.ego_yaw[:n]])
         index = np.arange(frames)[None]
         starts = np.array([[s.start] for s in scenes])
-        ends = np.array([[s.end] for s in scenes])
-        mask = (index >= starts) & (index < ends)
+        mask = (index >= starts) & (index < ends[:, None])
         boxes, valid = agent_boxes(live, frames)
         return Rollout([s.scene_id for s in scenes], [s.map_id for s in scenes], seed, time_s, sim_pose, log_pose,
                        log_valid, mask, mask & (index > starts), boxes, valid, plans, policy_s,
                        time.perf_counter() - began, agent_categories(live, frames))
 
-    def _live(self, scene: SceneArrays) -> SceneArrays:
-        """The scene with its own copies of what the simulation changes (the ego; agents when reactive)."""
-        copies = {k: getattr(scene, k).copy() for k in ("ego_xy", "ego_yaw", "ego_kinematics")}
-        if self.cfg.reactive_agents:
-            copies.update({k: getattr(scene, k).copy() for k in ("agent_xy", "agent_yaw", "agent_velocity")})
-        return replace(scene, **copies)
+    @staticmethod
+    def _live(scenes: list[EvalScene]) -> tuple[list[SceneArrays], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The scenes with their own copies of what the simulation changes (the ego), and those copies: the
+        batch's ego arrays [B, F, 2], [B, F], [B, F, 7] (F the longest scene's frames, zeros after a scene's end),
+        of which each scene's ``ego_xy``, ``ego_yaw``, ``ego_kinematics`` are views."""
+        frames = max(s.arrays.num_frames for s in scenes)
+        xy, yaw, kinematics = np.zeros((len(scenes), frames, 2)), np.zeros((len(scenes), frames)), \
+            np.zeros((len(scenes), frames, 7))
+        live = []
+        for b, s in enumerate(scenes):
+            a, n = s.arrays, s.arrays.num_frames
+            xy[b, :n], yaw[b, :n], kinematics[b, :n] = a.ego_xy, a.ego_yaw, a.ego_kinematics
+            live.append(replace(a, ego_xy=xy[b, :n], ego_yaw=yaw[b, :n], ego_kinematics=kinematics[b, :n]))
+        return live, (xy, yaw, kinematics)
 
     def _move_agents(self, agents: ReactiveAgents, scene: SceneArrays, t: int) -> None:
         """Reactive agents from frame t to t + 1, keeping their distance to the ego box at t."""
@@ -179,20 +195,23 @@ class Simulator:
         centre = scene.ego_xy[t] + f.centre_offset * np.array([np.cos(yaw), np.sin(yaw)])
         agents.step(t, centre, (f.length, f.width), float(np.linalg.norm(scene.ego_kinematics[t, 0:2])))
 
-    def _advance(self, scene, t: int, pose: np.ndarray, kinematics: np.ndarray | None) -> None:
-        """Put the ego at ``pose`` in frame t, with the plan's velocities and accelerations when it has them
-        (an MPC plan), else those of backward differences of the simulated poses."""
+    def _advance(self, ego: tuple[np.ndarray, np.ndarray, np.ndarray], rows: np.ndarray, t: int, pose: np.ndarray,
+                 kinematics: np.ndarray | None) -> None:
+        """Put the egos of scenes ``rows`` at ``pose`` [R, 3] in frame t, with the plan's velocities and
+        accelerations [R, 6] when it has them (an MPC plan), else those of backward differences of the simulated
+        poses."""
         dt = self.cfg.frame_s
-        scene.ego_xy[t], scene.ego_yaw[t] = pose[:2], pose[2]
-        prev = scene.ego_kinematics[t - 1]
-        yaw = prev[4] + (pose[2] - prev[4] + np.pi) % (2 * np.pi) - np.pi
+        xy, yaw, state = ego
+        xy[rows, t], yaw[rows, t] = pose[:, :2], pose[:, 2]
+        prev = state[rows, t - 1]
+        unwrapped = prev[:, 4] + (pose[:, 2] - prev[:, 4] + np.pi) % (2 * np.pi) - np.pi
         if kinematics is not None:
-            scene.ego_kinematics[t] = [*kinematics[:4], yaw, *kinematics[4:]]
+            state[rows, t] = np.column_stack([kinematics[:, :4], unwrapped, kinematics[:, 4:]])
             return
-        v = (pose[:2] - scene.ego_xy[t - 1]) / dt
-        rate = (yaw - prev[4]) / dt
-        scene.ego_kinematics[t] = [v[0], v[1], (v[0] - prev[0]) / dt, (v[1] - prev[1]) / dt, yaw, rate,
-                                   (rate - prev[5]) / dt]
+        v = (pose[:, :2] - xy[rows, t - 1]) / dt
+        rate = (unwrapped - prev[:, 4]) / dt
+        state[rows, t] = np.column_stack([v[:, 0], v[:, 1], (v[:, 0] - prev[:, 0]) / dt, (v[:, 1] - prev[:, 1]) / dt,
+                                          unwrapped, rate, (rate - prev[:, 5]) / dt])
 
     @staticmethod
     def _log(scenes: list[EvalScene], frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -41,7 +41,11 @@ def bench_sample(work: Path) -> dict:
 
 
 def bench_preprocess(work: Path) -> dict:
-    """Conversion frames/s (one worker), shard vs source bytes per frame, and read-back rates."""
+    """Conversion frames/s (one worker), shard vs source bytes per frame, and read-back rates, on the sample.
+
+    The sample converts in seconds, mostly start-up, so its conversion rate is a quick check, not a figure:
+    the rates at scale (1x-4x of 200 Lyft scenes + 24 nuPlan logs) are ``python -m
+    pipelines.tools.preprocess_bench``, which ``make bench`` runs after this module (``QUICK=1`` skips it)."""
     from pipelines.config import compose_config
     from pipelines.datasets.adapter import make_adapter
     from pipelines.features import FeatureConfig, build_sample
@@ -202,7 +206,7 @@ def bench_training(work: Path) -> dict:
     loader_rate = len(loaded) / (time.perf_counter() - start)
     batch = default_collate([{k: v for k, v in s.items() if k != "sample_id"} for s in loaded[:8]])
     module = instantiate(model_cfg, _convert_="all")
-    optimiser = module.configure_optimizers()
+    optimiser = module.configure_optimizers()["optimizer"]  # with its schedule: the optimiser alone here
 
     def step() -> None:
         optimiser.zero_grad()
@@ -235,41 +239,54 @@ def bench_mpc(work: Path) -> dict:
 
 
 def bench_closed_loop(work: Path) -> dict:
-    """Closed-loop scene-steps/s on CPU with the full-size model (untrained: speed does not depend on the
-    weights), the share of a step spent outside the policy (features, bookkeeping, metrics), the simulator
-    alone (log-replay policy), and batched vs one-scene-at-a-time."""
+    """Closed-loop scene-steps/s on CPU (simulation and scoring, one thread) on the sample's 10 Lyft validate scenes
+    (whole scenes, as evaluate.py), for a ``size=sample_cpu`` PhysVarMix (untrained, built here: the speed does not
+    depend on the weights, the MPC runs a fixed number of iterations), constant velocity and log replay (the
+    simulator alone); and the step inputs' cost, batched (``StepBatch``, what the simulator runs) against the
+    per-scene ``build_step`` it replaced, in ms per scene-step."""
     import torch
     from hydra.utils import instantiate
 
     from modules.summary import compose_model_config
     from pipelines.closed_loop.footprint import EgoFootprint
-    from pipelines.closed_loop.policies import LogReplayPolicy, PhysVarMixPolicy
+    from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
     from pipelines.closed_loop.scenes import load_scenes
     from pipelines.closed_loop.scoring import RolloutScorer
     from pipelines.closed_loop.simulator import Simulator
-    from pipelines.features import FeatureConfig
+    from pipelines.features import FeatureConfig, StepBatch, build_step
 
     torch.manual_seed(0)
-    scenes = load_scenes(work / "shards" / "lyft" / "validate", 20, 13, 0, 50, 10)  # 10 scenes x 5 s
-    model = instantiate(compose_model_config([]), _convert_="all").model
+    scenes = load_scenes(work / "shards" / "lyft" / "validate", 20, 13, 0, None, 10)
+    model = instantiate(compose_model_config(["size=sample_cpu"]), _convert_="all").model
     simulator = Simulator(FeatureConfig())
 
-    def timed(policy, batch) -> tuple[float, float, int]:
-        rollout = simulator.run(batch, policy, seed=0)
+    def timed(policy) -> dict:
+        rollout = simulator.run(scenes, policy, seed=0)
         tic = time.perf_counter()
         RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral").update(rollout)
-        score_s = time.perf_counter() - tic
-        return rollout.total_s + score_s, rollout.policy_s, int(rollout.mask.sum())
+        wall, steps = rollout.total_s + time.perf_counter() - tic, int(rollout.mask.sum())
+        return {"scene_steps": steps, "scene_steps_per_s": round(steps / wall, 1),
+                "policy_share": round(rollout.policy_s / wall, 3)}
 
-    wall, policy_s, steps = timed(PhysVarMixPolicy(model, 0.2), scenes)
-    replay_wall, _, replay_steps = timed(LogReplayPolicy(0.1), scenes)
-    single = [timed(PhysVarMixPolicy(model, 0.2), [s]) for s in scenes[:2]]
-    single_rate = sum(x[2] for x in single) / sum(x[0] for x in single)
-    return {"threads": torch.get_num_threads(), "scenes": len(scenes), "scene_steps": steps,
-            "scene_steps_per_s": round(steps / wall, 2), "outside_policy_share": round(1 - policy_s / wall, 4),
-            "simulator_only_scene_steps_per_s": round(replay_steps / replay_wall, 1),
-            "one_scene_at_a_time_scene_steps_per_s": round(single_rate, 2),
-            "batched_speedup": round(steps / wall / single_rate, 2)}
+    arrays, cfg = [s.arrays for s in scenes], FeatureConfig()
+    frames = [np.minimum(t, [a.num_frames - 1 for a in arrays]) for t in range(0, 240, 12)]
+    tic = time.perf_counter()
+    for t in frames:
+        [build_step(a, int(f), cfg) for a, f in zip(arrays, t, strict=True)]
+    per_scene = time.perf_counter() - tic
+    _, ego = simulator._live(scenes)  # noqa: SLF001 - the batch's ego arrays, as a rollout holds them
+    tic = time.perf_counter()
+    steps = StepBatch(arrays, cfg)  # once per rollout
+    for t in frames:
+        steps.step(t, *ego)
+    batched = time.perf_counter() - tic
+    count = len(frames) * len(arrays)
+    return {"threads": torch.get_num_threads(), "scenes": len(scenes), "model": "physvarmix size=sample_cpu, untrained",
+            "physvarmix": timed(PhysVarMixPolicy(model, 0.2)), "constant_velocity": timed(ConstantVelocityPolicy(0.2)),
+            "log_replay": timed(LogReplayPolicy(0.1)),
+            "step_inputs_ms_per_scene_step": {"per_scene": round(1e3 * per_scene / count, 3),
+                                              "batched": round(1e3 * batched / count, 3),
+                                              "speedup": round(per_scene / batched, 2)}}
 
 
 BENCHMARKS = {"sample": bench_sample, "preprocess": bench_preprocess, "raster": bench_raster,
