@@ -44,6 +44,18 @@ class _SceneRate(Metric):
         return 100.0 * self.failed / self.scenes.clamp_min(1.0)
 
 
+# Two boxes whose centres are farther apart than the sum of their half diagonals plus this are apart by more than
+# boxes_intersect's tolerance on one of its axes (a rectangle's gap along its best edge normal is at least the
+# Euclidean gap / sqrt 2), so skipping them changes no result.
+REACH_MARGIN_M = 1e-3
+
+
+def near_enough(a: Tensor, b: Tensor) -> Tensor:
+    """bool [...]: the boxes a and b [..., 5] (broadcast) whose circumscribed circles come within REACH_MARGIN_M."""
+    reach = 0.5 * (a[..., 3:5].norm(dim=-1) + b[..., 3:5].norm(dim=-1)) + REACH_MARGIN_M
+    return (b[..., :2] - a[..., :2]).norm(dim=-1) <= reach
+
+
 class CollisionRate(_SceneRate):
     """Collision %: the ego footprint at the simulated pose intersects an agent's box at some frame."""
 
@@ -55,7 +67,10 @@ class CollisionRate(_SceneRate):
         """int [B]: the first colliding frame of each scene, -1 if none. agents [B, T, A, 5] boxes
         (x, y, yaw, length, width), agents_valid bool [B, T, A]."""
         ego = footprint_boxes(pose, self.length, self.width, self.centre_offset)
-        hit = (boxes_intersect(ego[:, :, None], agents) & agents_valid).any(-1) & mask
+        hit = agents_valid & near_enough(ego[:, :, None], agents)
+        pairs = hit.nonzero(as_tuple=True)  # the overlap test, the costly part, on the pairs within reach only
+        hit[pairs] = boxes_intersect(ego[pairs[:-1]], agents[pairs])
+        hit = hit.any(-1) & mask
         first = hit.to(torch.uint8).argmax(dim=1)
         return torch.where(hit.any(dim=1), first, torch.full_like(first, -1))
 

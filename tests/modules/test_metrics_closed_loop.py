@@ -139,6 +139,32 @@ def _pass_through_scene(hit_frames: int = 1):
     return pose, agents, torch.ones(1, t, 2, dtype=torch.bool), torch.ones(1, t, dtype=torch.bool)
 
 
+def test_collision_prefilter_changes_no_result():
+    """CollisionRate tests only the pairs within reach (``near_enough``): on random scenes its first collisions equal
+    the exhaustive test's, and boxes touching corner to corner along their diagonals (centres exactly the sum of the
+    half diagonals apart: the edge of the reach) still collide."""
+    g = torch.Generator().manual_seed(5)
+    b, t, a = 16, 60, 6
+    pose = torch.cumsum(torch.rand(b, t, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 0.3, 0.02]), 1)
+    agents = torch.cat([pose[:, :, None, :2] + 40 * torch.randn(b, t, a, 2, generator=g, dtype=torch.float64),
+                        6 * torch.rand(b, t, a, 1, generator=g, dtype=torch.float64),
+                        1 + 4 * torch.rand(b, t, a, 2, generator=g, dtype=torch.float64)], dim=-1)
+    valid, mask = torch.rand(b, t, a, generator=g) < 0.8, torch.ones(b, t, dtype=torch.bool)
+    metric = CollisionRate(4.0, 2.0, 1.0)
+    ego = footprint_boxes(pose, 4.0, 2.0, 1.0)
+    hit = (boxes_intersect(ego[:, :, None], agents) & valid).any(-1)
+    exhaustive = torch.where(hit.any(1), hit.to(torch.uint8).argmax(1), -1)
+    assert torch.equal(metric.first_collision(pose, agents, valid, mask), exhaustive)
+    assert 0 < int((exhaustive >= 0).sum()) < b  # both outcomes occur
+    # corner to corner: ego 4 x 2 at the origin, an agent 2 x 1 whose rear-right corner is the ego's front-left one
+    corner = torch.tensor([2.0, 1.0], dtype=torch.float64)
+    agent = torch.tensor([[[[*(corner + torch.tensor([1.0, 0.5], dtype=torch.float64)), 0.0, 2.0, 1.0]]]])
+    touching = metric.first_collision(torch.tensor([[[-1.0, 0.0, 0.0]]], dtype=torch.float64), agent,
+                                      torch.ones(1, 1, 1, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool))
+    assert touching.tolist() == [0]
+    assert Polygon(np_corners([0.0, 0.0, 0.0, 4.0, 2.0])).intersects(Polygon(np_corners(agent[0, 0, 0].tolist())))
+
+
 def test_collision_pass_through():
     pose, agents, valid, mask = _pass_through_scene()
     metric = CollisionRate(4.0, 2.0)
