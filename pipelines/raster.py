@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from modules.geometry import to_frames
+from modules.metrics.boxes import box_corners_np
 from pipelines.errors import InputError
 from pipelines.scene import SceneArrays
 
@@ -94,14 +95,6 @@ def to_pixels(points: np.ndarray, origin: np.ndarray, heading: float, cfg: Raste
     u = cfg.ego_center[0] * cfg.size_px + local[:, 0] / cfg.pixel_m
     v = cfg.ego_center[1] * cfg.size_px - local[:, 1] / cfg.pixel_m
     return np.stack([u, v], axis=-1).reshape(points.shape)
-
-
-def box_corners(xy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """(N, 4, 2) corners of boxes centred at xy (N, 2) with heading yaw (N,), in order around the box."""
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    dx = np.array([0.5, -0.5, -0.5, 0.5])[None] * np.asarray(length)[:, None]
-    dy = np.array([0.5, 0.5, -0.5, -0.5])[None] * np.asarray(width)[:, None]
-    return np.stack([xy[:, None, 0] + c * dx - s * dy, xy[:, None, 1] + s * dx + c * dy], axis=-1)
 
 
 def fill_polygons(polygons: np.ndarray, layers: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
@@ -178,14 +171,15 @@ def _box_layers(scene: SceneArrays, t: int, origin: np.ndarray, heading: float,
     rows = scene.slot[f]  # (frames, K)
     layer, track = np.nonzero(rows >= 0)
     obs = rows[layer, track]
-    agents = box_corners(scene.agent_xy[obs], scene.agent_yaw[obs].astype(np.float64),
-                         scene.agent_extent[obs, 0], scene.agent_extent[obs, 1])
+    xy = scene.agent_xy[obs]
+    agents = box_corners_np(xy[:, 0], xy[:, 1], scene.agent_yaw[obs].astype(np.float64),
+                            scene.agent_extent[obs, 0], scene.agent_extent[obs, 1])
     ego_k = k[: cfg.ego_channels]
     ego_frames = f[: cfg.ego_channels]
     yaw = scene.ego_yaw[ego_frames].astype(np.float64)
     centre = scene.ego_xy[ego_frames] + cfg.ego_centre_offset * np.column_stack([np.cos(yaw), np.sin(yaw)])
     ones = np.ones(len(ego_frames))
-    ego = box_corners(centre, yaw, cfg.ego_length * ones, cfg.ego_width * ones)
+    ego = box_corners_np(centre[:, 0], centre[:, 1], yaw, cfg.ego_length * ones, cfg.ego_width * ones)
     boxes = to_pixels(np.concatenate([agents, ego]), origin, heading, cfg)
     layers = np.concatenate([k[layer], cfg.history_frames + 1 + ego_k])
     seen = _in_view(boxes, cfg.size_px)

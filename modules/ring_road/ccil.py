@@ -14,7 +14,7 @@ from modules.ring_road.loss import pose_l1
 from modules.ring_road.policy import PolicyMLP, RingPolicy
 
 
-class CCILPolicy(RingPolicy):
+class CCILRingPolicy(RingPolicy):
     def __init__(
         self,
         history_steps: int,

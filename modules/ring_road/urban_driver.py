@@ -12,7 +12,7 @@ from modules.ring_road.loss import pose_l1
 from modules.ring_road.unroll import unroll
 
 
-class UrbanDriverPolicy(BCPolicy):
+class UrbanDriverRingPolicy(BCPolicy):
     def __init__(
         self,
         history_steps: int,

@@ -20,7 +20,7 @@ from pathlib import Path
 from pipelines.errors import InputError, print_error
 from pipelines.sample.generate import LYFT_SCENE_S, NUPLAN_SCENE_S, SampleOptions
 from pipelines.sample.lyft_writer import lyft_map_bytes, write_lyft_splits
-from pipelines.sample.nuplan_writer import write_nuplan
+from pipelines.sample.nuplan_log_writer import write_nuplan
 from pipelines.sample.simulate import CitySimulationConfig, simulate
 
 BENCHMARK_SEED = 7919  # the traffic seed of the benchmark city; the sample's is SampleOptions.seed

@@ -10,7 +10,7 @@ from pathlib import Path
 from pipelines.errors import InputError
 from pipelines.sample.city import SimulatedCity
 from pipelines.sample.lyft_writer import write_lyft
-from pipelines.sample.nuplan_writer import write_nuplan
+from pipelines.sample.nuplan_log_writer import write_nuplan
 from pipelines.sample.simulate import CitySimulationConfig, simulate
 
 LYFT_SCENE_S = 25.0

@@ -101,7 +101,7 @@ def generate(plan: BenchPlan, root: Path) -> dict:
     first ``k x nuplan_logs`` logs by name and the same maps, hard-linked, which are byte for byte what the writer
     gives for that many logs (its spans and log names are prefixes of the larger set's; tested)."""
     from pipelines.sample.lyft_writer import write_lyft_splits
-    from pipelines.sample.nuplan_writer import write_nuplan
+    from pipelines.sample.nuplan_log_writer import write_nuplan
     from pipelines.sample.simulate import simulate
 
     start = time.perf_counter()

@@ -16,7 +16,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from shapely.geometry import LineString, Point, Polygon
 
-from modules.metrics.boxes import box_corners, boxes_intersect, footprint_boxes
+from modules.metrics.boxes import box_corners, box_corners_np, boxes_intersect, footprint_boxes
 from modules.metrics.closed_loop import (
     NUPLAN_COMFORT,
     CollisionRate,
@@ -95,6 +95,21 @@ def test_box_corners_and_footprint():
     pose = torch.tensor([[10.0, -3.0, 2.0]], dtype=torch.float64)
     fp = footprint_boxes(pose, 5.0, 2.0, 1.461)[0].numpy()
     np.testing.assert_allclose(fp, [10 + 1.461 * math.cos(2.0), -3 + 1.461 * math.sin(2.0), 2.0, 5.0, 2.0])
+
+
+def test_box_corners_numpy_matches_torch():
+    """The numpy twin (rasteriser, nuPlan metrics) gives the torch corners in the same order, for [N, 5], [..., 5]
+    and scalar length / width; a yaw-0 box at the origin lists front-left, rear-left, rear-right, front-right."""
+    rng = np.random.RandomState(4)
+    boxes = np.column_stack([rng.uniform(-50, 50, 30), rng.uniform(-50, 50, 30), rng.uniform(-4, 4, 30),
+                             rng.uniform(0.5, 6, 30), rng.uniform(0.5, 3, 30)]).reshape(5, 6, 5)
+    want = box_corners(torch.tensor(boxes)).numpy()
+    np.testing.assert_allclose(box_corners_np(*np.moveaxis(boxes, -1, 0)), want, atol=1e-12)
+    flat = boxes.reshape(-1, 5)
+    np.testing.assert_allclose(box_corners_np(flat[:, 0], flat[:, 1], flat[:, 2], 4.0, 2.0),
+                               box_corners(torch.tensor(np.column_stack([flat[:, :3], np.full((30, 2), [4.0, 2.0])])))
+                               .numpy(), atol=1e-12)
+    np.testing.assert_array_equal(box_corners_np(0.0, 0.0, 0.0, 4.0, 2.0), [[2, 1], [-2, 1], [-2, -1], [2, -1]])
 
 
 def test_boxes_intersect_random_pairs_vs_shapely():

@@ -19,7 +19,8 @@ import pytest
 import shapely
 
 from pipelines.sample.city import AgentKind, Signal, SimulatedCity
-from pipelines.sample.nuplan_writer import JOIN_PREFIX, nuplan_road_map, write_nuplan
+from pipelines.sample.nuplan_log_writer import write_nuplan
+from pipelines.sample.nuplan_map_writer import JOIN_PREFIX, nuplan_road_map
 from pipelines.sample.scenes import Span, cut_spans
 
 MAPS = {  # name: (version, EPSG, where the city origin sits in that UTM zone)

@@ -19,7 +19,7 @@ import pytest
 import zarr
 
 from pipelines.sample import simulate as simulate_module
-from pipelines.sample.nuplan_writer import write_nuplan
+from pipelines.sample.nuplan_log_writer import write_nuplan
 from pipelines.tools import preprocess_bench
 
 ARGS = ["--lyft-scenes", "2", "--nuplan-logs", "1", "--scales", "1", "2", "--repetitions", "1"]

@@ -5,7 +5,7 @@ methods:
   ccil:
     label: CCIL
     module:
-      _target_: modules.ring_road.ccil.CCILPolicy
+      _target_: modules.ring_road.ccil.CCILRingPolicy
       history_steps: ${data.history_steps}
       hidden_dim: 128
       num_layers: 2

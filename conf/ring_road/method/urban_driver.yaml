@@ -7,7 +7,7 @@ methods:
     data:
       future_steps: 10  # unroll horizon (steps); not in the paper
     module:
-      _target_: modules.ring_road.urban_driver.UrbanDriverPolicy
+      _target_: modules.ring_road.urban_driver.UrbanDriverRingPolicy
       history_steps: ${data.history_steps}
       hidden_dim: 128
       num_layers: 2

@@ -1,60 +1,46 @@
-"""Write a SimulatedCity as a nuPlan release: one SQLite log per host span and the four GPKG maps.
+"""Write a SimulatedCity as the logs of a nuPlan release: one SQLite log per host span (the maps come from
+``nuplan_map_writer``).
 
-The same city is placed in each map's own UTM zone (``MAP_ORIGINS``); a log's poses and boxes carry the
-offset of the map it is dealt to (round-robin over ``MAP_ORDER``). Singapore is not mirrored to left-hand
-traffic: its map and logs are the right-hand city at a Singapore UTM position. Everything is deterministic
-from the city: tokens are a keyed bijective hash of the row index, jitter comes from seeded generators, GDAL's
-timestamp is pinned, and SQLite files are written by the same statements in the same order. Logs are named by
-a start time that grows with the span index, so sorted log names follow ``cut_spans`` order.
+A log's poses and boxes carry the offset of the map it is dealt to (round-robin over ``MAP_ORDER``; Singapore's
+logs are the right-hand city at a Singapore UTM position). Everything is deterministic from the city: tokens are a
+keyed bijective hash of the row index, jitter comes from seeded generators, and SQLite files are written by the same
+statements in the same order. Logs are named by a start time that grows with the span index, so sorted log names
+follow ``cut_spans`` order.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import json
 import os
 import pickle
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import numpy as np
-import pyogrio
-import pyogrio.raw
 import shapely
 
-from pipelines.atomic import write_text_atomic
+from modules.geometry import rotate_into_frames
 from pipelines.datasets.nuplan.schema import (
     CATEGORIES,
     LIDAR_CHANNEL,
     LIDAR_HZ,
-    MAP_LAYERS,
     MAPS,
-    MAPS_JSON,
-    META_LAYER,
     MIN_SCENES_PER_LOG,
-    PROJECTED_CRS_KEY,
     REAR_AXLE_TO_CENTER,
     SCENE_MAX_S,
-    STOP_POLYGON_TRAFFIC_LIGHT,
     TABLES,
     MapSpec,
     create_table_sql,
 )
-from pipelines.sample.city import AgentKind, Lane, RoadMap, Signal, SimulatedCity, Tracks
+from pipelines.sample.city import AgentKind, Lane, Signal, SimulatedCity, Tracks
+from pipelines.sample.nuplan_map_writer import MAP_ORIGINS, MapIndex, nuplan_road_map, write_maps
 from pipelines.sample.scenes import Span, cut_spans
 from pipelines.sample.street_objects import WorkZone, box, work_zone
 
 MAP_ORDER = ("us-nv-las-vegas-strip", "us-ma-boston", "us-pa-pittsburgh-hazelwood", "sg-one-north")
-MAP_ORIGINS: dict[str, tuple[float, float]] = {  # where the city origin sits in each map's UTM zone
-    "us-nv-las-vegas-strip": (664000.0, 3997000.0),
-    "us-ma-boston": (332000.0, 4690000.0),
-    "us-pa-pittsburgh-hazelwood": (586000.0, 4477000.0),
-    "sg-one-north": (365000.0, 143000.0),
-}
 SPLITS = Path("nuplan-v1.1") / "splits"
 SPLIT_NAME = "mini"  # the sample's logs: the release's mini split
 PCS_PER_SCENE = round(SCENE_MAX_S * LIDAR_HZ)
@@ -73,10 +59,6 @@ STATIONARY_MPS = 0.3
 STARTING_TURN_S = 2.0
 ROUTE_LOOKAHEAD_S = 20.0  # a scenario may start at a scene's last sweep and run 15 s past it
 VEHICLES = ("veh-35", "veh-28", "veh-26", "veh-12", "veh-37", "veh-47", "veh-14", "veh-20")
-GDAL_OPTIONS = {
-    "OGR_CURRENT_DATE": "2021-06-01T00:00:00.000Z",  # gpkg_contents.last_change, pinned: byte-identical maps
-    "OGR_SQLITE_SYNCHRONOUS": "OFF",  # no fsync per layer (10x faster); files are renamed only when complete
-}
 CATEGORY_OF_KIND = {
     AgentKind.CAR: "vehicle",
     AgentKind.VAN: "vehicle",
@@ -87,9 +69,6 @@ CATEGORY_OF_KIND = {
     AgentKind.UNKNOWN: "generic_object",
 }
 STATUS_OF_SIGNAL = {Signal.GREEN: "green", Signal.YELLOW: "yellow", Signal.RED: "red"}
-# The release leaves some speed limits unmapped (speed_limit_mps NULL): the sample leaves out those of every lane and
-# connector of one roadblock (lane group / lane group connector) in UNMAPPED_SPEED_EVERY, by its fid.
-UNMAPPED_SPEED_EVERY = 5
 WORK_ZONE_EVERY = 2  # logs 0, 2, 4, ... pass a road-works site (cones, barriers, a czone sign) on their route
 WORK_ZONE_CONFIDENCE = 0.9
 
@@ -121,328 +100,12 @@ def write_nuplan(city: SimulatedCity, out_dir: Path, num_logs: int, scenes_per_l
     road_map = nuplan_road_map(city.road_map)
     index = MapIndex.build(road_map)
     if maps:
-        _write_maps(road_map, index, Path(out_dir) / "maps")
+        write_maps(road_map, index, Path(out_dir) / "maps")
     split_dir = Path(out_dir) / SPLITS / split
     split_dir.mkdir(parents=True, exist_ok=True)
     for plan in _log_plans(city.seed, spans):
         _write_db(split_dir / f"{plan.name}.db", _log_tables(city, index, plan))
 
-
-# ----------------------------------------------------------------------------------------------- map
-
-JOIN_PREFIX = "J_"  # the lane connectors that join consecutive lane groups of a road (``nuplan_road_map``)
-
-
-def nuplan_road_map(road_map: RoadMap) -> RoadMap:
-    """The city as a nuPlan map holds it: lanes meet only through lane connectors (the devkit's lane graph
-    alternates lanes and connectors: a lane's outgoing edges are the connectors whose ``exit_lane_fid`` it is).
-    Where the city links a lane straight to the next group's lane, that lane ends one vertex earlier (its boundaries
-    too) and a connector ``J_<lane id>`` over the cut piece (one vertex step, 2 m) joins it to its successor, in a
-    lane group connector ``J_<group id>`` per pair of groups. Intersection connectors are unchanged."""
-    lanes = dict(road_map.lanes)
-    boundaries = dict(road_map.boundaries)
-    trimmed: set[str] = set()
-    for lane in road_map.lanes.values():
-        joins = [s for s in lane.successors if not road_map.lanes[s].is_connector] if not lane.is_connector else []
-        if not joins:
-            continue
-        (successor,) = joins  # a city lane continues into at most one lane of the next group
-        cid = f"{JOIN_PREFIX}{lane.lane_id}"
-        pieces = {side: getattr(lane, side)[-2:] for side in ("centerline", "left_boundary", "right_boundary")}
-        for bid in (lane.left_boundary_id, lane.right_boundary_id):  # shared by neighbours: cut once
-            if bid not in trimmed:
-                boundaries[bid] = boundaries[bid][:-1]
-                trimmed.add(bid)
-        boundaries[f"{cid}_bl"], boundaries[f"{cid}_br"] = pieces["left_boundary"], pieces["right_boundary"]
-        lanes[cid] = Lane(cid, pieces["centerline"], pieces["left_boundary"], pieces["right_boundary"], f"{cid}_bl",
-                          f"{cid}_br", (successor,), (lane.lane_id,), None, None, lane.speed_limit_mps,
-                          f"{JOIN_PREFIX}{lane.group_id}", lane.lane_index, is_connector=True, turn="straight")
-        lanes[lane.lane_id] = replace(
-            lanes[lane.lane_id], centerline=lane.centerline[:-1], left_boundary=lane.left_boundary[:-1],
-            right_boundary=lane.right_boundary[:-1],
-            successors=tuple(cid if s == successor else s for s in lanes[lane.lane_id].successors))
-        lanes[successor] = replace(lanes[successor], predecessors=tuple(
-            cid if p == lane.lane_id else p for p in lanes[successor].predecessors))
-    return replace(road_map, lanes=lanes, boundaries=boundaries)
-
-
-@dataclass(frozen=True)
-class MapIndex:
-    """Integer fids of every city object, unique across the whole map, so roadblock ids never collide."""
-
-    fids: dict[str, dict[str, int]]  # namespace -> city id -> fid
-    lanes: tuple[Lane, ...]  # road lanes and connectors, in fid order
-    connector_intersection: dict[str, int | None]  # connector lane id -> fid of the intersection holding it
-
-    @staticmethod
-    def build(road_map: RoadMap) -> MapIndex:
-        namespaces = {
-            "lane": list(road_map.lanes),
-            "boundary": list(road_map.boundaries),
-            "group": list(dict.fromkeys(lane.group_id for lane in road_map.lanes.values())),
-            "stop": list(road_map.traffic_lights),
-            "light": list(road_map.traffic_lights),
-            "crosswalk": list(road_map.crosswalks),
-            "intersection": list(road_map.intersections),
-            "road_segment": list(road_map.road_segments),
-            "carpark": list(road_map.carpark_areas),
-            "walkway": list(road_map.walkways),
-        }
-        fids, next_fid = {}, 1
-        for namespace, ids in namespaces.items():
-            fids[namespace] = {key: next_fid + i for i, key in enumerate(ids)}
-            next_fid += len(ids)
-        return MapIndex(fids, tuple(road_map.lanes.values()), _connector_intersections(road_map, fids))
-
-    def lane(self, lane_id: str) -> int:
-        return self.fids["lane"][lane_id]
-
-    def group_of(self, lane: Lane) -> int:
-        return self.fids["group"][lane.group_id]
-
-
-def _connector_intersections(road_map: RoadMap, fids: dict[str, dict[str, int]]) -> dict[str, int | None]:
-    """The intersection polygon containing each connector's midpoint (None if it lies in none)."""
-    ids = list(road_map.intersections)
-    polygons = [shapely.Polygon(road_map.intersections[i]) for i in ids]
-    found = {}
-    for lane in road_map.lanes.values():
-        if lane.is_connector:
-            middle = shapely.Point(lane.centerline[len(lane.centerline) // 2])
-            hits = [i for i, polygon in zip(ids, polygons, strict=True) if polygon.contains(middle)]
-            found[lane.lane_id] = fids["intersection"][hits[0]] if hits else None
-    return found
-
-
-@dataclass(frozen=True)
-class Layer:
-    """One GPKG layer in the city frame: geometries (None for an attribute table) and equal-length columns."""
-
-    name: str
-    geometries: list[shapely.Geometry] | None
-    columns: dict[str, list]
-
-
-def _lane_polygon(left: np.ndarray, right: np.ndarray) -> shapely.Polygon:
-    return shapely.Polygon(np.concatenate([left, right[::-1]]))
-
-
-def _group_polygon(lanes: list[Lane]) -> shapely.Polygon:
-    """A lane group's outline: its leftmost lane's left boundary and its rightmost lane's right boundary."""
-    ordered = sorted(lanes, key=lambda lane: lane.lane_index)
-    return _lane_polygon(ordered[0].left_boundary, ordered[-1].right_boundary)
-
-
-def _area_layer(name: str, areas: dict[str, np.ndarray], fids: dict[str, int]) -> Layer:
-    return Layer(name, [shapely.Polygon(ring) for ring in areas.values()], {"fid": [fids[i] for i in areas]})
-
-
-def _speed_limit(index: MapIndex, lane: Lane) -> float | None:
-    """``speed_limit_mps`` as the map holds it: the lane's limit, or None (NULL) for the unmapped roadblocks."""
-    return None if index.group_of(lane) % UNMAPPED_SPEED_EVERY == 0 else lane.speed_limit_mps
-
-
-def _lane_layers(index: MapIndex) -> list[Layer]:
-    """Lanes, connectors, their baseline paths and per-connector polygons."""
-    lanes = [lane for lane in index.lanes if not lane.is_connector]
-    connectors = [lane for lane in index.lanes if lane.is_connector]
-    boundary = index.fids["boundary"]
-    stop = index.fids["stop"]
-    return [
-        Layer(
-            "lanes_polygons",
-            [_lane_polygon(lane.left_boundary, lane.right_boundary) for lane in lanes],
-            {
-                "fid": [index.lane(lane.lane_id) for lane in lanes],
-                "lane_fid": [index.lane(lane.lane_id) for lane in lanes],
-                "lane_group_fid": [index.group_of(lane) for lane in lanes],
-                "lane_index": [lane.lane_index for lane in lanes],
-                "left_boundary_fid": [boundary[lane.left_boundary_id] for lane in lanes],
-                "right_boundary_fid": [boundary[lane.right_boundary_id] for lane in lanes],
-                "speed_limit_mps": [_speed_limit(index, lane) for lane in lanes],
-            },
-        ),
-        Layer(
-            "lane_connectors",
-            [shapely.LineString(lane.centerline) for lane in connectors],
-            {
-                "fid": [index.lane(lane.lane_id) for lane in connectors],
-                "exit_lane_fid": [index.lane(lane.predecessors[0]) for lane in connectors],
-                "entry_lane_fid": [index.lane(lane.successors[0]) for lane in connectors],
-                "lane_group_connector_fid": [index.group_of(lane) for lane in connectors],
-                "speed_limit_mps": [_speed_limit(index, lane) for lane in connectors],
-                "traffic_light_stop_line_fids": [
-                    str(stop[lane.signal_id]) if lane.signal_id else "" for lane in connectors
-                ],
-                "intersection_fid": [index.connector_intersection[lane.lane_id] for lane in connectors],
-            },
-        ),
-        Layer(
-            "baseline_paths",
-            [shapely.LineString(lane.centerline) for lane in index.lanes],
-            {
-                "fid": [index.lane(lane.lane_id) for lane in index.lanes],
-                "lane_fid": [None if lane.is_connector else index.lane(lane.lane_id) for lane in index.lanes],
-                "lane_connector_fid": [
-                    index.lane(lane.lane_id) if lane.is_connector else None for lane in index.lanes
-                ],
-            },
-        ),
-        Layer(
-            "gen_lane_connectors_scaled_width_polygons",
-            [_lane_polygon(lane.left_boundary, lane.right_boundary) for lane in connectors],
-            {
-                "fid": [index.lane(lane.lane_id) for lane in connectors],
-                "lane_connector_fid": [index.lane(lane.lane_id) for lane in connectors],
-                "left_boundary_fid": [boundary[lane.left_boundary_id] for lane in connectors],
-                "right_boundary_fid": [boundary[lane.right_boundary_id] for lane in connectors],
-            },
-        ),
-    ]
-
-
-def _group_layers(road_map: RoadMap, index: MapIndex) -> list[Layer]:
-    """Lane groups (roadblocks) and lane group connectors (roadblock connectors)."""
-    groups: dict[str, list[Lane]] = {}
-    for lane in index.lanes:
-        groups.setdefault(lane.group_id, []).append(lane)
-    roads = [members for members in groups.values() if not members[0].is_connector]
-    joins = [members for members in groups.values() if members[0].is_connector]
-    group = index.fids["group"]
-    return [
-        Layer(
-            "lane_groups_polygons",
-            [_group_polygon(members) for members in roads],
-            {"fid": [group[members[0].group_id] for members in roads]},
-        ),
-        Layer(
-            "lane_group_connectors",
-            [_group_polygon(members) for members in joins],
-            {
-                "fid": [group[members[0].group_id] for members in joins],
-                "from_lane_group_fid": [index.group_of(road_map.lanes[m[0].predecessors[0]]) for m in joins],
-                "to_lane_group_fid": [index.group_of(road_map.lanes[m[0].successors[0]]) for m in joins],
-                "intersection_fid": [index.connector_intersection[m[0].lane_id] for m in joins],
-            },
-        ),
-    ]
-
-
-def _feature_layers(road_map: RoadMap, index: MapIndex) -> list[Layer]:
-    """Boundaries, stop lines, lights and the area layers."""
-    fids = index.fids
-    lights = road_map.traffic_lights
-    return [
-        Layer(
-            "boundaries",
-            [shapely.LineString(line) for line in road_map.boundaries.values()],
-            {"fid": list(fids["boundary"].values())},
-        ),
-        Layer(
-            "stop_polygons",
-            [shapely.LineString(light.stop_line).buffer(0.5, cap_style="flat") for light in lights.values()],
-            {
-                "fid": [fids["stop"][i] for i in lights],
-                "stop_polygon_type_fid": [STOP_POLYGON_TRAFFIC_LIGHT] * len(lights),
-            },
-        ),
-        Layer(
-            "traffic_lights",
-            [shapely.Point(light.position) for light in lights.values()],
-            {"fid": [fids["light"][i] for i in lights]},
-        ),
-        Layer(
-            "crosswalks",
-            [shapely.Polygon(c.polygon) for c in road_map.crosswalks.values()],
-            {"fid": [fids["crosswalk"][i] for i in road_map.crosswalks]},
-        ),
-        _area_layer("intersections", road_map.intersections, fids["intersection"]),
-        _area_layer("road_segments", road_map.road_segments, fids["road_segment"]),
-        _area_layer("carpark_areas", road_map.carpark_areas, fids["carpark"]),
-        _area_layer("walkways", road_map.walkways, fids["walkway"]),
-        Layer("generic_drivable_areas", [], {"fid": []}),
-        Layer("dubins_nodes", [], {"fid": []}),
-    ]
-
-
-def _meta_layer(spec: MapSpec) -> Layer:
-    rows = {"name": spec.name, "version": spec.version, PROJECTED_CRS_KEY: spec.crs}
-    return Layer(META_LAYER, None, {"key": list(rows), "value": list(rows.values())})
-
-
-def _field(values: list) -> tuple[np.ndarray, np.ndarray | None]:
-    """A GDAL field array and its null mask (None when nothing is null)."""
-    present = [v for v in values if v is not None]
-    if present and isinstance(present[0], str):
-        return np.array(values, dtype=object), None
-    dtype = np.int64 if all(isinstance(v, int | np.integer) for v in present) else np.float64
-    mask = np.array([v is None for v in values], dtype=bool)
-    data = np.array([0 if v is None else v for v in values], dtype=dtype)
-    return data, (mask if mask.any() else None)
-
-
-def _write_layer(path: Path, layer: Layer, spec: MapSpec, origin: np.ndarray, append: bool) -> None:
-    fields = [_field(values) for values in layer.columns.values()]
-    geometry_type = MAP_LAYERS[layer.name][0]
-    geometry = None
-    if layer.geometries is not None:
-        moved = shapely.transform(np.array(layer.geometries, dtype=object), lambda xy: xy + origin)
-        geometry = np.array(shapely.to_wkb(moved), dtype=object)
-    pyogrio.raw.write(
-        path,
-        geometry,
-        [data for data, _ in fields],
-        list(layer.columns),
-        field_mask=[m for _, m in fields],
-        layer=layer.name,
-        driver="GPKG",
-        geometry_type=geometry_type,
-        crs=spec.crs if geometry_type else None,
-        append=append,
-    )
-
-
-@contextlib.contextmanager
-def _gdal_options(options: dict[str, str]) -> Iterator[None]:
-    """Set GDAL config options for the duration of a block, restoring the previous values."""
-    previous = {name: pyogrio.get_gdal_config_option(name) for name in options}
-    pyogrio.set_gdal_config_options(options)
-    try:
-        yield
-    finally:
-        pyogrio.set_gdal_config_options(previous)
-
-
-def _write_maps(road_map: RoadMap, index: MapIndex, maps_dir: Path) -> None:
-    """All four maps (the devkit opens every one) and the maps catalogue JSON."""
-    layers = _lane_layers(index) + _group_layers(road_map, index) + _feature_layers(road_map, index)
-    catalogue = {}
-    with _gdal_options(GDAL_OPTIONS):
-        for spec in MAPS.values():
-            path = maps_dir / spec.name / spec.version / "map.gpkg"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            partial = path.with_name("map.partial.gpkg")
-            partial.unlink(missing_ok=True)
-            map_layers = [*layers, _meta_layer(spec)]
-            for i, layer in enumerate(map_layers):
-                _write_layer(partial, layer, spec, np.array(MAP_ORIGINS[spec.name]), append=i > 0)
-            os.replace(partial, path)
-            catalogue[spec.name] = {"version": spec.version, "layers": _describe(map_layers)}
-    write_text_atomic(maps_dir / MAPS_JSON, json.dumps(catalogue, indent=2, sort_keys=True) + "\n")
-
-
-def _describe(layers: list[Layer]) -> dict[str, dict]:
-    return {
-        layer.name: {
-            "geometry_type": MAP_LAYERS[layer.name][0],
-            "feature_count": len(next(iter(layer.columns.values()))),
-            "columns": list(layer.columns),
-        }
-        for layer in layers
-    }
-
-
-# ------------------------------------------------------------------------------------------------ logs
 
 
 @dataclass(frozen=True)
@@ -538,11 +201,6 @@ def _unit(yaw: np.ndarray) -> np.ndarray:
     return np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
 
 
-def _to_ego_frame(vectors: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c * vectors[:, 0] + s * vectors[:, 1], -s * vectors[:, 0] + c * vectors[:, 1]], axis=-1)
-
-
 def _neighbours(tracks: Tracks, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Times a differentiation step before and after, kept inside the simulated span."""
     return (
@@ -578,7 +236,7 @@ def _ego_motion(tracks: Tracks, agent: int, times: np.ndarray) -> EgoMotion:
     xy, yaw, velocity, rate = _rear_axle(host, times)
     before, after = _neighbours(host, times)
     acceleration = (_rear_axle(host, after)[2] - _rear_axle(host, before)[2]) / (after - before)[:, None]
-    return EgoMotion(xy, yaw, _to_ego_frame(velocity, yaw), _to_ego_frame(acceleration, yaw), rate)
+    return EgoMotion(xy, yaw, rotate_into_frames(velocity, yaw), rotate_into_frames(acceleration, yaw), rate)
 
 
 def _locate_lanes(lanes: tuple[Lane, ...], xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -875,14 +533,6 @@ def _object_rows(
     category_of = dict(zip(CATEGORIES, category_tokens, strict=True))
     seen = np.unique(boxes.agent)
     track_tokens = dict(zip(seen.tolist(), _tokens((*key, "track"), len(seen)), strict=True))
-    box_tokens = _tokens((*key, "lidar_box"), len(boxes.sweep))
-    along = np.lexsort((boxes.sweep, boxes.agent))
-    same = boxes.agent[along[1:]] == boxes.agent[along[:-1]]
-    next_box, prev_box = np.full(len(along), -1), np.full(len(along), -1)
-    next_box[along[:-1][same]] = along[1:][same]
-    prev_box[along[1:][same]] = along[:-1][same]
-    extent = tracks.extent.astype(np.float64)[boxes.agent]  # length, width, height
-    xy = boxes.xy + plan.origin
     return {
         "category": [(t, name, f"{name}.") for name, t in category_of.items()],
         "track": [
@@ -895,25 +545,58 @@ def _object_rows(
             )
             for n in seen.tolist()
         ],
-        "lidar_box": _rows(
-            box_tokens,
-            _pick(lidar_tokens, boxes.sweep),
-            [track_tokens[n] for n in boxes.agent.tolist()],
-            _pick(box_tokens, next_box),
-            _pick(box_tokens, prev_box),
-            xy[:, 0],
-            xy[:, 1],
-            extent[:, 2] / 2,
-            extent[:, 1],
-            extent[:, 0],
-            extent[:, 2],
-            boxes.velocity[:, 0],
-            boxes.velocity[:, 1],
-            0.0,
+        "lidar_box": _box_rows(
+            _tokens((*key, "lidar_box"), len(boxes.sweep)),
+            lidar_tokens,
+            track_tokens,
+            boxes.sweep,
+            boxes.agent,
+            boxes.xy + plan.origin,
+            tracks.extent.astype(np.float64)[boxes.agent],
+            boxes.velocity,
             boxes.yaw,
             tracks.confidence.astype(np.float64)[boxes.agent],
         ),
     }
+
+
+def _box_rows(
+    box_tokens: list[bytes],
+    lidar_tokens: list[bytes],
+    track_tokens: Sequence[bytes] | Mapping[int, bytes],
+    sweep: np.ndarray,
+    obj: np.ndarray,
+    xy: np.ndarray,
+    extent: np.ndarray,
+    velocity: np.ndarray,
+    yaw: np.ndarray,
+    confidence: np.ndarray | float,
+) -> list[Row]:
+    """lidar_box rows, one per (sweep, object) pair: map-frame centre ``xy``, extent (length, width, height),
+    velocity (n, 2), yaw and confidence; each object's boxes are chained (next / prev) in sweep order."""
+    along = np.lexsort((sweep, obj))
+    same = obj[along[1:]] == obj[along[:-1]]
+    next_box, prev_box = np.full(len(along), -1), np.full(len(along), -1)
+    next_box[along[:-1][same]] = along[1:][same]
+    prev_box[along[1:][same]] = along[:-1][same]
+    return _rows(
+        box_tokens,
+        _pick(lidar_tokens, sweep),
+        [track_tokens[n] for n in obj.tolist()],
+        _pick(box_tokens, next_box),
+        _pick(box_tokens, prev_box),
+        xy[:, 0],
+        xy[:, 1],
+        extent[:, 2] / 2,
+        extent[:, 1],
+        extent[:, 0],
+        extent[:, 2],
+        velocity[:, 0],
+        velocity[:, 1],
+        0.0,
+        yaw,
+        confidence,
+    )
 
 
 def _static_boxes(tracks: Tracks) -> list[shapely.Polygon]:
@@ -928,35 +611,24 @@ def _work_zone_rows(zone: WorkZone, city: SimulatedCity, plan: LogPlan, key: tup
     """track and lidar_box rows of a road-works site (appended after the city's agents, tokens of their own keys):
     each object is a track of its static category, boxed at every sweep that has it within ``BOX_RADIUS_M``."""
     near = np.linalg.norm(zone.position[None] - ego_xy[:, None], axis=-1) <= BOX_RADIUS_M  # (sweeps, objects)
-    obj, sweep = np.nonzero(near.T)  # grouped by object, sweeps in time order: chains are consecutive rows
+    obj, sweep = np.nonzero(near.T)  # grouped by object, sweeps in time order
     category_of = dict(zip(CATEGORIES, _tokens((city.seed, "category"), len(CATEGORIES)), strict=True))
     track_tokens = _tokens((*key, "work_zone_track"), len(zone.category))
-    box_tokens = _tokens((*key, "work_zone_box"), len(obj))
-    same = np.concatenate([obj[1:] == obj[:-1], [False]])
-    next_box = np.where(same, np.arange(len(obj)) + 1, -1)
-    prev_box = np.concatenate([[-1], np.where(same[:-1], np.arange(len(obj) - 1), -1)])
-    xy, extent = zone.position[obj] + plan.origin, zone.extent[obj]
     return {
         "track": [(track_tokens[n], category_of[zone.category[n]], float(zone.extent[n, 1]), float(zone.extent[n, 0]),
                    float(zone.extent[n, 2])) for n in np.unique(obj).tolist()],  # objects the log sees
-        "lidar_box": _rows(
-            box_tokens,
-            _pick(lidar_tokens, sweep),
-            [track_tokens[n] for n in obj.tolist()],
-            _pick(box_tokens, next_box),
-            _pick(box_tokens, prev_box),
-            xy[:, 0],
-            xy[:, 1],
-            extent[:, 2] / 2,
-            extent[:, 1],
-            extent[:, 0],
-            extent[:, 2],
-            0.0,
-            0.0,
-            0.0,
+        "lidar_box": _box_rows(
+            _tokens((*key, "work_zone_box"), len(obj)),
+            lidar_tokens,
+            track_tokens,
+            sweep,
+            obj,
+            zone.position[obj] + plan.origin,
+            zone.extent[obj],
+            np.zeros((len(obj), 2)),  # static
             np.angle(np.exp(1j * zone.yaw[obj])),
             WORK_ZONE_CONFIDENCE,
-        ) if len(obj) else [],
+        ),
     }
 
 
