@@ -31,6 +31,7 @@ from modules.lightning_module import load_checkpoint
 from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.idm_planner import IDMPlannerPolicy
 from pipelines.closed_loop.nuplan_score import NuplanScorer, fallback_warnings, merge_fallbacks, require_polygons
 from pipelines.closed_loop.policies import MODEL_POLICIES, ConstantVelocityPolicy, LogReplayPolicy
 from pipelines.closed_loop.policy import Policy
@@ -51,8 +52,9 @@ from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 
 MODES = ("closed_loop", "open_loop")
 REFERENCES = ("constant_velocity", "log_replay")  # driven on the same scenes and seeds beside every model
-# A trained model (its checkpoint says which: physvarmix, bc_perturb, ...) or a reference policy.
-POLICIES = (*MODEL_POLICIES, *REFERENCES)
+PLANNERS = ("idm",)  # rule-based planners evaluated like a model, without a checkpoint (closed loop only)
+# A trained model (its checkpoint says which: physvarmix, bc_perturb, ...), a reference policy or a planner.
+POLICIES = (*MODEL_POLICIES, *REFERENCES, *PLANNERS)
 
 
 def make_fabric(trainer: DictConfig) -> Fabric:
@@ -84,12 +86,12 @@ def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
     if cfg.policy is not None and cfg.policy not in POLICIES:
         raise InputError(f"policy must be one of {', '.join(POLICIES)} (or null: the checkpoint's), "
                          f"got {cfg.policy!r}")
-    if cfg.policy in REFERENCES:
+    if cfg.policy in (*REFERENCES, *PLANNERS):
         return LoadedPolicy(cfg.policy, None, dataclasses.asdict(InputSpec()), 0)
     if cfg.ckpt is None:
         which = f"policy={cfg.policy}" if cfg.policy else f"a model ({', '.join(MODEL_POLICIES)}: the checkpoint's)"
         raise InputError(f"{which} needs ckpt=PATH (a checkpoint written by train.py), or choose "
-                         "policy=log_replay|constant_velocity")
+                         "policy=log_replay|constant_velocity|idm")
     module = load_checkpoint(cfg.ckpt, device)
     if cfg.policy is not None and cfg.policy != module.policy:
         raise InputError(f"{cfg.ckpt} holds a {module.policy} model, not policy={cfg.policy} (leave policy out to "
@@ -99,12 +101,16 @@ def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
     return LoadedPolicy(module.policy, model, dict(module.hparams["inputs"]), num_params)
 
 
-def make_policy(name: str, model, fabric: Fabric, step_s: float, frame_s: float) -> Policy:
-    """The closed-loop policy of that name (a trained model's drives ``model`` under the fabric's autocast)."""
+def make_policy(name: str, model, fabric: Fabric, step_s: float, frame_s: float, maps: dict | None = None,
+                footprint: EgoFootprint | None = None) -> Policy:
+    """The closed-loop policy of that name (a trained model's drives ``model`` under the fabric's autocast; the IDM
+    planner follows the lanes of ``maps``, the shards' maps, with the ego's ``footprint``)."""
     if name == "log_replay":
         return LogReplayPolicy(frame_s)
     if name == "constant_velocity":
         return ConstantVelocityPolicy(step_s)
+    if name == "idm":
+        return IDMPlannerPolicy(maps, footprint)
     return MODEL_POLICIES[name](model, step_s, fabric.device, fabric.autocast)
 
 
@@ -139,6 +145,8 @@ def check_arguments(cfg: DictConfig) -> None:
     last scenes, an empty ``seeds`` would score nothing)."""
     if cfg.mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    if cfg.mode == "open_loop" and cfg.policy in PLANNERS:
+        raise InputError(f"policy={cfg.policy} is a closed-loop planner: use mode=closed_loop")
     if cfg.num_scenes is not None and (not is_integer(cfg.num_scenes) or cfg.num_scenes < 1):
         raise InputError(f"num_scenes must be a positive integer or null (all scenes), got {cfg.num_scenes!r}")
     if not OmegaConf.is_list(cfg.seeds) or len(cfg.seeds) == 0 or not all(is_integer(s) for s in cfg.seeds):
@@ -238,7 +246,8 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     simulator, footprint = make_simulator(sim_cfg, fc, frame_s)
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
     nuplan = nuplan_scorer(cfg, fc, footprint, split_dir, mine, drivable) if sim_cfg.get("nuplan_score") else None
-    policy = make_policy(meta["policy"], model, fabric, step_s, frame_s)
+    maps = load_maps(split_dir.parent, fc.lane_points, fc.crosswalk_points) if meta["policy"] in PLANNERS else None
+    policy = make_policy(meta["policy"], model, fabric, step_s, frame_s, maps, footprint)
     meta = {**meta, "deterministic": policy.deterministic, "simulated_seeds": simulated_seeds(cfg, policy)}
     run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0, nuplan=nuplan)
     reference_runs = {name: _simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s), mine,

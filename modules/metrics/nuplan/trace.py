@@ -19,6 +19,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point
 
+from modules.metrics.boxes import box_corners_np
+
 FRAME_PERIOD_S = 0.1  # nuPlan's 10 Hz simulation step (the devkit's 0.1 s interval)
 
 
@@ -65,21 +67,11 @@ def _times(times: np.ndarray) -> np.ndarray:
     return times
 
 
-def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """[..., 4, 2] corners of centre boxes in the devkit's order front-left, rear-left, rear-right, front-right
-    (``OrientedBox.all_corners``, nuplan/common/actor_state/oriented_box.py)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = np.asarray(length) / 2.0, np.asarray(width) / 2.0
-    lon = np.stack(np.broadcast_arrays(hl, -hl, -hl, hl), axis=-1)
-    lat = np.stack(np.broadcast_arrays(hw, hw, -hw, -hw), axis=-1)
-    cx = np.asarray(x)[..., None] + lon * np.asarray(c)[..., None] - lat * np.asarray(s)[..., None]
-    cy = np.asarray(y)[..., None] + lon * np.asarray(s)[..., None] + lat * np.asarray(c)[..., None]
-    return np.stack([cx, cy], axis=-1)
-
-
 def box_polygons(boxes: np.ndarray) -> np.ndarray:
-    """Shapely polygons of boxes [..., 5] (x, y, yaw, length, width) -> object array [...]."""
-    corners = box_corners(boxes[..., 0], boxes[..., 1], boxes[..., 2], boxes[..., 3], boxes[..., 4])
+    """Shapely polygons of boxes [..., 5] (x, y, yaw, length, width) -> object array [...], corners in the devkit's
+    order front-left, rear-left, rear-right, front-right (``OrientedBox.all_corners``,
+    nuplan/common/actor_state/oriented_box.py; ``modules.metrics.boxes.CORNER_SIGNS``)."""
+    corners = box_corners_np(boxes[..., 0], boxes[..., 1], boxes[..., 2], boxes[..., 3], boxes[..., 4])
     return shapely.polygons(corners)
 
 
@@ -213,7 +205,7 @@ class EgoTrace:
     def corners(self) -> np.ndarray:
         """[T, 4, 2] footprint corners FL, RL, RR, FR (``car_footprint.all_corners()``)."""
         c = self.center
-        return box_corners(c[:, 0], c[:, 1], c[:, 2], self.length, self.width)
+        return box_corners_np(c[:, 0], c[:, 1], c[:, 2], self.length, self.width)
 
 
 @dataclass(frozen=True)
@@ -354,10 +346,11 @@ class ShapelyMap:
         for lane in lanes:
             for succ in lane.outgoing:
                 self._incoming[succ].append(lane.id)
-        members: dict[str, list[shapely.Geometry]] = {}
+        self._members: dict[str, list[str]] = {}
         for lane in lanes:
-            members.setdefault(lane.roadblock_id, []).append(lane.polygon)
-        self.roadblocks = {rb: shapely.union_all(polys) for rb, polys in members.items()}
+            self._members.setdefault(lane.roadblock_id, []).append(lane.id)
+        self.roadblocks = {rb: shapely.union_all([self.lanes[i].polygon for i in ids])
+                           for rb, ids in self._members.items()}
         self.roadblocks.update(roadblocks or {})
         if drivable_area is None and lanes:
             drivable_area = shapely.union_all([lane.polygon for lane in lanes])
@@ -401,6 +394,17 @@ class ShapelyMap:
 
     def baseline(self, obj_id: str) -> LineString:
         return self.lanes[obj_id].baseline
+
+    def interior_edges(self, roadblock_id: str) -> tuple[str, ...]:
+        """The lanes or connectors of a roadblock in map order (the devkit's ``RoadBlockGraphEdgeMapObject.
+        interior_edges``), () for an unknown one: the IDM planner's route (pipelines/closed_loop/lane_route.py)."""
+        return tuple(self._members.get(roadblock_id, ()))
+
+    def containing_any(self, points: np.ndarray) -> list[str]:
+        """Ids of the lanes and connectors whose polygon contains at least one of points [N, 2], in map order."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        hits = np.unique(self._tree.query(shapely.points(points), predicate="within")[1])
+        return [self._ids[i] for i in hits]
 
     def speed_limit(self, obj_id: str) -> float | None:
         return self.lanes[obj_id].speed_limit
