@@ -40,6 +40,7 @@ from pipelines.closed_loop.report import rollout_table, summarise, summary_line,
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
+from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig
 from pipelines.config import hydra_entry
 from pipelines.errors import InputError, one_line_errors
 from pipelines.features import feature_config
@@ -226,7 +227,8 @@ def make_simulator(sim_cfg: DictConfig, fc, frame_s: float) -> tuple[Simulator, 
     """The log-replay simulator of a simulation config, and the ego footprint it uses."""
     footprint = EgoFootprint(**sim_cfg.footprint)
     simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
-                                  footprint)
+                                  footprint, sim_cfg.ego_controller, LQRConfig(**sim_cfg.lqr),
+                                  BicycleConfig(**sim_cfg.bicycle))
     return Simulator(fc, simulation), footprint
 
 
@@ -271,7 +273,7 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
         # every rank's nuPlan-score fallbacks, one line each in report.json's and report.md's warnings
         meta["warnings"] = [*meta["warnings"], *fallback_warnings(merge_fallbacks(fallbacks), len(scenes))]
         meta = {**meta, "num_scenes": len(scenes), "offroad": sim_cfg.offroad,
-                "reactive_agents": sim_cfg.reactive_agents,
+                "reactive_agents": sim_cfg.reactive_agents, "ego_controller": sim_cfg.ego_controller,
                 "scene_steps_per_s": run.scene_steps / max(run.wall_s, 1e-9),
                 "simulator_share": 1.0 - run.policy_s / max(run.wall_s, 1e-9), "per_seed": run.per_seed}
         per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])

@@ -3,6 +3,27 @@ history_s: 0.0            # the simulation starts at the scene's first frame (th
 horizon_s: null           # simulate to the scene's end (~25 s)
 replan_every: 1           # frames between plans: 1 = replan at 10 Hz, executing the plan's first 0.1 s
 reactive_agents: false    # true: logged vehicles follow their paths with IDM, never ahead of the log
+ego_controller: perfect   # perfect: the ego is put on the plan one frame later; lqr: nuPlan's two-stage controller
+                          # (LQR tracker + kinematic bicycle, pipelines/closed_loop/tracker.py) drives it
+lqr:                      # pipelines.closed_loop.tracker.LQRConfig: the devkit's tracker/lqr_tracker.yaml
+  q_longitudinal: 10.0    # velocity error weight
+  r_longitudinal: 1.0     # acceleration weight
+  q_lateral_error: 1.0    # q_lateral: [lateral error, heading error, steering angle]
+  q_heading_error: 10.0
+  q_steering_angle: 0.0
+  r_lateral: 1.0          # steering-rate weight
+  discretization_s: 0.1   # s: the tracker's step and the reference's resampling
+  tracking_horizon: 10    # steps the one-step LQR looks ahead
+  jerk_penalty: 1.0e-4    # velocity-profile fit
+  curvature_rate_penalty: 1.0e-2  # curvature-profile fit
+  stopping_gain: 0.5      # P controller near a stop
+  stopping_velocity: 0.2  # m/s: below it (current and reference speed) the P controller drives
+bicycle:                  # pipelines.closed_loop.tracker.BicycleConfig: the Ford Fusion (docs/paper-notes.md)
+  wheelbase: 2.85         # m: Ford's specification (112.2 in); l5kit's ego extent 4.87 x 1.85 is the Fusion's
+  rear_axle_offset: 1.425 # m from the box centre (the pose) back to the rear axle: half the wheelbase
+  max_steering_angle: 1.0471975511965976  # pi / 3: KinematicBicycleModel's defaults (kinematic_bicycle.py)
+  accel_time_constant: 0.2      # s: low-pass filter on the acceleration
+  steering_time_constant: 0.05  # s: on the steering angle
 idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit's IDM agent defaults)
   accel_max: 1.0
   decel_comfort: 2.0

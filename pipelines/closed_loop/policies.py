@@ -205,7 +205,9 @@ def plan_from_output(out: PhysVarMixOutput, origin: np.ndarray, heading: np.ndar
 
 
 class LogReplayPolicy:
-    """The oracle: the logged ego poses of the next frames (``frame_s`` apart)."""
+    """The oracle: the logged ego pose now (time 0) and of the next frames (``frame_s`` apart), as the devkit's
+    ``LogFuturePlanner`` plans it. The perfect controller puts the ego on the next logged pose; the LQR controller
+    tracks from the logged pose now, so it steers back towards the log instead of drifting from it."""
 
     deterministic = True
     scene_inputs = False
@@ -224,8 +226,8 @@ class LogReplayPolicy:
         pass
 
     def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
-        frames = np.minimum(t + np.arange(1, self.horizon + 1)[None], self.last[:, None])  # held at the scene's end
-        return Plan(self.frame_s * np.arange(1, self.horizon + 1), self.log[np.arange(len(self.last))[:, None], frames])
+        frames = np.minimum(t + np.arange(0, self.horizon + 1)[None], self.last[:, None])  # held at the scene's end
+        return Plan(self.frame_s * np.arange(0, self.horizon + 1), self.log[np.arange(len(self.last))[:, None], frames])
 
 
 class ConstantVelocityPolicy:

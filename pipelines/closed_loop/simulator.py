@@ -9,6 +9,8 @@ later (linear interpolation on the plan's time grid: the plan's first step is
 executed). The ego's history, velocities and accelerations are the simulated ones: an MPC plan's own
 (interpolated like the poses: its controls act on the accelerations, which reach the positions later), or
 backward differences of the simulated poses for plans of poses only; from the log's state at the start.
+With ``ego_controller: lqr`` the ego instead follows the plan as nuPlan's two-stage controller drives it (an LQR
+tracker's commands through a kinematic bicycle, ``pipelines.closed_loop.tracker``), with the bicycle's kinematics.
 """
 
 from __future__ import annotations
@@ -24,11 +26,14 @@ from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policy import Plan, Policy
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
+from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig, LQRTracker
+from pipelines.errors import InputError
 from pipelines.features import FeatureConfig, StepBatch, build_ego_step, build_step
 from pipelines.scene import SceneArrays
 
 # Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
 KINEMATICS = [0, 1, 2, 3, 5, 6]
+EGO_CONTROLLERS = ("perfect", "lqr")
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,15 @@ class SimulationConfig:
     reactive_agents: bool = False  # logged vehicles follow their paths with IDM (pipelines/closed_loop/reactive.py)
     idm: IDMConfig = IDMConfig()
     footprint: EgoFootprint = EgoFootprint(4.87, 1.85)  # the ego box reactive agents keep their distance to
+    # perfect: the ego is put on the plan one frame later; lqr: nuPlan's two-stage controller drives it
+    ego_controller: str = "perfect"
+    lqr: LQRConfig = LQRConfig()  # the lqr controller's tracker
+    bicycle: BicycleConfig = BicycleConfig()  # and its motion model (the Pacifica by default)
+
+    def __post_init__(self) -> None:
+        if self.ego_controller not in EGO_CONTROLLERS:
+            raise InputError(f"simulation.ego_controller={self.ego_controller!r}: expected one of "
+                             f"{', '.join(EGO_CONTROLLERS)}")
 
 
 @dataclass
@@ -128,6 +142,9 @@ class Simulator:
                                   for k in ("agent_xy", "agent_yaw", "agent_velocity")})
                     for a, o in zip(live, steps.agent_offset, strict=True)]
             steps.scenes, steps.static_agents = live, False
+        tracker = LQRTracker(self.cfg.lqr, self.cfg.bicycle, self.cfg.frame_s) \
+            if self.cfg.ego_controller == "lqr" else None
+        controlled = None  # the tracker's bicycle states, from the log's at the start
         reactive = [ReactiveAgents(a, s.start, self.cfg.frame_s, self.cfg.idm) if self.cfg.reactive_agents else None
                     for a, s in zip(live, scenes, strict=True)]
         log_pose, log_valid, time_s = self._log(scenes, frames)
@@ -141,21 +158,26 @@ class Simulator:
             inputs = steps.step(at, *ego, policy.scene_inputs)
             if on_step is not None:
                 on_step()
+            current = np.column_stack([ego[0][index, at], ego[1][index, at]])
             tic = time.perf_counter()
             if t < start:
                 policy.observe(inputs, t)
                 policy_s += time.perf_counter() - tic
                 continue
             if (t - start) % self.cfg.replan_every == 0:
-                plan, planned_at = policy.plan(inputs, t), t
+                plan, planned_at, origin = policy.plan(inputs, t), t, current
                 if keep_plans:
                     plans[t] = plan
             else:
                 policy.observe(inputs, t)
             policy_s += time.perf_counter() - tic
-            current = np.column_stack([ego[0][index, at], ego[1][index, at]])
             kinematics = ego[2][index, at][:, KINEMATICS]
-            nxt, nxt_kin = _interpolate(plan, current, kinematics, (t + 1 - planned_at) * self.cfg.frame_s)
+            if tracker is None:
+                nxt, nxt_kin = _interpolate(plan, current, kinematics, (t + 1 - planned_at) * self.cfg.frame_s)
+            else:
+                if controlled is None:
+                    controlled = tracker.bicycle.initial_state(current, kinematics)
+                controlled, nxt, nxt_kin = tracker.step(controlled, plan, origin, (t - planned_at) * self.cfg.frame_s)
             moving = np.flatnonzero(t + 1 < ends)
             for b in moving:
                 if reactive[b] is not None:
