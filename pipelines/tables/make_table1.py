@@ -1,6 +1,7 @@
 """``make table1`` (``python -m pipelines.tables.make_table1``): train and evaluate every Table 1 row the platform
 has, on the dataset the paper reports it for, for seeds 0, 1, 2 at this machine's size (``size=sample_cpu``),
-then print Table 1 (``pipelines.tables.table1``).
+and evaluate the rule-based planners (``table1.PLANNERS``, nuPlan) once on the same scenes, then print Table 1
+(``pipelines.tables.table1``).
 
 Each run is a train.py process into ``<out>/<dataset>/<policy>/seed<k>/`` and an evaluate.py process into its
 ``closed_loop/`` (the scenes of the dataset's evaluation split, renders off), each logging to a file beside its
@@ -48,10 +49,14 @@ def train_command(row: table1.Row, seed: int, run_dir: Path, size: str, extra: S
             f"hydra.run.dir={run_dir}", *extra]
 
 
-def evaluate_command(row: table1.Row, run_dir: Path, num_scenes: int | None, extra: Sequence[str]) -> list[str]:
+def evaluate_command(row: table1.Row | table1.Planner, run_dir: Path, num_scenes: int | None,
+                     extra: Sequence[str]) -> list[str]:
+    """evaluate.py on the row's dataset into ``run_dir/closed_loop``: a model row's checkpoint of ``run_dir``, a
+    planner row's ``policy=``."""
     scenes = "null" if num_scenes is None else str(num_scenes)
-    return [sys.executable, "evaluate.py", f"ckpt={run_dir / 'checkpoints' / 'last.ckpt'}", f"dataset={row.dataset}",
-            f"num_scenes={scenes}",
+    ckpt = run_dir / "checkpoints" / "last.ckpt"
+    what = f"policy={row.policy}" if isinstance(row, table1.Planner) else f"ckpt={ckpt}"
+    return [sys.executable, "evaluate.py", what, f"dataset={row.dataset}", f"num_scenes={scenes}",
             f"hydra.run.dir={run_dir / 'closed_loop'}", "render.figures=0", "render.animations=0", *extra]
 
 
@@ -92,19 +97,35 @@ def run_all(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path, size: s
     return failed
 
 
+def evaluate_planners(planners: Sequence[table1.Planner], out: Path, num_scenes: int | None,
+                      eval_args: Sequence[str]) -> list[str]:
+    """Evaluate every planner not evaluated yet into ``<out>/<dataset>/<policy>/closed_loop``; returns what failed."""
+    failed = []
+    for planner in tqdm(planners, desc="table1 planners", unit="run", dynamic_ncols=True):
+        run_dir = out / planner.dataset / planner.policy
+        if (run_dir / "closed_loop" / "report.json").is_file():
+            continue
+        status = run_logged(evaluate_command(planner, run_dir, num_scenes, eval_args), run_dir / "closed_loop.log")
+        if status != 0:
+            failed.append(f"{planner.label} ({planner.dataset}): evaluate.py exited {status}, see "
+                          f"{run_dir / 'closed_loop.log'}")
+            tqdm.write(f"error: {failed[-1]}", file=sys.stderr)
+    return failed
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.tables.make_table1", description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("outputs/table1"), help="the runs' root folder")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--rows", nargs="+", default=None,
-                        help="only these policies (e.g. physvarmix bc_perturb); default: every row on the platform")
+                        help="only these policies (e.g. physvarmix bc_perturb idm); default: every row on the platform")
     parser.add_argument("--datasets", nargs="+", choices=table1.DATASETS, default=list(table1.DATASETS))
     parser.add_argument("--size", choices=SIZES, default="sample_cpu", help="sample_cpu (this machine) or paper")
     parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
     parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
     parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
     args = parser.parse_args(argv)
-    known = {row.policy for row in table1.ROWS}
+    known = {row.policy for row in table1.ROWS} | {p.policy for p in table1.PLANNERS}
     unknown = sorted(set(args.rows or ()) - known)
     if unknown:
         print(f"error: --rows: no Table 1 row {', '.join(unknown)} (rows: {', '.join(sorted(known))})",
@@ -115,8 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     absent = [f"{row.label} ({row.dataset})" for row in chosen if not row.available]
     if absent:
         print(f"not on the platform yet (skipped): {', '.join(absent)}")
+    planners = [p for p in table1.PLANNERS if p.available and p.dataset in args.datasets and (args.rows is None or
+                                                                                           p.policy in args.rows)]
     failed = run_all([row for row in chosen if row.available], args.seeds, args.out, args.size,
                      args.num_scenes or None, args.train_arg, args.eval_arg)
+    failed += evaluate_planners(planners, args.out, args.num_scenes or None, args.eval_arg)
     write_table(1, args.out, args.out)
     if failed:
         print(f"error: {len(failed)} run(s) failed: " + "; ".join(failed), file=sys.stderr)

@@ -5,7 +5,10 @@ A run is a training run of one Table 1 row on one dataset and seed, evaluated cl
 ``report.json`` names the policy (from the checkpoint), the dataset and the training seed. Rows come out in the
 paper's order (its Lyft block, then its nuPlan block) with mean +/- std over the seeds of each row and the
 interval over the scenes of all its runs pooled, followed by each dataset's reference policies (constant velocity
-and log replay, from the same reports: same scenes; their rows from the first report, the scenes are the same). Each
+and log replay, from the same reports: same scenes; their rows from the first report, the scenes are the same), and
+on nuPlan the rule-based planners (``PLANNERS``: the devkit's IDM planner, PDM-Closed), evaluated once on the same
+scenes (they are deterministic and untrained). Beside the paper's four columns, nuPlan's closed-loop score (CLS-NR,
+``cls_nr``: mean over seeds, and the bootstrap interval of the pooled scenes' scores); "--" on Lyft. Each
 row has three parameter counts: Table 1's, ours at the paper size (the model built from the row's paper-size
 config) and the evaluated checkpoint's (the CPU size that ran), and the training steps of its runs (from each
 run's resolved config), so a row trained shorter says so. A row that is not on the platform yet or has no
@@ -14,13 +17,19 @@ finished run is printed as such, never dropped.
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
+from pipelines.closed_loop.report import NUPLAN_SCORE, distinct_seed_rows
 from pipelines.config import CONF_DIR
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
+from pipelines.statistics import bootstrap_interval
 from pipelines.tables.cells import METRICS, caption, cell, latex_text, metric_cells, reports, scene_cells, scene_rows
 from pipelines.tables.verdicts import verdict, verdict_text
 
@@ -67,6 +76,44 @@ ROWS = (
 )
 DATASETS = ("lyft", "nuplan")
 REFERENCES = (("constant_velocity", "Constant velocity"), ("log_replay", "Log replay"))
+SCORES = (("cls_nr", "CLS-NR"),)  # nuPlan's closed-loop score (report.json key, column title), Table 1 only
+SCORE_CAPTION = ("CLS-NR: nuPlan's closed-loop score with log-replayed agents (higher is better; nuPlan rows only), "
+                 "mean ± std over training seeds; in brackets the mean of the pooled scenes' scores and its "
+                 "bootstrap 95 % interval.")
+
+
+@dataclass(frozen=True)
+class Planner:
+    """A rule-based planner row: evaluate.py's ``policy=<policy>``, no checkpoint, on nuPlan."""
+
+    policy: str
+    label: str
+    module: str  # the module that implements it: the row is on the platform when it exists
+    dataset: str = "nuplan"
+
+    @property
+    def available(self) -> bool:
+        return importlib.util.find_spec(self.module) is not None
+
+
+PLANNERS = (Planner("idm", "IDM planner", "pipelines.closed_loop.idm_planner"),
+            Planner("pdm_closed", "PDM-Closed", "pipelines.closed_loop.pdm_closed"))
+
+
+def score_cells(runs: Sequence[dict], runs_rows: Sequence[pd.DataFrame | None]) -> dict:
+    """``SCORES``' cells: (mean, population std) over the runs that carry the score, and over the pooled scenes
+    (their per-scene ``nuplan_score``) (None, scenes, mean, bootstrap 95 % interval); None where absent."""
+    out = {}
+    for key, _ in SCORES:
+        values = [r[key] for r in runs if r.get(key) is not None]
+        out[key] = (float(np.mean(values)), float(np.std(values))) if values and len(values) == len(runs) else None
+        pooled = None
+        if runs_rows and all(rows is not None and NUPLAN_SCORE in rows for rows in runs_rows):
+            scores = pd.concat([distinct_seed_rows(rows)[NUPLAN_SCORE] for rows in runs_rows]).dropna().to_numpy(float)
+            if len(scores):
+                pooled = (None, len(scores), float(scores.mean()), bootstrap_interval(scores))
+        out[f"{key}_scenes"] = pooled
+    return out
 
 
 @cache
@@ -90,9 +137,13 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
     kind (``model`` / ``reference``), status, runs, seeds, steps, the three parameter counts, cells (metric ->
     (mean, std) or None), scenes (metric -> counts and interval over the pooled scenes, or None)."""
     grouped: dict[tuple[str, str], list[dict]] = {}
+    planned: dict[tuple[str, str], list[dict]] = {}
+    planners = {p.policy for p in PLANNERS}
     for report in reports(runs_dir):  # a checkpoint scored on another dataset than its own is no Table 1 run
         if report.get("train_run") is not None and report.get("train_dataset") in (None, report["dataset"]):
             grouped.setdefault((report["policy"], report["dataset"]), []).append(report)
+        elif report.get("train_run") is None and report["policy"] in planners:
+            planned.setdefault((report["policy"], report["dataset"]), []).append(report)
     out = []
     for dataset in DATASETS:
         for row in (r for r in rows if r.dataset == dataset):
@@ -106,8 +157,10 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
                         else None,
                         "run_params": sorted({r["num_params"] for r in runs}), "cells": metric_cells(runs),
                         "scenes": scene_cells([scene_rows(r) for r in runs]),
+                        "scores": score_cells(runs, [scene_rows(r) for r in runs]),
                         "runs_rows": [scene_rows(r) for r in runs],
                         "constant_velocity_rows": [scene_rows(r, "constant_velocity") for r in runs]})
+        out += [planner_row(p, planned.get((p.policy, dataset), [])) for p in PLANNERS if p.dataset == dataset]
         scored = [r for (_, d), reports_ in grouped.items() if d == dataset for r in reports_]
         for key, label in REFERENCES:
             sources = [r for r in scored if key in r.get("references", {})][:1]  # every report: the same scenes
@@ -116,16 +169,28 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
                         "no finished run", "runs": len(refs), "seeds": [], "steps": [], "table1_params": "",
                         "paper_params": None,
                         "run_params": [], "cells": metric_cells(refs),
-                        "scenes": scene_cells([scene_rows(r, key) for r in sources])})
+                        "scenes": scene_cells([scene_rows(r, key) for r in sources]),
+                        "scores": score_cells(refs, [scene_rows(r, key) for r in sources])})
     add_verdicts(out)
     return out
+
+
+def planner_row(planner: Planner, runs: list[dict]) -> dict:
+    """A planner's row from its evaluations (one expected: it is deterministic), with the per-scene rows its paired
+    verdicts need."""
+    status = "" if runs else ("no finished run" if planner.available else "not on the platform yet")
+    rows = [scene_rows(r) for r in runs]
+    return {"label": planner.label, "dataset": planner.dataset, "kind": "planner", "status": status,
+            "runs": len(runs), "seeds": [], "steps": [], "table1_params": "", "paper_params": None, "run_params": [],
+            "cells": metric_cells(runs), "scenes": scene_cells(rows), "scores": score_cells(runs, rows),
+            "runs_rows": rows, "constant_velocity_rows": [scene_rows(r, "constant_velocity") for r in runs]}
 
 
 def add_verdicts(rows: list[dict]) -> None:
     """Each model row's paired verdicts (``pipelines.tables.verdicts``) against constant velocity, evaluated beside
     each of its runs on the same scenes, and against PhysVarMix's row of its dataset; the per-scene rows they were
     computed from are dropped from the row afterwards."""
-    models = [r for r in rows if r["kind"] == "model"]
+    models = [r for r in rows if r["kind"] in ("model", "planner")]
     physvarmix = {r["dataset"]: r for r in models if r["label"] == "PhysVarMix"}
     for r in models:
         against = {"constant velocity": r["constant_velocity_rows"]}
@@ -138,7 +203,8 @@ def add_verdicts(rows: list[dict]) -> None:
 
 def verdict_lines(rows: list[dict]) -> list[str]:
     """Markdown: each model row's verdicts, one line per row and reference (paired over scenes, p < 0.05)."""
-    judged = [(r, name, v) for r in rows if r["kind"] == "model" and r["runs"] for name, v in r["verdicts"].items()]
+    judged = [(r, name, v) for r in rows if r["kind"] in ("model", "planner") and r["runs"]
+              for name, v in r["verdicts"].items()]
     if not judged:
         return []
     lines = ["", "Paired verdicts (lower is better; each scene averaged over the row's seeds, then a sign test for "
@@ -164,28 +230,34 @@ def _steps(row: dict) -> str:
     return "/".join(map(str, row["steps"]))
 
 
+def row_cells(row: dict, latex: bool) -> list[str]:
+    """The row's cells: the paper's four columns, then ``SCORES``."""
+    return ([cell(row["cells"][m], latex=latex, scenes=row["scenes"][m]) for m, _ in METRICS]
+            + [cell(row["scores"][k], latex=latex, scenes=row["scores"][f"{k}_scenes"]) for k, _ in SCORES])
+
+
 def markdown(rows: list[dict]) -> str:
     head = ("| Model | Dataset | #Params (Table 1) | #Params (ours, paper size) | #Params (run) | "
-            + " | ".join(name for _, name in METRICS) + " | seeds | steps |")
-    lines = [head, "|" + "---|" * (len(METRICS) + 7)]
+            + " | ".join(name for _, name in METRICS + SCORES) + " | seeds | steps |")
+    lines = [head, "|" + "---|" * (len(METRICS) + len(SCORES) + 7)]
     for r in rows:
-        cells = " | ".join(cell(r["cells"][m], latex=False, scenes=r["scenes"][m]) for m, _ in METRICS)
+        cells = " | ".join(row_cells(r, latex=False))
         seeds = ",".join(map(str, r["seeds"])) or r["status"] or "--"
         lines.append(f"| {r['label']} | {r['dataset']} | {r['table1_params']} | {_millions(r['paper_params'])} | "
                      f"{_run_params(r)} | {cells} | {seeds} | {_steps(r)} |")
-    return "\n".join(lines + caption(rows, latex=False) + verdict_lines(rows)) + "\n"
+    return "\n".join(lines + caption(rows, latex=False) + [SCORE_CAPTION] + verdict_lines(rows)) + "\n"
 
 
 def latex(rows: list[dict]) -> str:
-    lines = [*caption(rows, latex=True), r"\begin{tabular}{@{}lccccc|cccc@{}}", r"\toprule",
+    lines = [*caption(rows, latex=True), r"\begin{tabular}{@{}lccccc|ccccc@{}}", r"\toprule",
              r"Model & Dataset & \#Params (Table 1) & \#Params (ours) & \#Params (run) & Steps & "
-             + " & ".join(latex_text(name) for _, name in METRICS) + r" \\", r"\midrule"]
+             + " & ".join(latex_text(name) for _, name in METRICS + SCORES) + r" \\", r"\midrule"]
     previous = None
     for r in rows:
         if previous is not None and r["dataset"] != previous:
             lines.append(r"\midrule")
         previous = r["dataset"]
-        cells = " & ".join(cell(r["cells"][m], latex=True, scenes=r["scenes"][m]) for m, _ in METRICS)
+        cells = " & ".join(row_cells(r, latex=True))
         lines.append(f"{latex_text(r['label'])} & {r['dataset']} & {r['table1_params']} & "
                      f"{_millions(r['paper_params'])} & {_run_params(r)} & {_steps(r)} & {cells} " + r"\\")
     lines += [r"\bottomrule", r"\end{tabular}"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 from scipy.stats import binomtest
@@ -52,8 +53,8 @@ def test_rows_in_the_papers_order_with_mean_std_and_references(tmp_path):
     physvarmix_lyft = rows[6]
     assert physvarmix_lyft["runs"] == 0 and physvarmix_lyft["status"] == "no finished run"
     md = table1.markdown(rows)
-    assert ("| BC-perturb | lyft | 1.8M |  | 0.10M | 20.00 ± 8.16 | 10.00 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 2.16 | 0,1,2 | "
-            "1000 |") in md
+    assert ("| BC-perturb | lyft | 1.8M |  | 0.10M | 20.00 ± 8.16 | 10.00 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 2.16 | -- | "
+            "0,1,2 | 1000 |") in md  # CLS-NR: no nuPlan score on Lyft
     tex = table1.latex(rows)
     assert r"20.00\,$\pm$\,8.16" in tex and r"\#Params" in tex and tex.count(r"\midrule") == 2
 
@@ -158,3 +159,52 @@ def test_verdicts_pair_each_scene_averaged_over_seeds(tmp_path):
     md = table1.markdown(rows)
     assert "| BC-perturb | lyft | constant velocity | 10 | better (p 0.008) |" in md
     assert "| BC-perturb | lyft | PhysVarMix | 10 | not separated (p 0.250) |" in md
+
+
+def test_planner_rows_and_the_cls_nr_column(tmp_path):
+    """The IDM planner's evaluation (no training run) is a nuPlan row with its paired verdicts; CLS-NR is the mean
+    over seeds of report.json's ``cls_nr`` with the bootstrap interval of the pooled per-scene ``nuplan_score``."""
+    cv = {"constant_velocity": ([1] * 8 + [0] * 2, [20.0] * 10), "log_replay": ([0] * 10, [0.0] * 10)}
+    scores = [0.5 + 0.05 * i for i in range(10)]
+    for seed, cls in enumerate((0.6, 0.8)):
+        report(tmp_path, "physvarmix", "nuplan", seed, 20.0, 2.0)
+        folder = tmp_path / "nuplan" / "physvarmix" / f"seed{seed}" / "closed_loop"
+        per_scene(folder, [0] * 10, [2.0] * 10, cv)
+        rows = pd.read_csv(folder / "per_scene.csv").assign(nuplan_score=scores)
+        rows.to_csv(folder / "per_scene.csv", index=False)
+        data = json.loads((folder / "report.json").read_text())
+        (folder / "report.json").write_text(json.dumps({**data, "cls_nr": cls}))
+    planner = tmp_path / "nuplan" / "idm" / "closed_loop"
+    planner.mkdir(parents=True)
+    (planner / "report.json").write_text(json.dumps({
+        "mode": "closed_loop", "policy": "idm", "dataset": "nuplan", "num_params": 0, "cls_nr": 0.9,
+        "collision_pct": 0.0, "offroad_pct": 0.0, "discomfort_pct": 0.0, "l2_m": 5.0,
+        "references": {"constant_velocity": {"collision_pct": 80.0, "offroad_pct": 50.0, "discomfort_pct": 0.0,
+                                             "l2_m": 20.0}}}))
+    per_scene(planner, [0] * 10, [5.0] * 10, cv)
+    rows = table1.summarise(tmp_path, count_params=False)
+    idm = next(r for r in rows if r["label"] == "IDM planner")
+    physvarmix = next(r for r in rows if r["label"] == "PhysVarMix" and r["dataset"] == "nuplan")
+    assert idm["kind"] == "planner" and idm["runs"] == 1 and idm["dataset"] == "nuplan"
+    # the planner fails none of the 8 scenes constant velocity fails: sign test 2 * 0.5^8
+    assert idm["verdicts"]["constant velocity"]["collision_pct"] == ("better", pytest.approx(2 * 0.5 ** 8), 10)
+    assert physvarmix["scores"]["cls_nr"] == pytest.approx((0.7, 0.1))  # population std of (0.6, 0.8)
+    _, n, mean, (lo, hi) = physvarmix["scores"]["cls_nr_scenes"]
+    assert n == 20 and mean == pytest.approx(np.mean(scores)) and lo < mean < hi
+    assert next(r for r in rows if r["label"] == "PDM-Closed")["runs"] == 0
+    md = table1.markdown(rows)
+    assert "| IDM planner | nuplan |" in md and "| 0.90 ± 0.00 |" in md and "CLS-NR" in md
+
+
+def test_make_table1_evaluates_a_planner_once_and_resumes(shards, tmp_path):
+    argv = ["--out", str(tmp_path), "--rows", "idm", "--datasets", "nuplan", "--num-scenes", "1",
+            f"--eval-arg=paths.shards_dir={shards}", "--eval-arg=wandb.enabled=false", "--eval-arg=logs=null",
+            f"--eval-arg=dataset.maps_root={shards.parent / 'sample' / 'nuplan' / 'maps'}",
+            "--eval-arg=simulation.horizon_s=1.0"]  # the small sample's one log is in no log split
+    assert make_table1(argv) == 0
+    run = tmp_path / "nuplan" / "idm"
+    result = json.loads((run / "closed_loop" / "report.json").read_text())
+    assert result["policy"] == "idm" and result["num_scenes"] == 1 and "cls_nr" in result
+    assert "| IDM planner | nuplan |" in (tmp_path / "table1.md").read_text()
+    log = (run / "closed_loop.log").read_text()
+    assert make_table1(argv) == 0 and (run / "closed_loop.log").read_text() == log  # kept, not evaluated again
