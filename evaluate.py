@@ -31,8 +31,10 @@ from modules.lightning_module import load_checkpoint
 from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.idm_agents import IDMAgentsConfig
 from pipelines.closed_loop.idm_planner import IDMPlannerPolicy
 from pipelines.closed_loop.nuplan_score import NuplanScorer, fallback_warnings, merge_fallbacks, require_polygons
+from pipelines.closed_loop.pdm_closed import PDMClosedPolicy
 from pipelines.closed_loop.policies import MODEL_POLICIES, ConstantVelocityPolicy, LogReplayPolicy
 from pipelines.closed_loop.policy import Policy
 from pipelines.closed_loop.reactive import IDMConfig
@@ -53,7 +55,7 @@ from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 
 MODES = ("closed_loop", "open_loop")
 REFERENCES = ("constant_velocity", "log_replay")  # driven on the same scenes and seeds beside every model
-PLANNERS = ("idm",)  # rule-based planners evaluated like a model, without a checkpoint (closed loop only)
+PLANNERS = ("idm", "pdm_closed")  # rule-based planners evaluated like a model, without a checkpoint (closed loop only)
 # A trained model (its checkpoint says which: physvarmix, bc_perturb, ...), a reference policy or a planner.
 POLICIES = (*MODEL_POLICIES, *REFERENCES, *PLANNERS)
 
@@ -103,15 +105,18 @@ def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
 
 
 def make_policy(name: str, model, fabric: Fabric, step_s: float, frame_s: float, maps: dict | None = None,
-                footprint: EgoFootprint | None = None) -> Policy:
-    """The closed-loop policy of that name (a trained model's drives ``model`` under the fabric's autocast; the IDM
-    planner follows the lanes of ``maps``, the shards' maps, with the ego's ``footprint``)."""
+                simulation: SimulationConfig | None = None) -> Policy:
+    """The closed-loop policy of that name (a trained model's drives ``model`` under the fabric's autocast; the
+    planners follow the lanes of ``maps``, the shards' maps, with the ego footprint of ``simulation``, the
+    simulator's config, whose LQR tracker and bicycle PDM-Closed also simulates its proposals with)."""
     if name == "log_replay":
         return LogReplayPolicy(frame_s)
     if name == "constant_velocity":
         return ConstantVelocityPolicy(step_s)
     if name == "idm":
-        return IDMPlannerPolicy(maps, footprint)
+        return IDMPlannerPolicy(maps, simulation.footprint)
+    if name == "pdm_closed":
+        return PDMClosedPolicy(maps, simulation.footprint, lqr=simulation.lqr, bicycle=simulation.bicycle)
     return MODEL_POLICIES[name](model, step_s, fabric.device, fabric.autocast)
 
 
@@ -223,13 +228,16 @@ def simulation_scenes(cfg: DictConfig, fc, frame_s: float, split_dir: Path, logs
     return load_scenes(split_dir, fc.lane_points, fc.crosswalk_points, history, horizon, cfg.num_scenes, logs)
 
 
-def make_simulator(sim_cfg: DictConfig, fc, frame_s: float) -> tuple[Simulator, EgoFootprint]:
-    """The log-replay simulator of a simulation config, and the ego footprint it uses."""
+def make_simulator(sim_cfg: DictConfig, fc, frame_s: float,
+                   maps: dict | None = None) -> tuple[Simulator, EgoFootprint]:
+    """The log-replay simulator of a simulation config, and the ego footprint it uses; ``maps``, the shards' maps,
+    are what lane-graph agents (``reactive_model: lane_graph``) drive on."""
     footprint = EgoFootprint(**sim_cfg.footprint)
     simulation = SimulationConfig(frame_s, sim_cfg.replan_every, sim_cfg.reactive_agents, IDMConfig(**sim_cfg.idm),
                                   footprint, sim_cfg.ego_controller, LQRConfig(**sim_cfg.lqr),
-                                  BicycleConfig(**sim_cfg.bicycle))
-    return Simulator(fc, simulation), footprint
+                                  BicycleConfig(**sim_cfg.bicycle), sim_cfg.reactive_model,
+                                  IDMAgentsConfig(**sim_cfg.idm_agents))
+    return Simulator(fc, simulation, maps), footprint
 
 
 def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: dict, split_dir: Path,
@@ -245,11 +253,13 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     drivable = None
     if sim_cfg.offroad == "drivable":
         drivable = {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in {s.map_id for s in mine}}
-    simulator, footprint = make_simulator(sim_cfg, fc, frame_s)
+    lane_graph = sim_cfg.reactive_agents and sim_cfg.reactive_model == "lane_graph"
+    maps = load_maps(split_dir.parent, fc.lane_points, fc.crosswalk_points) \
+        if meta["policy"] in PLANNERS or lane_graph else None
+    simulator, footprint = make_simulator(sim_cfg, fc, frame_s, maps)
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
     nuplan = nuplan_scorer(cfg, fc, footprint, split_dir, mine, drivable) if sim_cfg.get("nuplan_score") else None
-    maps = load_maps(split_dir.parent, fc.lane_points, fc.crosswalk_points) if meta["policy"] in PLANNERS else None
-    policy = make_policy(meta["policy"], model, fabric, step_s, frame_s, maps, footprint)
+    policy = make_policy(meta["policy"], model, fabric, step_s, frame_s, maps, simulator.cfg)
     meta = {**meta, "deterministic": policy.deterministic, "simulated_seeds": simulated_seeds(cfg, policy)}
     run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0, nuplan=nuplan)
     reference_runs = {name: _simulate(cfg, simulator, make_policy(name, None, fabric, step_s, frame_s), mine,
@@ -273,7 +283,8 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
         # every rank's nuPlan-score fallbacks, one line each in report.json's and report.md's warnings
         meta["warnings"] = [*meta["warnings"], *fallback_warnings(merge_fallbacks(fallbacks), len(scenes))]
         meta = {**meta, "num_scenes": len(scenes), "offroad": sim_cfg.offroad,
-                "reactive_agents": sim_cfg.reactive_agents, "ego_controller": sim_cfg.ego_controller,
+                "reactive_agents": sim_cfg.reactive_agents, "reactive_model": sim_cfg.reactive_model,
+                "ego_controller": sim_cfg.ego_controller,
                 "scene_steps_per_s": run.scene_steps / max(run.wall_s, 1e-9),
                 "simulator_share": 1.0 - run.policy_s / max(run.wall_s, 1e-9), "per_seed": run.per_seed}
         per_scene = pd.DataFrame([r for part in gathered for r in part]).sort_values(["seed", "scene_id"])

@@ -1,6 +1,6 @@
 # python evaluate.py ckpt=PATH [mode=closed_loop|open_loop] [dataset=lyft|nuplan] [eval_split=val|benchmark]
 #                    [split=...] [num_scenes=N]
-#                    [seeds=[0,1,2]] [policy=log_replay|constant_velocity|idm] [trainer=cpu|ddp_cpu|gpu|ddp_4gpu]
+#                    [seeds=[0,1,2]] [policy=log_replay|constant_velocity|idm|pdm_closed] [trainer=cpu|ddp_cpu|gpu|ddp_4gpu]
 defaults:
   - dataset: lyft
   - features: default
@@ -18,7 +18,9 @@ ckpt: null                   # a checkpoint of train.py: PhysVarMix's or a basel
 policy: null                 # null: the checkpoint's model (physvarmix, bc_perturb, ccil, vector_chauffeur, urban_driver;
                              # naming it checks the checkpoint holds that model) | log_replay (the oracle) | constant_velocity (a baseline)
                              # | idm (the nuPlan devkit's IDM planner: the route's lane centreline at an IDM speed, no ckpt;
-                             # pipelines/closed_loop/idm_planner.py)
+                             # pipelines/closed_loop/idm_planner.py) | pdm_closed (PDM-Closed, Dauner et al. 2023: 15 IDM
+                             # proposals along the centreline and its +-1 m parallels, simulated with simulation.lqr /
+                             # bicycle and scored CLS-like, no ckpt; pipelines/closed_loop/pdm_closed.py)
 num_scenes: null             # the first N scenes by id (null: all)
 seeds: [0]                   # the policy's sampling seeds; the report gives mean ± std over them
 batch_scenes: 16             # scenes simulated together

@@ -2,7 +2,10 @@
 history_s: 0.0            # the simulation starts at the scene's first frame (the log's pose)
 horizon_s: null           # simulate to the scene's end (~25 s)
 replan_every: 1           # frames between plans: 1 = replan at 10 Hz, executing the plan's first 0.1 s
-reactive_agents: false    # true: logged vehicles follow their paths with IDM, never ahead of the log
+reactive_agents: false    # true: vehicles are driven by IDM (reactive_model says how)
+reactive_model: logged_path  # logged_path: along their logged paths, never ahead of the log (reactive.py);
+                          # lane_graph: nuPlan's CLS-R agents along the lane graph (idm_agents.py; report key cls_r;
+                          # needs lane polygons, which Lyft lacks)
 ego_controller: perfect   # perfect: the ego is put on the plan one frame later; lqr: nuPlan's two-stage controller
                           # (LQR tracker + kinematic bicycle, pipelines/closed_loop/tracker.py) drives it
 lqr:                      # pipelines.closed_loop.tracker.LQRConfig: the devkit's tracker/lqr_tracker.yaml
@@ -33,6 +36,15 @@ idm:                      # pipelines.closed_loop.reactive.IDMConfig (the devkit
   lookahead_m: 60.0
   corridor_m: 0.5
   min_travel_m: 1.0
+idm_agents:               # pipelines.closed_loop.idm_agents.IDMAgentsConfig: the devkit's idm_agents_observation.yaml
+  target_velocity: 10.0   # m/s where the lane has no speed limit
+  min_gap_to_lead_agent: 1.0  # m
+  headway_time: 1.5       # s
+  accel_max: 1.0          # m/s^2
+  decel_max: 2.0          # m/s^2
+  minimum_path_length: 20.0   # m of route kept ahead
+  radius: 100.0           # m from the ego beyond which an agent is removed
+  max_route_len: 5        # IDMAgent's default: edges remembered (red connectors looked for)
 footprint: ${footprint}   # conf/footprint/lyft.yaml
 nuplan_score: false       # nuPlan's closed-loop score: needs nuPlan's lane polygons, speed limits, roadblocks (Lyft has none)
 offroad: lateral          # the paper's (after UrbanDriver): lateral deviation from the logged path

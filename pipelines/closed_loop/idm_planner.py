@@ -33,14 +33,16 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import shapely
 
 from modules.geometry import to_world
-from modules.metrics.nuplan.trace import ShapelyMap, box_polygons
+from modules.metrics.nuplan.trace import box_polygons
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.lane_route import FALLBACKS, lane_path, planner_map
+from pipelines.closed_loop.lane_map import RED, LaneMap
+from pipelines.closed_loop.lane_route import FALLBACKS, lane_path
 from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.errors import InputError
@@ -48,7 +50,6 @@ from pipelines.scene import MapArrays
 
 log = logging.getLogger(__name__)
 
-RED = 2  # SceneArrays.light_onehot's columns: green, yellow, red, unknown (pipelines/features.py index_scene)
 ACCELERATION_EXPONENT = 4  # IDMPolicy.idm_model's (observation/idm/idm_policy.py)
 
 
@@ -67,48 +68,25 @@ class IDMPlannerConfig:
     occupancy_map_radius: float = 40.0  # m, objects considered around the ego's centre
 
 
+class IDMParameters(Protocol):
+    """What the IDM formula reads of a config: the planner's (``IDMPlannerConfig``) or the lane-graph agents'
+    (pipelines/closed_loop/idm_agents.py ``IDMAgentsConfig``)."""
+
+    min_gap_to_lead_agent: float
+    headway_time: float
+    accel_max: float
+    decel_max: float
+
+
 def idm_model_acceleration(v: np.ndarray, v_lead: np.ndarray, gap: np.ndarray, target: np.ndarray,
-                           cfg: IDMPlannerConfig) -> np.ndarray:
-    """``IDMPolicy.idm_model``'s dv/dt: a_max (1 - (v / v0)^4 - (s* / s)^2), s* = s0 + v T + v (v - v_lead) /
-    (2 sqrt(a_max b)), s = max(gap, s0); ``gap`` = the leader's progress ahead less its rear length."""
+                           cfg: IDMParameters, exponent: float = ACCELERATION_EXPONENT) -> np.ndarray:
+    """``IDMPolicy.idm_model``'s dv/dt: a_max (1 - (v / v0)^delta - (s* / s)^2), s* = s0 + v T + v (v - v_lead) /
+    (2 sqrt(a_max b)), s = max(gap, s0); ``gap`` = the leader's progress ahead less its rear length. The devkit's
+    delta is 4; PDM-Closed's ``BatchIDMPolicy.propagate`` uses 10."""
     s_star = (cfg.min_gap_to_lead_agent + v * cfg.headway_time
               + v * (v - v_lead) / (2 * np.sqrt(cfg.accel_max * cfg.decel_max)))
     s_alpha = np.maximum(gap, cfg.min_gap_to_lead_agent)
-    return cfg.accel_max * (1 - (v / target) ** ACCELERATION_EXPONENT - (s_star / s_alpha) ** 2)
-
-
-@dataclass
-class _PlannerMap:
-    """A map as the planner reads it: the ``ShapelyMap`` and each lane row's id and geometry key, which find the
-    map lanes of a scene's nearby lanes."""
-
-    map_api: ShapelyMap
-    ids: list[str]
-    rows: dict[bytes, list[int]]
-
-    @classmethod
-    def build(cls, arrays: MapArrays, map_id: str) -> _PlannerMap:
-        ids = [""] * len(arrays.lane_index)
-        for lane_id, row in arrays.lane_index.items():
-            ids[row] = lane_id
-        rows: dict[bytes, list[int]] = {}
-        for row, geometry in enumerate(arrays.lane_geometry):
-            rows.setdefault(geometry.tobytes(), []).append(row)
-        return cls(planner_map(arrays, map_id), ids, rows)
-
-    def scene_lane_ids(self, scene: EvalScene) -> np.ndarray:
-        """The map id of each of the scene's nearby lanes (``SceneArrays.lanes``, ``light_onehot``'s columns):
-        ``index_scene`` keeps map rows in map order, so each is the first row after the previous one with its
-        geometry."""
-        out, previous = [], -1
-        for lane in scene.arrays.lanes:
-            row = next((r for r in self.rows.get(lane.tobytes(), ()) if r > previous), None)
-            if row is None:
-                raise InputError(f"scene {scene.scene_id}: its lanes are not those of map {scene.map_id} (shards "
-                                 "converted with other lane_points?)")
-            out.append(self.ids[row])
-            previous = row
-        return np.array(out, object)
+    return cfg.accel_max * (1 - (v / target) ** exponent - (s_star / s_alpha) ** 2)
 
 
 class IDMPlannerPolicy:
@@ -121,14 +99,14 @@ class IDMPlannerPolicy:
     def __init__(self, maps: Mapping[str, MapArrays], footprint: EgoFootprint,
                  cfg: IDMPlannerConfig = IDMPlannerConfig()) -> None:
         self.arrays, self.footprint, self.cfg = maps, footprint, cfg
-        self.maps: dict[str, _PlannerMap] = {}
+        self.maps: dict[str, LaneMap] = {}
         self.fallbacks: dict[str, list[str]] = {}  # kind (lane_route.FALLBACKS) -> the scenes that took it
 
-    def _map(self, map_id: str) -> _PlannerMap:
+    def _map(self, map_id: str) -> LaneMap:
         if map_id not in self.maps:
             if map_id not in self.arrays:
                 raise InputError(f"map {map_id} is not in the shards' maps ({', '.join(sorted(self.arrays))})")
-            self.maps[map_id] = _PlannerMap.build(self.arrays[map_id], map_id)
+            self.maps[map_id] = LaneMap.build(self.arrays[map_id], map_id)
         return self.maps[map_id]
 
     def _centres(self, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -280,19 +258,25 @@ class IDMPlannerPolicy:
 
     def _plan(self, centres: np.ndarray, speeds: np.ndarray, yaw: np.ndarray, v: np.ndarray,
               yaw_rate: np.ndarray) -> Plan:
-        """The samples' centre poses [B, S, 3] and speeds [B, S] as a world Plan of the dataset's poses with
-        kinematics (world velocity and acceleration along the heading, yaw rate and acceleration), differences
-        from the current speed ``v``, yaw and yaw rate."""
-        dt = self.cfg.planned_trajectory_sample_interval
+        """The samples' centre poses [B, S, 3] and speeds [B, S] as a world Plan of the dataset's poses."""
         heading = centres[..., 2]
         poses = centres.copy()
         poses[..., :2] = centres[..., :2] - self.footprint.centre_offset * np.stack([np.cos(heading),
                                                                                      np.sin(heading)], axis=-1)
-        unwrapped = yaw[:, None] + np.unwrap(np.concatenate([yaw[:, None], heading], axis=1) - yaw[:, None], axis=1)
-        rate = np.diff(unwrapped, axis=1) / dt
-        accel = np.diff(np.concatenate([v[:, None], speeds], axis=1), axis=1) / dt
-        direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-        kinematics = np.concatenate([speeds[..., None] * direction, accel[..., None] * direction, rate[..., None],
-                                     np.diff(np.concatenate([yaw_rate[:, None], rate], axis=1), axis=1)[..., None]
-                                     / dt], axis=-1)
-        return Plan(dt * np.arange(1, speeds.shape[1] + 1), poses, kinematics=kinematics)
+        return speed_plan(poses, speeds, yaw, v, yaw_rate, self.cfg.planned_trajectory_sample_interval)
+
+
+def speed_plan(poses: np.ndarray, speeds: np.ndarray, yaw: np.ndarray, v: np.ndarray, yaw_rate: np.ndarray,
+               dt: float) -> Plan:
+    """Poses [B, S, 3] ``dt`` apart with speeds [B, S] along their headings as a Plan with kinematics (world velocity
+    and acceleration along the heading, yaw rate and acceleration), differences from the current speed ``v``, yaw
+    and yaw rate [B] (the IDM and PDM-Closed planners' plans)."""
+    heading = poses[..., 2]
+    unwrapped = yaw[:, None] + np.unwrap(np.concatenate([yaw[:, None], heading], axis=1) - yaw[:, None], axis=1)
+    rate = np.diff(unwrapped, axis=1) / dt
+    accel = np.diff(np.concatenate([v[:, None], speeds], axis=1), axis=1) / dt
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    kinematics = np.concatenate([speeds[..., None] * direction, accel[..., None] * direction, rate[..., None],
+                                 np.diff(np.concatenate([yaw_rate[:, None], rate], axis=1), axis=1)[..., None]
+                                 / dt], axis=-1)
+    return Plan(dt * np.arange(1, speeds.shape[1] + 1), poses, kinematics=kinematics)

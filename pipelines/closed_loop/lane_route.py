@@ -163,15 +163,21 @@ def lane_path(map_api: ShapelyMap, roadblock_ids: Sequence[str], ego_box: np.nda
     limits = [map_api.speed_limit(e) for e in edges]
     if not limits[0]:
         fallbacks.append("no_speed_limit")
-    pieces = [np.asarray(map_api.baseline(e).coords)[:, :2] for e in edges]
-    xy = np.concatenate(pieces)
-    speed = np.concatenate([np.full(len(p), limit or fallback_speed) for p, limit in zip(pieces, limits, strict=True)])
-    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    keep = np.concatenate([[True], ~np.isclose(step, 0.0)])
-    xy, speed = xy[keep], speed[keep]
+    xy, arc, heading, piece = join_centrelines([np.asarray(map_api.baseline(e).coords)[:, :2] for e in edges])
     if len(xy) < 2:
         raise InputError(f"the IDM planner's route {', '.join(edges)} has no length (its centrelines are one point)")
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    tangent = np.gradient(xy, axis=0)
-    heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
+    speed = np.array([limit or fallback_speed for limit in limits])[piece]
     return LanePath(tuple(edges), xy, arc, heading, speed, candidates, tuple(fallbacks))
+
+
+def join_centrelines(pieces: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Polylines [n_i, 2] laid end to end as one path (``_initialize_ego_path``; the IDM agents' paths too), a point
+    coinciding with the one before it dropped: points [n, 2], arc length [n] from 0, heading [n] (unwrapped, from
+    central differences) and the index of each point's polyline [n]."""
+    xy = np.concatenate(pieces)
+    piece = np.repeat(np.arange(len(pieces)), [len(p) for p in pieces])
+    keep = np.concatenate([[True], ~np.isclose(np.linalg.norm(np.diff(xy, axis=0), axis=1), 0.0)])
+    xy, piece = xy[keep], piece[keep]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    tangent = np.gradient(xy, axis=0) if len(xy) > 1 else np.array([[1.0, 0.0]])
+    return xy, arc, np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0])), piece

@@ -38,7 +38,8 @@ class Policy(Protocol):
     scene_inputs: bool
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
-        """Start a batch of scenes; ``seed`` seeds any sampling."""
+        """Start a batch of scenes (their live arrays: the other agents as the simulation moves them, the ego as
+        logged until the simulation writes it); ``seed`` seeds any sampling."""
         ...
 
     def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:

@@ -2,8 +2,9 @@
 reference policies' on the same scenes and seeds), report.md (rows in Table 1's columns, the model's beside the
 references, the secondary metrics, figures), per_scene.csv, per_scene_references.csv, and the rollouts as a
 Parquet table. Open-loop reports have the open-loop columns instead. Where per_scene.csv has nuPlan's score
-(``nuplan_score``, ``pipelines.closed_loop.nuplan_score``), the report gains ``cls_nr`` (``cls_path_idm`` with
-reactive agents) and the mean of every sub-metric (``nuplan_summary``)."""
+(``nuplan_score``, ``pipelines.closed_loop.nuplan_score``), the report gains ``cls_nr`` (``cls_r`` with lane-graph
+IDM agents, ``cls_path_idm`` with IDM agents on their logged paths) and the mean of every sub-metric
+(``nuplan_summary``)."""
 
 from __future__ import annotations
 
@@ -53,11 +54,17 @@ NUPLAN_SUB_METRICS = (
 )
 
 
-def cls_key(reactive_agents: bool) -> str:
-    """The report key of nuPlan's score: ``cls_nr`` with log-replayed agents (the devkit's CLS-NR agents), else
-    ``cls_path_idm`` (agents with IDM along their logged paths: not the devkit's CLS-R, whose IDM agents follow the
-    lane graph)."""
-    return "cls_path_idm" if reactive_agents else "cls_nr"
+# nuPlan's score's report key and title by agent model: log-replayed (the devkit's CLS-NR agents), IDM along the lane
+# graph (its CLS-R agents), IDM along the logged paths (neither)
+CLS_LABELS = {"cls_nr": "CLS-NR", "cls_r": "CLS-R",
+              "cls_path_idm": "CLS, IDM agents on their logged paths (not CLS-R)"}
+
+
+def cls_key(meta: dict) -> str:
+    """The report key of nuPlan's score for a run's meta (``reactive_agents``, ``reactive_model``)."""
+    if not meta.get("reactive_agents"):
+        return "cls_nr"
+    return "cls_r" if meta.get("reactive_model") == "lane_graph" else "cls_path_idm"
 
 
 def nuplan_summary(per_scene: pd.DataFrame, key: str = "cls_nr") -> dict:
@@ -208,16 +215,18 @@ def _score(value: float | None, std: float | None = None) -> str:
 def _nuplan_rows(summary: dict, meta: dict, references: dict[str, dict]) -> list[str]:
     """The section of nuPlan's closed-loop score: the score with its scene interval and every sub-metric, for the
     run and the references; nothing when the run has no score."""
-    key = cls_key(bool(meta.get("reactive_agents")))
+    key = cls_key(meta)
     if key not in summary:
         return []
-    label = "CLS-NR" if key == "cls_nr" else "CLS, IDM agents on their logged paths (not CLS-R)"
+    label = CLS_LABELS[key]
+    agents = {"cls_nr": "log-replayed agents", "cls_r": "the devkit's lane-graph IDM agents",
+              "cls_path_idm": "IDM agents on their logged paths, not the lane-graph ones"}[key]
     lines = [f"## nuPlan's closed-loop score ({label})", "",
              "Per scene, the devkit's score (docs/nuplan-metrics.md): the product of the four multipliers times "
              "(5 progress + 5 TTC + 4 speed limit + 2 comfort) / 16; the cell is the mean over scenes, ± the "
              "standard deviation over seeds, in brackets the scenes and the bootstrap 95 % interval over scenes. "
              "Sub-metrics are means over scenes (for the four multipliers: the share of scenes passing). Poses are "
-             "placed on the plan: no LQR tracker, no lane-graph IDM agents (docs/evaluation.md).", "",
+             "placed on the plan: no LQR tracker; " + agents + " (docs/evaluation.md).", "",
              f"| Method | {label} | " + " | ".join(name for _, name in NUPLAN_SUB_METRICS) + " |",
              "|---|---|" + "---|" * len(NUPLAN_SUB_METRICS)]
     rows = [(f"**{meta['policy']}**", summary)] + [(f"{name} (reference)", ref) for name, ref in references.items()]
@@ -278,7 +287,7 @@ def summary_line(report: dict) -> str:
     columns = OPEN_LOOP if report.get("mode") == "open_loop" else TABLE1
     def values(summary: dict) -> str:
         text = ", ".join(f"{label} {summary[key]:.2f}" for key, label in columns if key in summary)
-        for key, label in (("cls_nr", "CLS-NR"), ("cls_path_idm", "CLS (path IDM)")):
+        for key, label in CLS_LABELS.items():
             if summary.get(key) is not None:
                 text += f", {label} {summary[key]:.3f}"
         return text
@@ -301,7 +310,7 @@ def write_report(run_dir: Path, summary: dict[str, float], meta: dict, per_scene
     references' rows, ``reference_per_scene`` with a ``policy`` column), the run's and each reference's summary
     gain their scene-level counts and intervals (``scene_intervals``) and the rows are written beside."""
     references = dict(references or {})
-    key = cls_key(bool(meta.get("reactive_agents")))
+    key = cls_key(meta)
     if per_scene is not None:
         summary = {**summary, **scene_intervals(per_scene), **nuplan_summary(per_scene, key)}
         _write_csv(per_scene, run_dir / "per_scene.csv")

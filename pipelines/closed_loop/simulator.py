@@ -1,5 +1,7 @@
 """Log-replay closed-loop simulation: the ego follows the policy; other agents replay the log, or
-(``reactive_agents``) logged vehicles follow their paths with IDM (``pipelines.closed_loop.reactive``).
+(``reactive_agents``) vehicles are driven by IDM: along their logged paths (``reactive_model: logged_path``,
+``pipelines.closed_loop.reactive``) or along the lane graph as nuPlan's CLS-R agents (``lane_graph``,
+``pipelines.closed_loop.idm_agents``; a scene whose map has no lane polygons replays the log, with a warning).
 
 All scenes of a batch step together. Each frame, every scene's simulated state goes through the same
 feature builder as the shards (``pipelines.features.build_step`` on the scene with its ego replaced by the
@@ -15,25 +17,30 @@ tracker's commands through a kinematic bicycle, ``pipelines.closed_loop.tracker`
 
 from __future__ import annotations
 
+import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from modules.geometry import wrap_to_pi
 from pipelines.closed_loop.footprint import EgoFootprint
+from pipelines.closed_loop.idm_agents import IDMAgents, IDMAgentsConfig
+from pipelines.closed_loop.lane_map import LaneMap
 from pipelines.closed_loop.policy import Plan, Policy
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig, LQRTracker
 from pipelines.errors import InputError
 from pipelines.features import FeatureConfig, StepBatch, build_ego_step, build_step
-from pipelines.scene import SceneArrays
+from pipelines.scene import MapArrays, SceneArrays
 
+log = logging.getLogger(__name__)
 # Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
 KINEMATICS = [0, 1, 2, 3, 5, 6]
 EGO_CONTROLLERS = ("perfect", "lqr")
+REACTIVE_MODELS = ("logged_path", "lane_graph")
 
 
 @dataclass(frozen=True)
@@ -47,11 +54,22 @@ class SimulationConfig:
     ego_controller: str = "perfect"
     lqr: LQRConfig = LQRConfig()  # the lqr controller's tracker
     bicycle: BicycleConfig = BicycleConfig()  # and its motion model (the Pacifica by default)
+    # with reactive_agents, logged_path: IDM along the logged paths (idm); lane_graph: nuPlan's CLS-R agents
+    reactive_model: str = "logged_path"
+    idm_agents: IDMAgentsConfig = IDMAgentsConfig()  # the lane_graph agents' parameters
 
     def __post_init__(self) -> None:
         if self.ego_controller not in EGO_CONTROLLERS:
             raise InputError(f"simulation.ego_controller={self.ego_controller!r}: expected one of "
                              f"{', '.join(EGO_CONTROLLERS)}")
+        if self.reactive_model not in REACTIVE_MODELS:
+            raise InputError(f"simulation.reactive_model={self.reactive_model!r}: expected one of "
+                             f"{', '.join(REACTIVE_MODELS)}")
+
+    @property
+    def lane_graph(self) -> bool:
+        """Whether vehicles are nuPlan's CLS-R agents."""
+        return self.reactive_agents and self.reactive_model == "lane_graph"
 
 
 @dataclass
@@ -118,8 +136,15 @@ def _interpolate(plan: Plan, current: np.ndarray, current_kinematics: np.ndarray
 
 
 class Simulator:
-    def __init__(self, features: FeatureConfig, cfg: SimulationConfig = SimulationConfig()) -> None:
-        self.features, self.cfg = features, cfg
+    """``maps`` (the shards' maps by id) are what lane-graph agents drive on: at least one with lane polygons."""
+
+    def __init__(self, features: FeatureConfig, cfg: SimulationConfig = SimulationConfig(),
+                 maps: Mapping[str, MapArrays] | None = None) -> None:
+        self.features, self.cfg, self.maps = features, cfg, dict(maps or {})
+        self.lane_maps: dict[str, LaneMap | None] = {}
+        if cfg.lane_graph and not any(_has_polygons(m) for m in self.maps.values()):
+            raise InputError("simulation.reactive_model=lane_graph drives agents on lane polygons, which none of "
+                             "the shards' maps has (Lyft has none): use simulation.reactive_model=logged_path")
 
     def inputs(self, scenes: list, frames: list[int], scene_inputs: bool = True) -> dict[str, np.ndarray]:
         """Stacked ``build_step`` arrays of every scene at its frame (without ``scene_inputs``, only the frame and
@@ -136,6 +161,9 @@ class Simulator:
         policy_s = 0.0
         frames = max(s.end for s in scenes)
         live, ego = self._live(scenes)
+        lane_agents = [self._lane_agents(a, s) for a, s in zip(live, scenes, strict=True)] if self.cfg.lane_graph \
+            else [None] * len(scenes)
+        live = [a if g is None else g.with_rows(a) for a, g in zip(live, lane_agents, strict=True)]
         steps = StepBatch(live, self.features)
         if self.cfg.reactive_agents:  # the agents move in the step builder's arrays, which the scenes view
             live = [replace(a, **{k: getattr(steps, k)[o: o + len(a.agent_xy)]
@@ -145,10 +173,12 @@ class Simulator:
         tracker = LQRTracker(self.cfg.lqr, self.cfg.bicycle, self.cfg.frame_s) \
             if self.cfg.ego_controller == "lqr" else None
         controlled = None  # the tracker's bicycle states, from the log's at the start
-        reactive = [ReactiveAgents(a, s.start, self.cfg.frame_s, self.cfg.idm) if self.cfg.reactive_agents else None
-                    for a, s in zip(live, scenes, strict=True)]
+        reactive = lane_agents if self.cfg.lane_graph else [
+            ReactiveAgents(a, s.start, self.cfg.frame_s, self.cfg.idm) if self.cfg.reactive_agents else None
+            for a, s in zip(live, scenes, strict=True)]
         log_pose, log_valid, time_s = self._log(scenes, frames)
-        policy.reset(scenes, seed)
+        # the live scenes: a planner that reads the other agents from them sees them as simulated (reactive or not)
+        policy.reset([replace(s, arrays=a) for s, a in zip(scenes, live, strict=True)], seed)
         plan, planned_at, plans = None, 0, {}
         start = min(s.start for s in scenes)
         ends = np.array([s.end for s in scenes])
@@ -181,7 +211,7 @@ class Simulator:
             moving = np.flatnonzero(t + 1 < ends)
             for b in moving:
                 if reactive[b] is not None:
-                    self._move_agents(reactive[b], live[b], t)
+                    steps.slot[b, t + 1:, self._move_agents(reactive[b], live[b], t)] = -1  # out of range
             self._advance(ego, moving, t + 1, nxt[moving], None if nxt_kin is None else nxt_kin[moving])
         sim_pose = np.zeros_like(log_pose)
         for b, a in enumerate(live):
@@ -210,12 +240,37 @@ class Simulator:
             live.append(replace(a, ego_xy=xy[b, :n], ego_yaw=yaw[b, :n], ego_kinematics=kinematics[b, :n]))
         return live, (xy, yaw, kinematics)
 
-    def _move_agents(self, agents: ReactiveAgents, scene: SceneArrays, t: int) -> None:
-        """Reactive agents from frame t to t + 1, keeping their distance to the ego box at t."""
+    def _lane_agents(self, scene: SceneArrays, s: EvalScene) -> IDMAgents | None:
+        """The scene's lane-graph agents at its start; None (log replay, one warning) where its map has no lane
+        polygons."""
+        if s.map_id not in self.lane_maps:
+            arrays = self.maps.get(s.map_id)
+            self.lane_maps[s.map_id] = LaneMap.build(arrays, s.map_id) if _has_polygons(arrays) else None
+            if self.lane_maps[s.map_id] is None:
+                log.warning("lane-graph agents: map %s has no lane polygons: the agents of its scenes (first %s) "
+                            "replay the log", s.map_id, s.scene_id)
+        lane_map = self.lane_maps[s.map_id]
+        if lane_map is None:
+            return None
+        box, speed = self._ego_box(scene, s.start)
+        return IDMAgents(scene, lane_map, lane_map.scene_lane_ids(s), s.start, s.end, self.cfg.frame_s, box, speed,
+                         self.cfg.idm_agents)
+
+    def _ego_box(self, scene: SceneArrays, t: int) -> tuple[np.ndarray, float]:
+        """The ego's footprint (x, y, yaw, length, width) and speed at frame t."""
         f = self.cfg.footprint
         yaw = scene.ego_yaw[t]
         centre = scene.ego_xy[t] + f.centre_offset * np.array([np.cos(yaw), np.sin(yaw)])
-        agents.step(t, centre, (f.length, f.width), float(np.linalg.norm(scene.ego_kinematics[t, 0:2])))
+        return np.array([*centre, yaw, f.length, f.width]), float(np.linalg.norm(scene.ego_kinematics[t, 0:2]))
+
+    def _move_agents(self, agents: ReactiveAgents | IDMAgents, scene: SceneArrays, t: int) -> list[int]:
+        """Reactive agents from frame t to t + 1, keeping their distance to the ego box at t; the tracks that
+        left the scene (lane-graph agents out of range)."""
+        box, speed = self._ego_box(scene, t)
+        if isinstance(agents, IDMAgents):
+            return agents.step(scene, t, box, speed)
+        agents.step(t, box[:2], tuple(box[3:]), speed)
+        return []
 
     def _advance(self, ego: tuple[np.ndarray, np.ndarray, np.ndarray], rows: np.ndarray, t: int, pose: np.ndarray,
                  kinematics: np.ndarray | None) -> None:
@@ -246,3 +301,8 @@ class Simulator:
             valid[b, :n] = True
             time_s[b, :n] = a.timestamp_s[:n] - a.timestamp_s[0]
         return pose, valid, time_s
+
+
+def _has_polygons(arrays: MapArrays | None) -> bool:
+    """Whether a map holds lane polygons (nuPlan's; Lyft's shards hold none)."""
+    return arrays is not None and any(p is not None for p in arrays.lane_polygons)

@@ -179,6 +179,18 @@ def _resample(times: np.ndarray, values: np.ndarray, at: np.ndarray) -> np.ndarr
     return (1 - w) * values[:, k] + w * values[:, k + 1]
 
 
+@dataclass
+class FittedReference:
+    """A reference as the tracker reads it (``LQRTracker.fit``): rear-axle poses [B, P, 3] at times [P], the
+    resampling grid [G] and the velocity and curvature profiles [B, G - 1] fitted on it."""
+
+    times: np.ndarray
+    poses: np.ndarray
+    grid: np.ndarray
+    velocity: np.ndarray
+    curvature: np.ndarray
+
+
 class LQRTracker:
     """The devkit's ``LQRTracker`` and ``TwoStageController`` on [B] scenes: a longitudinal LQR on the speed and a
     lateral LQR on (lateral error, heading error, steering angle), each a one-step LQR over the tracking horizon;
@@ -193,10 +205,19 @@ class LQRTracker:
         """The egos one frame after ``state``, tracking ``plan`` made ``elapsed_s`` s ago from the poses ``origin``
         [B, 3] (the egos' at the planning frame: a devkit planner's trajectory starts at the ego's state); returns
         the new state, its poses [B, 3] and kinematics [B, 6] (the pose point's)."""
-        times, reference = self._reference(plan, origin)
-        accel, steering_rate = self.commands(state, times, reference, elapsed_s)
+        return self.step_along(state, self.fit_plan(plan, origin), elapsed_s)
+
+    def step_along(self, state: BicycleState, reference: FittedReference,
+                   elapsed_s: float) -> tuple[BicycleState, np.ndarray, np.ndarray]:
+        """``step`` on a reference fitted once (``fit_plan``): what a caller tracking one plan over many frames
+        needs, as PDM-Closed's simulation of its proposals."""
+        accel, steering_rate = self.commands_along(state, reference, elapsed_s)
         nxt = self.bicycle.propagate(state, accel, steering_rate, self.frame_s)
         return (nxt, *self.bicycle.pose_and_kinematics(nxt))
+
+    def fit_plan(self, plan: Plan, origin: np.ndarray) -> FittedReference:
+        """The reference of ``plan`` from the poses ``origin`` [B, 3] (see ``step``), fitted."""
+        return self.fit(*self._reference(plan, origin))
 
     def _reference(self, plan: Plan, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Times and rear-axle poses [B, ., 3] of the plan from its time 0, yaw unwrapped: ``origin`` first, unless
@@ -217,15 +238,31 @@ class LQRTracker:
                  elapsed_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Acceleration and steering-rate commands [B] tracking rear-axle ``reference`` poses [B, P, 3] at
         ``times`` [P] (from the plan's start) at ``elapsed_s`` (``LQRTracker.track_trajectory``)."""
+        return self.commands_along(state, self.fit(times, reference), elapsed_s)
+
+    def fit(self, times: np.ndarray, reference: np.ndarray) -> FittedReference:
+        """Rear-axle ``reference`` poses [B, P, 3] at ``times`` [P] with their velocity and curvature profiles.
+        The devkit refits them at every frame; they depend on the reference alone, so a caller may fit once
+        (tuplan_garage's ``BatchLQRTracker._compute_reference_velocity_and_curvature_profile``, batch_lqr.py, caches
+        them per proposal set)."""
         c = self.cfg
-        dt, horizon = c.discretization_s, c.tracking_horizon
+        dt = c.discretization_s
         # get_interpolated_reference_trajectory_poses: the reference resampled every dt from its start to its end
         grid = dt * np.arange(int(np.floor(times[-1] / dt + 1e-9)) + 1)
         poses = _resample(times, reference, grid)
         velocity, curvature = velocity_curvature_profiles(poses, dt, c.jerk_penalty, c.curvature_rate_penalty)
+        return FittedReference(times, reference, grid, velocity, curvature)
+
+    def commands_along(self, state: BicycleState, fitted: FittedReference,
+                       elapsed_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``commands`` on a fitted reference."""
+        c = self.cfg
+        dt, horizon = c.discretization_s, c.tracking_horizon
+        times, reference, grid = fitted.times, fitted.poses, fitted.grid
         # _compute_reference_velocity_and_curvature_profile: the speed one horizon ahead, curvatures over it
-        reference_velocity = _resample(grid[:-1], velocity[..., None], np.array([elapsed_s + horizon * dt]))[:, 0, 0]
-        curvature = _resample(grid[:-1], curvature[..., None], elapsed_s + dt * np.arange(horizon))[..., 0]
+        reference_velocity = _resample(grid[:-1], fitted.velocity[..., None],
+                                       np.array([elapsed_s + horizon * dt]))[:, 0, 0]
+        curvature = _resample(grid[:-1], fitted.curvature[..., None], elapsed_s + dt * np.arange(horizon))[..., 0]
         # _compute_initial_velocity_and_lateral_state: errors to the reference's pose now
         now = _resample(times, reference, np.array([elapsed_s]))[:, 0]
         dx, dy = state.x - now[:, 0], state.y - now[:, 1]

@@ -47,7 +47,7 @@ class ComfortResult:
 def smooth_acceleration(values: np.ndarray) -> np.ndarray:
     """``extract_ego_acceleration``'s filter: Savitzky-Golay, polynomial order 2, window min(8, T) (an even window,
     as the devkit passes it), rounded to 8 decimals."""
-    return np.round(savgol_filter(values, polyorder=ACCEL_POLY, window_length=min(ACCEL_WINDOW, len(values))),
+    return np.round(savgol_filter(values, polyorder=ACCEL_POLY, window_length=min(ACCEL_WINDOW, values.shape[-1])),
                     DECIMALS)
 
 
@@ -68,8 +68,30 @@ def unwrap_heading(heading: np.ndarray) -> np.ndarray:
     """``phase_unwrap``: subtract 2 pi times the cumulative rounded jumps / 2 pi, so successive steps stay within
     pi."""
     adjust = np.zeros_like(heading)
-    adjust[1:] = np.cumsum(np.round(np.diff(heading) / (2 * np.pi)))
+    adjust[..., 1:] = np.cumsum(np.round(np.diff(heading, axis=-1) / (2 * np.pi)), axis=-1)
     return heading - 2 * np.pi * adjust
+
+
+def signals_along(times_s: np.ndarray, lon: np.ndarray, lat: np.ndarray, magnitude: np.ndarray,
+                  heading: np.ndarray) -> dict[str, np.ndarray]:
+    """The six signals from raw accelerations (lon, lat, magnitude) and rear-axle headings [..., T] at times [T],
+    along the last axis (PDM-Closed scores its proposals with these filters batched, ``pdm_comfort_metrics.py``)."""
+    lon, lat, mag = smooth_acceleration(lon), smooth_acceleration(lat), smooth_acceleration(magnitude)
+    heading = unwrap_heading(heading)
+    return {
+        "lon_acceleration": lon,
+        "lat_acceleration": lat,
+        "yaw_rate": derivative(heading, times_s, YAW_WINDOW, YAW_RATE_POLY, 1),
+        "yaw_acceleration": derivative(heading, times_s, YAW_WINDOW, YAW_ACCEL_POLY, 2),
+        "lon_jerk": derivative(lon, times_s, JERK_WINDOW, JERK_POLY, 1),
+        "jerk": derivative(mag, times_s, JERK_WINDOW, JERK_POLY, 1),
+    }
+
+
+def within_bounds(signals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per signal, whether every value along the last axis lies strictly inside its bounds (``_compute_within_bound``:
+    min < v < max)."""
+    return {name: np.all((v > BOUNDS[name][0]) & (v < BOUNDS[name][1]), axis=-1) for name, v in signals.items()}
 
 
 def comfort_signals(ego: EgoTrace) -> dict[str, np.ndarray]:
@@ -83,25 +105,13 @@ def comfort_signals(ego: EgoTrace) -> dict[str, np.ndarray]:
     first and second derivatives of the unwrapped rear-axle heading (window 5, orders 2 and 3). Times are the
     integer microseconds / 1e6, as in the devkit.
     """
-    times = ego.time_us / 1e6
     shift = ego.rear_axle_to_center * (ego.yaw_rate**2 + ego.yaw_acceleration)
-    lon = smooth_acceleration(ego.acceleration[:, 0] + shift)
-    lat = smooth_acceleration(ego.acceleration[:, 1].copy())
-    mag = smooth_acceleration(np.hypot(ego.acceleration[:, 0], ego.acceleration[:, 1]))
-    heading = unwrap_heading(ego.rear_axle[:, 2])
-    return {
-        "lon_acceleration": lon,
-        "lat_acceleration": lat,
-        "yaw_rate": derivative(heading, times, YAW_WINDOW, YAW_RATE_POLY, 1),
-        "yaw_acceleration": derivative(heading, times, YAW_WINDOW, YAW_ACCEL_POLY, 2),
-        "lon_jerk": derivative(lon, times, JERK_WINDOW, JERK_POLY, 1),
-        "jerk": derivative(mag, times, JERK_WINDOW, JERK_POLY, 1),
-    }
+    return signals_along(ego.time_us / 1e6, ego.acceleration[:, 0] + shift, ego.acceleration[:, 1].copy(),
+                         np.hypot(ego.acceleration[:, 0], ego.acceleration[:, 1]), ego.rear_axle[:, 2])
 
 
 def ego_is_comfortable(ego: EgoTrace) -> ComfortResult:
-    """Score 1 when every value of every signal lies strictly inside its bounds (``_compute_within_bound``: min <
-    v < max), else 0."""
+    """Score 1 when every value of every signal lies strictly inside its bounds, else 0."""
     signals = comfort_signals(ego)
-    within = {name: bool(np.all((v > BOUNDS[name][0]) & (v < BOUNDS[name][1]))) for name, v in signals.items()}
+    within = {name: bool(v) for name, v in within_bounds(signals).items()}
     return ComfortResult(signals, within, 1.0 if all(within.values()) else 0.0)
