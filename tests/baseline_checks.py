@@ -121,12 +121,13 @@ def check_paper_size(experiment: str, table_1: float, capsys) -> int:
     return count
 
 
-def sample_cpu_config(name: str, tmp_path: Path) -> tuple[DictConfig, Any]:
-    """``experiment=baseline/<name> size=sample_cpu``: the choices exist, the shared CPU widths and the baseline's
-    head width apply, the model is the baseline's. Returns (the train config, its datamodule)."""
+def sample_cpu_config(name: str, tmp_path: Path, width: int = 64) -> tuple[DictConfig, Any]:
+    """``experiment=baseline/<name> size=sample_cpu``: the choices exist, the CPU widths (the shared ones unless the
+    baseline's size file narrows them to ``width``) and the baseline's head width apply, the model is the
+    baseline's. Returns (the train config, its datamodule)."""
     check_choices({"experiment": f"baseline/{name}", "size": "sample_cpu"})
     cfg = compose_config("train", [f"experiment=baseline/{name}", "size=sample_cpu", f"paths.shards_dir={tmp_path}"])
-    assert cfg.model.transformer.d_model == 64 and cfg.model.encoder.global_layers == 1
-    assert cfg.model.head.hidden_dim == 64 and cfg.trainer.max_steps == 1000
+    assert cfg.model.transformer.d_model == width and cfg.model.encoder.global_layers == 1
+    assert cfg.model.head.hidden_dim == width and cfg.trainer.max_steps == 1000
     assert instantiate(cfg.model, _convert_="all").policy == name
     return cfg, instantiate(cfg.datamodule, _convert_="all")

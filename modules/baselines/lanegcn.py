@@ -33,18 +33,23 @@ from pipelines.errors import InputError
 
 LIGHT_CHANNELS = slice(6, 10)  # the lanes feature's light one-hot (pipelines/features.py)
 POSE_DIM = 5  # ego_mode history: x, y, cos yaw, sin yaw, 1 per pose
+ZERO_BLOCK = 5  # LaneGraph's table: blocks X, L_suc X, L_suc^2 X, L_pre X, L_pre^2 X, then a zero lane
 
 
 class LaneGraph:
-    """The node-level relations of one batch's lane nodes [B, P, S] (S segments per lane), applied as sums
-    ``relation(X)[b, p, s] = sum_j A_r[(p, s), j] X[b, j]`` without building the [PS, PS] matrices.
+    """The node-level relations of one batch's lane nodes [B, P, S] (S segments per lane), each relation's sum
+    ``relation(X)[b, p, s] = sum_j A_r[(p, s), j] X[b, j]`` gathered as one row of a table, at the valid nodes only:
+    no [PS, PS] matrices, and no work on the padded nodes (a quarter on the nuPlan sample), whose outputs the blocks
+    zero anyway.
 
     Successor: along a lane node s -> s + 1; the last node of lane p -> the first node of each successor lane of p.
     Node paths of k hops then run through at most two lane links for k < 2S, so the k-th power's (binary)
     successors of (p, s) sit at position s + k of the sequence [X_p, (L X)_p, (L^2 X)_p] (L the lane successor
     matrix, L^2 binarised). Predecessor: the same on the lanes reversed with the predecessor matrix. Left / right:
     the node of the neighbour lane nearest to the node's centre (at most one neighbour lane each side; the first
-    if a row held more)."""
+    if a row held more). The table is ``lanes`` X per sample, one product: blocks X, L_suc X, L_suc^2 X, L_pre X,
+    L_pre^2 X (P lanes each) and a zero lane (a node without a neighbour); ``index`` [V, R] holds each valid
+    node's row of it per relation, in ``names()`` order."""
 
     def __init__(self, adjacency: Mapping[str, Tensor], centres: Tensor, node_mask: Tensor,
                  dilations: Sequence[int]) -> None:
@@ -52,48 +57,58 @@ class LaneGraph:
         if max(dilations) >= 2 * s:
             raise InputError(f"LaneConv dilations must stay below twice the segments per lane ({2 * s}), "
                              f"got {max(dilations)}")
-        self.dilations, self.segments = tuple(dilations), s
-        self.offsets = torch.arange(s, device=centres.device)[:, None] + torch.tensor(self.dilations,
-                                                                                     device=centres.device)[None]
-        self.node_mask = node_mask
+        self.dilations, self.node_mask = tuple(dilations), node_mask
         lane = {key: adjacency[key].to(centres.dtype) for key in LANE_GRAPH_KEYS}
-        self.chains = {name: (m, (m @ m).clamp(max=1.0)) for name, m in
-                       (("suc", lane["lane_successor"]), ("pre", lane["lane_predecessor"]))}
-        self.sides = {name: self._nearest(lane[key], centres) for name, key in
-                      (("left", "lane_left"), ("right", "lane_right"))}
+        suc, pre = lane["lane_successor"], lane["lane_predecessor"]
+        eye = torch.eye(p, dtype=centres.dtype, device=centres.device).expand(b, p, p)
+        self.lanes = torch.cat([eye, suc, (suc @ suc).clamp(max=1.0), pre, (pre @ pre).clamp(max=1.0),
+                                suc.new_zeros(b, 1, p)], dim=1)  # [B, 5P + 1, P]: the blocks' lane matrices
+        self.valid = node_mask.reshape(-1).nonzero().squeeze(1)  # flat (b, p, s) of the valid nodes [V]
+        device = centres.device
+        sample = torch.arange(b, device=device)[:, None, None, None]
+
+        def row(block: Tensor | int, lane: Tensor | int, position: Tensor | int) -> Tensor:
+            """The table row of (sample, block, lane, position), broadcast to [B, P, S, *]."""
+            return (sample * (5 * p + 1) + block * p + lane) * s + position
+
+        lanes, along = torch.arange(p, device=device)[:, None, None], torch.arange(s, device=device)
+        chains = []
+        for blocks, reverse in (((0, 3, 4), True), ((0, 1, 2), False)):  # pre, suc: the blocks 0, 1, 2 links away
+            position = (s - 1 - along if reverse else along)[:, None] + torch.tensor(self.dilations, device=device)
+            hop, at = position // s, position % s  # [S, K]: lane links crossed, node position on that lane
+            chains.append(row(torch.tensor(blocks, device=device)[hop], lanes, s - 1 - at if reverse else at))
+        sides = []
+        for key in ("lane_left", "lane_right"):
+            has, other, nearest = self._nearest(lane[key], centres)
+            sides.append(torch.where(has[..., None, None], row(0, other[..., None, None], nearest[..., None]),
+                                     row(ZERO_BLOCK, 0, 0)))
+        self.index = torch.cat([*chains, *sides], dim=-1).reshape(b * p * s, len(self.names())).index_select(
+            0, self.valid)
 
     @staticmethod
-    def _nearest(matrix: Tensor, centres: Tensor) -> tuple[Tensor, Tensor]:
-        """(flat node index [B, P, S] of each node's nearest node on its neighbour lane, has-neighbour [B, P])."""
+    def _nearest(matrix: Tensor, centres: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(has-neighbour [B, P], the neighbour lane [B, P], each node's nearest node on it [B, P, S])."""
         b, p, s, _ = centres.shape
         has, lane = matrix.max(dim=-1)  # the first linked lane of each row
         theirs = centres.gather(1, lane[:, :, None, None].expand(b, p, s, 2))  # [B, P, S(t), 2]
-        nearest = torch.cdist(centres, theirs).argmin(dim=-1)  # [B, P, S]
-        return lane[:, :, None] * s + nearest, has > 0
+        return has > 0, lane, torch.cdist(centres, theirs).argmin(dim=-1)
 
     def names(self) -> list[str]:
         return [f"{kind}{k}" for kind in ("pre", "suc") for k in self.dilations] + ["left", "right"]
 
-    def apply(self, x: Tensor) -> Tensor:
-        """Every relation's sum for node features x [B, P, S, d], side by side in ``names()`` order:
-        [B, P, S, R x d]."""
-        x = x * self.node_mask[..., None]
+    def gather(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Node features x [B, P, S, d] -> (x at the valid nodes [V, d], every relation's sum there, side by side
+        in ``names()`` order [V, R x d])."""
         b, p, s, d = x.shape
-        flat = x.reshape(b, p * s, d)
-        sides = []
-        for name in ("left", "right"):
-            index, has = self.sides[name]
-            picked = flat.gather(1, index.reshape(b, p * s, 1).expand(b, p * s, d)).view(b, p, s, 1, d)
-            sides.append(picked * has[:, :, None, None, None])
-        out = torch.cat([self._chain(x.flip(2), "pre").flip(2), self._chain(x, "suc"), *sides], dim=3)
-        return out.reshape(b, p, s, -1)
+        x = (x * self.node_mask[..., None]).reshape(b, p, s * d)
+        table = (self.lanes @ x).reshape(-1, d)
+        return (x.reshape(-1, d).index_select(0, self.valid),
+                table.index_select(0, self.index.reshape(-1)).view(len(self.valid), self.index.shape[1] * d))
 
-    def _chain(self, x: Tensor, name: str) -> Tensor:
-        """[B, P, S, K, d]: for each dilation k, the features at position s + k of [X, L X, L^2 X] (zero beyond)."""
-        once, twice = self.chains[name]
-        sequence = torch.cat([x, torch.einsum("bpq,bqsd->bpsd", once, x), torch.einsum("bpq,bqsd->bpsd", twice, x),
-                              x.new_zeros(x.shape[0], x.shape[1], max(self.dilations), x.shape[3])], dim=2)
-        return sequence[:, :, self.offsets]  # [B, P, S, K, d]
+    def scatter(self, y: Tensor) -> Tensor:
+        """Features at the valid nodes [V, d] -> [B, P, S, d], zero at the others."""
+        return y.new_zeros(self.node_mask.numel(), y.shape[-1]).index_copy(0, self.valid, y).view(
+            *self.node_mask.shape, -1)
 
 
 class LaneConv(nn.Module):
@@ -104,12 +119,13 @@ class LaneConv(nn.Module):
         self.center = nn.Linear(width, width, bias=False)
         self.relations = nn.Linear(width * relations, width, bias=False)  # [W_1; ...; W_R] stacked
 
-    def forward(self, x: Tensor, graph: LaneGraph) -> Tensor:
-        return self.center(x) + self.relations(graph.apply(x))
+    def forward(self, own: Tensor, relations: Tensor) -> Tensor:
+        """``LaneGraph.gather``'s pair -> Y at the valid nodes [V, d]."""
+        return self.center(own) + self.relations(relations)
 
 
 class LaneConvBlock(nn.Module):
-    """LaneGCN's residual block: LaneConv, norm, ReLU, linear, norm, + input, ReLU."""
+    """LaneGCN's residual block: LaneConv, norm, ReLU, linear, norm, + input, ReLU; zero at the padded nodes."""
 
     def __init__(self, width: int, relations: int) -> None:
         super().__init__()
@@ -118,12 +134,27 @@ class LaneConvBlock(nn.Module):
         self.linear = nn.Linear(width, width)
 
     def forward(self, x: Tensor, graph: LaneGraph) -> Tensor:
-        y = self.norm2(self.linear(F.relu(self.norm1(self.conv(x, graph)))))
-        return F.relu(y + x) * graph.node_mask[..., None]
+        own, relations = graph.gather(x)
+        y = self.norm2(self.linear(F.relu(self.norm1(self.conv(own, relations)))))
+        return graph.scatter(F.relu(y + own))
+
+
+def conv_norm(x: Tensor, conv: nn.Conv1d, norm: nn.GroupNorm) -> Tensor:
+    """``norm(conv(x))`` (no bias; one group: the norm over every step and channel) on x [N, T, C_in] with the
+    channels last -> [N, T', C_out]: the convolution as one matmul over the kernel's shifted steps side by side,
+    the norm as a layer norm over (T', C_out). The same values in under half the time on ActorNet's few steps
+    (T <= 6), where mkldnn's convolution and the group norm's backward are slow."""
+    k, stride, pad = conv.kernel_size[0], conv.stride[0], conv.padding[0]
+    padded = F.pad(x, (0, 0, pad, pad))
+    last = padded.shape[1] - k  # the last window's first step
+    shifted = torch.cat([padded[:, i: i + last + 1: stride] for i in range(k)], dim=-1)  # [N, T', k x C_in]
+    y = shifted @ conv.weight.permute(2, 1, 0).reshape(-1, conv.out_channels)
+    return F.layer_norm(y, y.shape[1:], eps=norm.eps) * norm.weight + norm.bias
 
 
 class Res1d(nn.Module):
-    """Two 1D convolutions (kernel 3) with group norms, and a 1x1 projection of the input when the shape changes."""
+    """Two 1D convolutions (kernel 3) with group norms, and a 1x1 projection of the input when the shape changes;
+    channels last (``conv_norm``)."""
 
     def __init__(self, n_in: int, n_out: int, stride: int = 1) -> None:
         super().__init__()
@@ -134,8 +165,9 @@ class Res1d(nn.Module):
                      if stride != 1 or n_in != n_out else nn.Identity())
 
     def forward(self, x: Tensor) -> Tensor:
-        y = self.norm2(self.conv2(F.relu(self.norm1(self.conv1(x)))))
-        return F.relu(y + self.skip(x))
+        """x [N, T, n_in] -> [N, T / stride, n_out]."""
+        y = conv_norm(F.relu(conv_norm(x, self.conv1, self.norm1)), self.conv2, self.norm2)
+        return F.relu(y + (x if isinstance(self.skip, nn.Identity) else conv_norm(x, *self.skip)))
 
 
 class ActorNet(nn.Module):
@@ -154,15 +186,16 @@ class ActorNet(nn.Module):
         self.output = Res1d(width, width)
 
     def forward(self, x: Tensor) -> Tensor:
-        """x [N, n_in, T] -> [N, width]."""
+        """x [N, T, n_in] (channels last) -> [N, width]."""
         levels = []
         for group in self.groups:
             x = group(x)
             levels.append(x)
-        out = self.lateral[-1](levels[-1])
+        out = conv_norm(levels[-1], *self.lateral[-1])
         for level, lateral in zip(levels[-2::-1], list(self.lateral)[-2::-1], strict=True):
-            out = F.interpolate(out, size=level.shape[-1], mode="linear", align_corners=False) + lateral(level)
-        return self.output(out)[:, :, -1]
+            up = F.interpolate(out.transpose(1, 2), size=level.shape[1], mode="linear", align_corners=False)
+            out = up.transpose(1, 2) + conv_norm(level, *lateral)
+        return self.output(out)[:, -1]
 
 
 class DistanceAttention(nn.Module):
@@ -290,11 +323,12 @@ class LaneGCN(nn.Module):
         both = seen[..., 1:] & seen[..., :-1]
         step = torch.cat([xy.new_zeros(*xy.shape[:2], 1, 2), (xy[:, :, 1:] - xy[:, :, :-1]) * both[..., None]], dim=2)
         history = torch.cat([step, seen[..., None].to(xy.dtype)], dim=-1)  # [B, N, T, 3]: dx, dy, valid
-        n = history.shape[1]
-        features = self.actor_net(history.reshape(b * n, t, 3).transpose(1, 2)).view(b, n, -1)
         mask = torch.cat([seen.new_ones(b, 1), frame["agents_mask"]], dim=1)
+        valid = mask.reshape(-1).nonzero().squeeze(1)  # ActorNet on the valid actors only (a third are padding)
+        features = self.actor_net(history.reshape(-1, t, 3).index_select(0, valid))
+        features = features.new_zeros(mask.numel(), features.shape[-1]).index_copy(0, valid, features)
         now = xy[:, :, -1]
-        return (features + self.actor_position(now)) * mask[..., None], now, mask
+        return (features.view(*mask.shape, -1) + self.actor_position(now)) * mask[..., None], now, mask
 
     read_out = BCPerturb.read_out  # ego features [B, d] -> one trajectory each, scaled per step (head, scale)
 
