@@ -221,12 +221,14 @@ def _nuplan_rows(summary: dict, meta: dict, references: dict[str, dict]) -> list
     label = CLS_LABELS[key]
     agents = {"cls_nr": "log-replayed agents", "cls_r": "the devkit's lane-graph IDM agents",
               "cls_path_idm": "IDM agents on their logged paths, not the lane-graph ones"}[key]
+    controller = ("The ego follows the plan through the devkit's LQR tracker and kinematic bicycle"
+                  if meta.get("ego_controller") == "lqr" else "Poses are placed on the plan: no LQR tracker")
     lines = [f"## nuPlan's closed-loop score ({label})", "",
              "Per scene, the devkit's score (docs/nuplan-metrics.md): the product of the four multipliers times "
              "(5 progress + 5 TTC + 4 speed limit + 2 comfort) / 16; the cell is the mean over scenes, ± the "
              "standard deviation over seeds, in brackets the scenes and the bootstrap 95 % interval over scenes. "
-             "Sub-metrics are means over scenes (for the four multipliers: the share of scenes passing). Poses are "
-             "placed on the plan: no LQR tracker; " + agents + " (docs/evaluation.md).", "",
+             "Sub-metrics are means over scenes (for the four multipliers: the share of scenes passing). "
+             + controller + "; " + agents + " (docs/evaluation.md).", "",
              f"| Method | {label} | " + " | ".join(name for _, name in NUPLAN_SUB_METRICS) + " |",
              "|---|---|" + "---|" * len(NUPLAN_SUB_METRICS)]
     rows = [(f"**{meta['policy']}**", summary)] + [(f"{name} (reference)", ref) for name, ref in references.items()]

@@ -236,3 +236,11 @@ def test_lyft_reports_no_score_and_refuses_one_in_one_line(cfg_eval, shards, tmp
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1 and "no lane polygons" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("controller, sentence", [
+    ("perfect", "Poses are placed on the plan: no LQR tracker"),
+    ("lqr", "The ego follows the plan through the devkit's LQR tracker and kinematic bicycle")])
+def test_the_score_section_says_which_controller_drove(controller, sentence):
+    md = "\n".join(report._nuplan_rows({"cls_nr": 0.5}, {"policy": "idm", "ego_controller": controller}, {}))
+    assert sentence in md and "log-replayed agents" in md
