@@ -94,7 +94,7 @@ def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
     if cfg.ckpt is None:
         which = f"policy={cfg.policy}" if cfg.policy else f"a model ({', '.join(MODEL_POLICIES)}: the checkpoint's)"
         raise InputError(f"{which} needs ckpt=PATH (a checkpoint written by train.py), or choose "
-                         "policy=log_replay|constant_velocity|idm")
+                         f"policy={'|'.join((*REFERENCES, *PLANNERS))}")
     module = load_checkpoint(cfg.ckpt, device)
     if cfg.policy is not None and cfg.policy != module.policy:
         raise InputError(f"{cfg.ckpt} holds a {module.policy} model, not policy={cfg.policy} (leave policy out to "
