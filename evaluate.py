@@ -254,11 +254,12 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
     if sim_cfg.offroad == "drivable":
         drivable = {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in {s.map_id for s in mine}}
     lane_graph = sim_cfg.reactive_agents and sim_cfg.reactive_model == "lane_graph"
+    # the shards' maps, read once for whatever needs them: the planners, lane-graph agents, nuPlan's score
     maps = load_maps(split_dir.parent, fc.lane_points, fc.crosswalk_points) \
-        if meta["policy"] in PLANNERS or lane_graph else None
+        if meta["policy"] in PLANNERS or lane_graph or sim_cfg.get("nuplan_score") else None
     simulator, footprint = make_simulator(sim_cfg, fc, frame_s, maps)
     scorer_args = (footprint, frame_s, sim_cfg.offroad, drivable)
-    nuplan = nuplan_scorer(cfg, fc, footprint, split_dir, mine, drivable) if sim_cfg.get("nuplan_score") else None
+    nuplan = nuplan_scorer(cfg, maps, footprint, mine, drivable) if sim_cfg.get("nuplan_score") else None
     policy = make_policy(meta["policy"], model, fabric, step_s, frame_s, maps, simulator.cfg)
     meta = {**meta, "deterministic": policy.deterministic, "simulated_seeds": simulated_seeds(cfg, policy)}
     run = _simulate(cfg, simulator, policy, mine, scorer_args, fabric.device, keep_first=rank == 0, nuplan=nuplan)
@@ -296,12 +297,11 @@ def _evaluate_closed_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: 
             _log_wandb(cfg, run_dir, summary, figures)
 
 
-def nuplan_scorer(cfg: DictConfig, fc, footprint: EgoFootprint, split_dir: Path, scenes: list,
+def nuplan_scorer(cfg: DictConfig, maps: dict, footprint: EgoFootprint, scenes: list,
                   drivable: dict[str, DrivableArea] | None) -> NuplanScorer:
     """nuPlan's closed-loop score (``simulation.nuplan_score``) on the maps of this rank's scenes: the shards'
-    lanes with the release's drivable area (read here when the off-road definition did not read it)."""
+    lanes (``maps``) with the release's drivable area (read here when the off-road definition did not read it)."""
     map_ids = sorted({s.map_id for s in scenes})
-    maps = load_maps(split_dir.parent, fc.lane_points, fc.crosswalk_points)
     require_polygons(maps, map_ids)  # Lyft: a one-line error before the release's drivable area is looked for
     drivable = drivable or {m: DrivableArea.from_release(Path(cfg.dataset.maps_root), m) for m in map_ids}
     return NuplanScorer.from_maps(maps, {m: d.geometry for m, d in drivable.items()}, footprint, map_ids)
