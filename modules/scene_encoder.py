@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
-from modules.attention import EncoderLayer
+from modules.attention import EncoderLayer, first_token
 
 if TYPE_CHECKING:
     from modules.batch import InputSpec
@@ -23,11 +23,13 @@ class TransformerSpec:
     num_heads: int = 8
     dim_feedforward: int = 128
     dropout: float = 0.1
+    dropout_draws: str = "bits16"  # modules/dropout.py: "bits16" (four draws a 64-bit word) or torch's "bernoulli"
 
     def encoder(self, num_layers: int) -> nn.TransformerEncoder:
         """Post-norm encoder stack (MHSA, Add & Norm, ReLU FFN, Add & Norm), as in the appendix
-        (``modules.attention.EncoderLayer``: nn.TransformerEncoderLayer's results, trained without its copies)."""
-        layer = EncoderLayer(self.d_model, self.num_heads, self.dim_feedforward, self.dropout, batch_first=True)
+        (``modules.attention.EncoderLayer``: nn.TransformerEncoderLayer's parameters and function)."""
+        layer = EncoderLayer(self.d_model, self.num_heads, self.dim_feedforward, self.dropout, self.dropout_draws,
+                             batch_first=True)
         # No nested-tensor fast path: padded rows must go through the same arithmetic in train and eval.
         return nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
 
@@ -136,4 +138,4 @@ class SceneEncoder(nn.Module):
         ego_valid = agents_mask.new_ones(ego.shape[0], 1)
         valid = torch.cat([ego_valid, agents_mask, lane_valid, cross_valid], dim=1)
         # The ego token is always a valid key, so no attention row is fully masked.
-        return self.encoder(tokens, src_key_padding_mask=~valid)[:, 0]
+        return first_token(self.encoder, tokens, ~valid)

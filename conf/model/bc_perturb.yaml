@@ -40,6 +40,7 @@ transformer:  # modules.scene_encoder.TransformerSpec: PhysVarMix's
   num_heads: 8
   dim_feedforward: 128
   dropout: 0.1
+  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder: PhysVarMix's (with the head: Table 1's 1.8M parameters)
   local_layers: 6

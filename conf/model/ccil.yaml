@@ -28,6 +28,7 @@ transformer:  # modules.scene_encoder.TransformerSpec: PhysVarMix's (CCIL's d_mo
   num_heads: 8
   dim_feedforward: 128
   dropout: 0.1
+  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder (depths ours: with the causal network, Table 1's 1.5M parameters)
   local_layers: 4

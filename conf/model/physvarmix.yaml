@@ -26,6 +26,7 @@ transformer:  # modules.scene_encoder.TransformerSpec: "General Transformer Para
   num_heads: 8
   dim_feedforward: 128  # not in the paper: the reading that gives Table 1's 2.5M parameters
   dropout: 0.1
+  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder
   local_layers: 6
