@@ -99,13 +99,18 @@ class PDMClosedPolicy:
         return self.routes.fallbacks
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
-        """Every scene's three paths (centreline first) from the route path of its first frame."""
+        """Every scene's three paths (centreline first) from the route path of its first frame, and its map's lane
+        polygons (prepared once: shapely.prepare for the scorer's point tests) with their on-route flags."""
         self.routes.reset(scenes, seed)
         self.scenes, self.ignored = scenes, [set() for _ in scenes]
-        self.paths = []
-        for p in self.routes.paths:
+        self.paths, self.lanes = [], []
+        for p, lane_map in zip(self.routes.paths, self.routes.map_apis, strict=True):
             lines = [p.xy] + [parallel(p.xy, p.heading, o) for o in self.cfg.lateral_offsets]
             self.paths.append([_Path(xy) for xy in lines])
+            lanes = [(i, m.polygon) for i, m in lane_map.lanes.items() if m.polygon is not None]
+            polygons = np.array([g for _, g in lanes], object)
+            shapely.prepare(polygons)
+            self.lanes.append((polygons, np.array([i in p.candidates for i, _ in lanes], bool)))
 
     def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
         pass
@@ -118,8 +123,7 @@ class PDMClosedPolicy:
         speed = np.hypot(state[:, 3], state[:, 4])
         c = self.cfg
         observed = [self._observe(b, min(t, scene.end - 1), rear[b]) for b, scene in enumerate(self.scenes)]
-        unrolled = [self._unroll(b, rear[b], state[b, 3], obs) for b, obs in enumerate(observed)]
-        ref = np.stack([r for r, _ in unrolled])  # [B, N, trajectory_steps + 1, 3]
+        ref, ref_speed = self._unroll(rear, state[:, 3], observed)  # [B, N, trajectory_steps + 1, (3)]
         rotation = np.stack([np.stack([h[:, 0], h[:, 1]], -1), np.stack([-h[:, 1], h[:, 0]], -1)], 1)  # [B, 2, 2]
         kin = np.concatenate([np.einsum("bi,bij->bj", state[:, 3:5], rotation),
                               np.einsum("bi,bij->bj", state[:, 6:8], rotation), state[:, [5, 8]]], -1)
@@ -134,7 +138,7 @@ class PDMClosedPolicy:
             if scores.collision_index[best] * c.interval_s <= c.brake_time_s and speed[b] <= c.brake_max_speed:
                 p, v = self._brake(rear[b], state[b, 3], state[b, 6])
             else:
-                p, v = ref[b, best, 1:], unrolled[b][1][best, 1:]
+                p, v = ref[b, best, 1:], ref_speed[b, best, 1:]
             poses.append(p)
             speeds.append(v)
         poses = np.stack(poses)
@@ -151,7 +155,7 @@ class PDMClosedPolicy:
         """Objects of scene ``b`` at ``frame`` for the ego at rear-axle pose ``rear``: the scorer's ``Scene`` of
         their forecasts (boxes [M, K, 5]), and what ``_leader`` reads, built once a plan: the polygons of the
         forecasts and the red route lanes at each sample [M / observation_sample_res, K + R], their speeds (0 if
-        static) and yaws; the lane polygons prepared (shapely.prepare) for the scorer's point tests."""
+        static) and yaws; the map lanes within ``occupancy_map_radius`` (prepared at ``reset``)."""
         c, a = self.cfg, self.scenes[b].arrays
         ego = self._boxes(rear)
         rows = a.slot[frame]
@@ -177,13 +181,10 @@ class PDMClosedPolicy:
         route = self.routes.paths[b]
         lane_map = self.routes.map_apis[b]
         red = [i for i in self.routes.light_ids[b][a.light_onehot[frame, :, RED] > 0] if i in route.candidates]
-        lanes = [(i, m.polygon) for i, m in lane_map.lanes.items()
-                 if m.polygon is not None and m.polygon.distance(shapely.Point(ego[:2])) <= c.idm.occupancy_map_radius]
-        lane_polygons = np.array([p for _, p in lanes], object)
-        shapely.prepare(lane_polygons)
-        scene = Scene(boxes, static, static | (speed <= 0.05), lane_polygons,
-                      np.array([i in route.candidates for i, _ in lanes], bool), self.paths[b][0].line,
-                      lane_map.in_intersection)
+        lane_polygons, on_route = self.lanes[b]
+        near_lanes = shapely.distance(lane_polygons, shapely.Point(ego[:2])) <= c.idm.occupancy_map_radius
+        scene = Scene(boxes, static, static | (speed <= 0.05), lane_polygons[near_lanes], on_route[near_lanes],
+                      self.paths[b][0].line, lane_map.in_intersection)
         red = np.array([lane_map.lanes[i].polygon for i in red], object)
         distinct = boxes[::c.observation_sample_res]  # the forecasts change once a sample
         polygons = np.concatenate([box_polygons(distinct), np.broadcast_to(red, (len(distinct), len(red)))], 1)
@@ -191,55 +192,64 @@ class PDMClosedPolicy:
                 "speed": np.concatenate([np.where(static, 0.0, speed), np.zeros(len(red))]),
                 "yaw": np.concatenate([box[:, 2], np.zeros(len(red))])}
 
-    def _unroll(self, b: int, rear: np.ndarray, v0: float, obs: dict) -> tuple[np.ndarray, np.ndarray]:
-        """IDM states of the 15 proposals: rear-axle poses [N, S + 1, 3] and speeds [N, S + 1] (``PDMGenerator``)."""
+    def _unroll(self, rear: np.ndarray, v0: np.ndarray, observed: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+        """IDM states of every scene's 15 proposals from rear-axle poses [B, 3] and speeds [B]: rear-axle poses
+        [B, N, S + 1, 3] and speeds [B, N, S + 1] (``PDMGenerator``). All scenes' paths [P] step together (the
+        arithmetic is elementwise, so each proposal's numbers are those of a path alone)."""
         c = self.cfg
-        paths, fractions = self.paths[b], np.array(c.speed_limit_fractions)
-        n_long = len(fractions)
-        route = self.routes.paths[b]
-        progress0 = float(shapely.line_locate_point(paths[0].line, shapely.Point(rear[:2])))
-        limit = route.speed_limit[min(np.searchsorted(route.arc, progress0), len(route.arc) - 1)]
-        target = fractions * limit
-        steps = c.trajectory_steps
-        poses = np.zeros((len(paths) * n_long, steps + 1, 3))
-        speeds = np.zeros((len(paths) * n_long, steps + 1))
-        for lat, path in enumerate(paths):
-            rows = slice(lat * n_long, (lat + 1) * n_long)
-            x = np.full(n_long, float(shapely.line_locate_point(path.line, shapely.Point(rear[:2]))))
-            v = np.full(n_long, v0)
-            poses[rows, 0], speeds[rows, 0] = path.at(x), v
-            corridor = shapely.buffer(path.substring(x[0], x[0] + target.max() * steps * c.interval_s),
-                                      self.footprint.width / 2, cap_style="square")
-            lead = np.zeros((n_long, 3))  # progress, speed, rear length
-            for k in range(1, steps + 1):
-                if k == 1 or k % c.leading_agent_update_rate == 0:
-                    lead = self._leader(path, corridor, obs, k, x, poses[rows, k - 1])
-                gap = lead[:, 0] - x - lead[:, 2]
-                accel = np.clip(idm_model_acceleration(v, lead[:, 1], gap, target, c.idm, c.idm_exponent),
-                                -c.idm.decel_max, c.idm.accel_max)
-                x, v = x + c.interval_s * v, v + c.interval_s * accel
-                poses[rows, k], speeds[rows, k] = path.at(x), v
-        return poses, speeds
+        fractions, steps = np.array(c.speed_limit_fractions), c.trajectory_steps
+        n_long, n_lat = len(fractions), len(self.paths[0])
+        paths = [p for scene_paths in self.paths for p in scene_paths]  # scene-major, centreline first
+        start = shapely.line_locate_point(np.array([p.line for p in paths], object),
+                                          shapely.points(np.repeat(rear[:, :2], n_lat, 0)))
+        targets = []
+        for b, route in enumerate(self.routes.paths):  # the limit at the centreline's progress
+            targets.append(fractions * route.speed_limit[min(np.searchsorted(route.arc, start[b * n_lat]),
+                                                             len(route.arc) - 1)])
+        target = np.repeat(np.stack(targets), n_lat, 0)  # [P, n_long]
+        reach = start + target.max(axis=1) * steps * c.interval_s
+        lines = np.array([p.substring(x, r) for p, x, r in zip(paths, start, reach, strict=True)], object)
+        corridors = shapely.buffer(lines, self.footprint.width / 2, cap_style="square")
+        candidates = _Candidates([observed[i // n_lat] for i in range(len(paths))], paths, corridors)
+        ends = np.column_stack([[p.length for p in paths], np.zeros(len(paths)),
+                                np.full(len(paths), self.footprint.length / 2)])[:, None]  # no leader: the path's end
+        x = np.repeat(start[:, None], n_long, 1)
+        v = np.repeat(np.repeat(v0, n_lat)[:, None], n_long, 1)
+        progress, speeds = [x], [v]
+        for k in range(1, steps + 1):
+            if k == 1 or k % c.leading_agent_update_rate == 0:
+                rear_now = np.stack([p.at(xi) for p, xi in zip(paths, x, strict=True)])
+                lead = self._leader(candidates, k // c.observation_sample_res, x, rear_now, ends)  # progress, speed,
+                # rear length [P, n_long, 3]
+            gap = lead[..., 0] - x - lead[..., 2]
+            accel = np.clip(idm_model_acceleration(v, lead[..., 1], gap, target, c.idm, c.idm_exponent),
+                            -c.idm.decel_max, c.idm.accel_max)
+            x, v = x + c.interval_s * v, v + c.interval_s * accel
+            progress.append(x)
+            speeds.append(v)
+        progress = np.stack(progress, 1)  # [P, S + 1, n_long]
+        poses = np.stack([p.at(xi.reshape(-1)).reshape(*xi.shape, 3) for p, xi in zip(paths, progress, strict=True)])
+        shape = (len(rear), n_lat, steps + 1, n_long)
+        return (poses.reshape(*shape, 3).transpose(0, 1, 3, 2, 4).reshape(len(rear), -1, steps + 1, 3),
+                np.stack(speeds, 1).reshape(shape).transpose(0, 1, 3, 2).reshape(len(rear), -1, steps + 1))
 
-    def _leader(self, path: _Path, corridor, obs: dict, k: int, x: np.ndarray, rear: np.ndarray) -> np.ndarray:
-        """(progress, speed, rear length) [n, 3] of each proposal's leader at step ``k`` (``_update_leading_agents``):
-        the forecast or red lane in the corridor ahead nearest the ego's footprint, else the path's end."""
-        polygons, speed, yaw = obs["polygons"][k // self.cfg.observation_sample_res], obs["speed"], obs["yaw"]
-        out = np.column_stack([np.full(len(x), path.length), np.zeros(len(x)),
-                               np.full(len(x), self.footprint.length / 2)])
-        inside = np.flatnonzero(shapely.intersects(corridor, polygons)) if len(polygons) else np.zeros(0, int)
-        if not len(inside):
-            return out
-        along = shapely.line_locate_point(path.line, shapely.centroid(polygons[inside]))
-        feet = box_polygons(self._boxes(rear))
-        distance = shapely.distance(feet[:, None], polygons[inside][None])
-        distance = np.where(along[None] > x[:, None], distance, np.inf)
-        nearest = distance.argmin(axis=1)
-        found = np.isfinite(distance[np.arange(len(x)), nearest])
-        j = inside[nearest]
-        lead_speed = speed[j] * np.cos(yaw[j] - rear[:, 2])
-        out[found] = np.column_stack([x + distance[np.arange(len(x)), nearest], lead_speed, np.zeros(len(x))])[found]
-        return out
+    def _leader(self, candidates: _Candidates, sample: int, x: np.ndarray, rear: np.ndarray,
+                ends: np.ndarray) -> np.ndarray:
+        """(progress, speed, rear length) [P, n, 3] of each proposal's leader (``_update_leading_agents``) at
+        progress ``x`` [P, n] and rear-axle poses [P, n, 3]: of the forecasts and red lanes at ``sample`` in its
+        path's corridor, the one ahead (centroid's progress beyond ``x``) nearest the ego's footprint, else
+        ``ends``."""
+        polygons = candidates.polygons[:, sample]  # [P, I]
+        if not polygons.shape[-1]:
+            return np.broadcast_to(ends, (*x.shape, 3))
+        distance = shapely.distance(box_polygons(self._boxes(rear))[..., None], polygons[:, None])  # [P, n, I]
+        distance = np.where(candidates.along[:, sample, None] > x[..., None], distance, np.inf)
+        nearest = distance.argmin(axis=-1)[..., None]
+        gap = np.take_along_axis(distance, nearest, -1)[..., 0]
+        speed = np.take_along_axis(candidates.speed[:, sample], nearest[..., 0], -1)
+        yaw = np.take_along_axis(candidates.yaw[:, sample], nearest[..., 0], -1)
+        found = np.stack([x + gap, speed * np.cos(yaw - rear[..., 2]), np.zeros(x.shape)], -1)
+        return np.where(np.isfinite(gap)[..., None], found, ends)
 
     def _simulate(self, reference: np.ndarray, pose: np.ndarray, kinematics: np.ndarray) -> np.ndarray:
         """Rear-axle x, y, yaw, speed, acceleration [N, S + 1, 5] of the proposals' references [N, S + 1, 3] tracked
@@ -269,6 +279,27 @@ class PDMClosedPolicy:
         h = np.array([np.cos(rear[2]), np.sin(rear[2])])
         poses = np.column_stack([rear[:2] + correcting * times[:, None] * h, np.full(len(times), rear[2])])
         return poses, np.zeros(len(times))
+
+
+class _Candidates:
+    """Each path's possible leaders at each forecast sample [P, M', I] (``_leader``): the forecasts and red lanes
+    whose polygons intersect the path's corridor, in object order, padded (None polygons, progress -inf, speed and
+    yaw 0); their centroids' progress along the path, speeds and yaws."""
+
+    def __init__(self, observed: list[dict], paths: list[_Path], corridors: np.ndarray) -> None:
+        hits = [shapely.intersects(c, obs["polygons"]) for obs, c in zip(observed, corridors, strict=True)]
+        width = max(h.sum(axis=1).max(initial=0) for h in hits)
+        shape = (len(paths), len(hits[0]), width)
+        self.polygons, self.along = np.full(shape, None, object), np.full(shape, -np.inf)
+        self.speed, self.yaw = np.zeros(shape), np.zeros(shape)
+        for i, (obs, path, hit) in enumerate(zip(observed, paths, hits, strict=True)):
+            order = np.argsort(~hit, axis=1, kind="stable")[:, :width]  # the hits first, in object order
+            sample, slot = np.nonzero(np.take_along_axis(hit, order, 1))
+            obj = order[sample, slot]
+            self.polygons[i, sample, slot] = obs["polygons"][sample, obj]
+            self.along[i, sample, slot] = shapely.line_locate_point(path.line, shapely.centroid(self.polygons[i, sample,
+                                                                                                             slot]))
+            self.speed[i, sample, slot], self.yaw[i, sample, slot] = obs["speed"][obj], obs["yaw"][obj]
 
 
 @dataclass

@@ -31,17 +31,18 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from modules.metrics.boxes import box_corners_np
 from modules.metrics.nuplan.collisions import STOPPED_SPEED_MPS
 from modules.metrics.nuplan.comfort import signals_along, within_bounds
 from modules.metrics.nuplan.direction import COMPLIANCE_M, VIOLATION_M
 from modules.metrics.nuplan.trace import box_polygons, boxes_collide, is_ahead, is_behind
-from modules.metrics.boxes import box_corners_np
 
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}  # WEIGHTED_METRICS_WEIGHTS
 PROGRESS_DISTANCE_THRESHOLD = 0.1  # m, below it every compliant proposal's progress scores 1
 TTC_STOPPED_SPEED = 5e-3  # m/s, STOPPED_SPEED_THRESHOLD (ttc)
 TTC_FUTURE_STEPS = (0, 3, 6, 9)  # np.arange(0, 10, 3): projections 0 .. 0.9 s ahead at 10 Hz
 STATIC_COLLISION_SCORE = 0.5  # a non-agent object hit at fault
+SEPARATION_MARGIN = 1e-6  # m, a gap this wide on a box's axis proves two boxes apart (rounding is ~1e-10 m)
 
 
 @dataclass
@@ -104,6 +105,40 @@ def ego_areas(corners: np.ndarray, centre: np.ndarray, lanes: np.ndarray,
     return multiple, nondrivable, ~centre_in.any(0).reshape(shape)
 
 
+def _collide(ego: np.ndarray, objects: np.ndarray, candidate: np.ndarray | bool = True) -> np.ndarray:
+    """``boxes_collide`` of ego boxes [N, ..., 1, 5] and objects [1, ..., K, 5] where ``candidate`` [N, ..., K]
+    holds (False elsewhere), exactly, with fewer tests: the (time, object) pairs farther from every proposal's box
+    than any radius pre-check allows (a bound about the proposals' mean centre) are skipped, and shapely (polygon
+    building dominates the scorer) runs only on the pairs within the pre-check that no side of either box separates
+    by more than ``SEPARATION_MARGIN``: a gap between the corner sets' projections on any axis proves them apart."""
+    ego, objects = np.asarray(ego, dtype=np.float64), np.asarray(objects, dtype=np.float64)
+    shape = np.broadcast_shapes(ego.shape, objects.shape)[:-1]
+    out = np.zeros(shape, bool)
+    size_e, size_o = np.hypot(ego[..., 3], ego[..., 4]), np.hypot(objects[..., 3], objects[..., 4])
+    mean = ego[..., :2].mean(axis=0)  # [..., 1, 2]
+    spread = np.hypot(*np.moveaxis(ego[..., :2] - mean, -1, 0)).max(axis=0)
+    reach = np.hypot(*np.moveaxis(objects[0, ..., :2] - mean, -1, 0)) - spread  # <= every proposal's distance
+    maybe = np.nonzero(reach < (size_e.max(axis=0) + size_o[0]) / 2.0 + SEPARATION_MARGIN)  # [..., K] indices
+    if not len(maybe[0]):
+        return out
+    a, b = ego[(slice(None), *maybe[:-1], 0)], objects[(0, *maybe)][None]  # [N, M, 5], [1, M, 5]
+    radius = (size_e[(slice(None), *maybe[:-1], 0)] + size_o[(0, *maybe)][None]) / 2.0  # boxes_collide's pre-check
+    near = (np.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]) < radius) & np.broadcast_to(candidate, shape)[
+        (slice(None), *maybe)]
+    n, m = np.nonzero(near)
+    a, b = a[n, m], b[0, m]
+    centre = a[:, None, :2]
+    corners_a, corners_b = box_corners_np(*a.T) - centre, box_corners_np(*b.T) - centre  # [M, 4, 2]
+    yaw = np.stack([a[:, 2], a[:, 2] + np.pi / 2, b[:, 2], b[:, 2] + np.pi / 2], -1)
+    axes = np.stack([np.cos(yaw), np.sin(yaw)], -1).transpose(0, 2, 1)  # [M, 2, 4 axes]
+    on_a, on_b = corners_a @ axes, corners_b @ axes  # [M, 4 corners, 4 axes]
+    apart = (on_a.max(1) < on_b.min(1) - SEPARATION_MARGIN) | (on_b.max(1) < on_a.min(1) - SEPARATION_MARGIN)
+    unresolved = ~apart.any(-1)
+    n, m = n[unresolved], m[unresolved]
+    out[(n, *(i[m] for i in maybe))] = boxes_collide(a[unresolved], b[unresolved])
+    return out
+
+
 def _first_hits(hit: np.ndarray) -> tuple[np.ndarray, ...]:
     """(proposal, time index, object) of each pair's first overlap, for ``hit`` [N, T', K]."""
     n, k = np.nonzero(hit.any(axis=1))
@@ -117,7 +152,7 @@ def collisions(boxes: np.ndarray, rear: np.ndarray, speed: np.ndarray, scene: Sc
     n_prop, steps = boxes.shape[:2]
     score, first = np.ones(n_prop), np.full(n_prop, np.inf)
     objects = scene.boxes[:steps]
-    n, t, k = _first_hits(boxes_collide(boxes[:, :, None], objects[None]))
+    n, t, k = _first_hits(_collide(boxes[:, :, None], objects[None]))
     if not len(n):
         return score, first
     obj = objects[t, k]
@@ -142,7 +177,7 @@ def time_to_collision(boxes: np.ndarray, rear: np.ndarray, speed: np.ndarray, sc
     projected = np.concatenate([boxes[:, :, None, :2] + shift,
                                 np.broadcast_to(boxes[:, :, None, 2:], (n_prop, steps, len(future), 3))], -1)
     at = np.arange(steps)[:, None] + future  # [T, F] forecast index
-    hit = boxes_collide(projected[..., None, :], scene.boxes[at][None]) & (speed >= TTC_STOPPED_SPEED)[..., None, None]
+    hit = _collide(projected[..., None, :], scene.boxes[at][None], (speed >= TTC_STOPPED_SPEED)[..., None, None])
     n, tf, k = _first_hits(hit.reshape(n_prop, steps * len(future), -1))
     t = tf // len(future)
     centre = scene.boxes[at.reshape(-1)[tf], k, :2]

@@ -11,10 +11,10 @@ import pytest
 import shapely
 
 from evaluate import evaluate, make_policy
-from modules.metrics.nuplan.trace import box_polygons
+from modules.metrics.nuplan.trace import box_polygons, boxes_collide
 from pipelines.closed_loop import pdm_closed
 from pipelines.closed_loop.pdm_closed import PDMClosedPolicy
-from pipelines.closed_loop.pdm_scorer import aggregate
+from pipelines.closed_loop.pdm_scorer import _collide, aggregate
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig
@@ -120,3 +120,22 @@ def test_policy_pdm_closed_evaluates_the_nuplan_sample(cfg_eval, tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["policy"] == "pdm_closed" and 0.0 <= report["cls_nr"] <= 1.0
     assert (out / "report.md").is_file()
+
+
+def test_the_scorers_collision_test_is_boxes_collide():
+    """``_collide`` skips far pairs and the ones a box side separates, so it must equal ``boxes_collide`` (masked by
+    the candidates) exactly, touching boxes (shapely: intersecting) included."""
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        n, t, k = 15, 6, int(rng.integers(0, 12))
+        base = np.array([6e5, 4e6])
+        ego = np.concatenate([base + 3 * rng.normal(size=(n, t, 1, 2)), rng.uniform(-3, 3, (n, t, 1, 1)),
+                              np.broadcast_to([5.176, 2.297], (n, t, 1, 2))], -1)
+        objects = np.concatenate([base + 8 * rng.normal(size=(1, t, k, 2)), rng.uniform(-3, 3, (1, t, k, 1)),
+                                  rng.uniform(0.3, 6, (1, t, k, 2))], -1)
+        if k:  # alongside the first proposal's box, sides touching
+            x, y, yaw = ego[0, 0, 0, :3]
+            side = (2.297 + objects[0, 0, 0, 4]) / 2
+            objects[0, 0, 0, :3] = [x - side * np.sin(yaw), y + side * np.cos(yaw), yaw]
+        candidate = rng.uniform(size=(n, t, k)) > 0.2
+        assert np.array_equal(_collide(ego, objects, candidate), boxes_collide(ego, objects) & candidate)
