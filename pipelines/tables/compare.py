@@ -8,7 +8,9 @@ The runs' per-scene rows are paired on (scene, seed) (on the scene alone when ea
 of both runs repeats one rollout; a run with one rollout per scene is paired with each seed of the other), and
 each metric gets A's and B's value, the mean paired difference A - B with a
 95 % paired bootstrap interval, a p-value and a verdict: exact McNemar for the 0/1 rates, paired bootstrap and
-Wilcoxon signed-rank for L2 and discomfort (a verdict needs both below 0.05). Lower is better for every metric.
+Wilcoxon signed-rank for L2 and discomfort (a verdict needs both below 0.05). Lower is better for every metric but
+nuPlan's score and its sub-metrics (per_scene.csv's ``nuplan_score`` and the ``NUPLAN_SUB_METRICS``: shares of
+scenes passing, or mean scores), where higher is better; the multipliers' McNemar counts are of failing scenes.
 Two runs on different scenes or datasets are refused: intersecting them would compare other scenes than either
 run's report.
 """
@@ -25,12 +27,24 @@ import numpy as np
 import pandas as pd
 
 from pipelines.atomic import write_text_atomic
-from pipelines.closed_loop.report import MEAN_COLUMNS, RATE_COLUMNS, SECONDARY, TABLE1, distinct_seed_rows, report_key
+from pipelines.closed_loop.report import (
+    MEAN_COLUMNS,
+    NUPLAN_SCORE,
+    NUPLAN_SUB_METRICS,
+    RATE_COLUMNS,
+    SECONDARY,
+    TABLE1,
+    distinct_seed_rows,
+    report_key,
+)
 from pipelines.errors import InputError, print_error
 from pipelines.statistics import exact_mcnemar, paired_bootstrap, wilcoxon_p
 
 ALPHA = 0.05
 LABELS = dict(TABLE1 + SECONDARY)  # report key -> label, in the order the comparison lists them
+# per_scene.csv columns where higher is better, with their labels
+HIGHER_IS_BETTER = {NUPLAN_SCORE: "nuPlan score (higher is better)",
+                    **{c: f"nuPlan {label} (higher is better)" for c, label in NUPLAN_SUB_METRICS}}
 KEY_COLUMNS = ("scene_id", "seed")
 
 
@@ -151,37 +165,43 @@ def _is_binary(values: pd.Series) -> bool:
 
 def metric_columns(rows_a: pd.DataFrame, rows_b: pd.DataFrame) -> list[tuple[str, str]]:
     """(column, ``rate`` or ``mean``) of every metric both runs hold, in Table 1's then the secondary order: the
-    rate columns, L2 and discomfort, and any other column that is 0/1 in both runs (a new rate)."""
+    rate columns, L2 and discomfort, any other column that is 0/1 in both runs (a new rate), then nuPlan's score
+    and sub-metrics (a mean, or a rate where 0/1 in both runs)."""
     common = [c for c in rows_a.columns if c in rows_b.columns and c != "seed"]
+    scores = [c for c in common if c in HIGHER_IS_BETTER]
+    common = [c for c in common if c not in HIGHER_IS_BETTER]
     kinds = [(c, "mean") for c in common if c in MEAN_COLUMNS]
     kinds += [(c, "rate") for c in common if c in RATE_COLUMNS or (
         c not in MEAN_COLUMNS and _is_binary(rows_a[c]) and _is_binary(rows_b[c]))]
     order = list(LABELS)
-    return sorted(kinds, key=lambda ck: order.index(report_key(ck[0])) if report_key(ck[0]) in order else len(order))
+    kinds = sorted(kinds, key=lambda ck: order.index(report_key(ck[0])) if report_key(ck[0]) in order else len(order))
+    order = list(HIGHER_IS_BETTER)
+    return kinds + [(c, "rate" if _is_binary(rows_a[c]) and _is_binary(rows_b[c]) else "mean")
+                    for c in sorted(scores, key=order.index)]
 
 
-def verdict(diff: float, p: float) -> str:
-    """Lower is better; anything not separated at p < 0.05 is called so, whatever the means say."""
-    if p < ALPHA and diff < 0:
-        return "A better"
-    if p < ALPHA and diff > 0:
-        return "B better"
-    return "not separated"
+def verdict(diff: float, p: float, higher_is_better: bool = False) -> str:
+    """Lower is better unless ``higher_is_better``; anything not separated at p < 0.05 is called so, whatever the
+    means say."""
+    if p >= ALPHA or diff == 0:
+        return "not separated"
+    return "A better" if (diff > 0) == higher_is_better else "B better"
 
 
-def _rate(column: str, a: np.ndarray, b: np.ndarray, specs: tuple[str, str]) -> dict:
+def _rate(column: str, a: np.ndarray, b: np.ndarray, specs: tuple[str, str], higher_is_better: bool = False) -> dict:
     for values, spec in zip((a, b), specs, strict=True):
         if not np.isin(values, (0.0, 1.0)).all():
             raise InputError(f"{spec}: column {column} holds values other than 0/1")
-    only_a, only_b = int(((a == 1) & (b == 0)).sum()), int(((a == 0) & (b == 1)).sum())
+    failed_a, failed_b = (1 - a, 1 - b) if higher_is_better else (a, b)
+    only_a, only_b = int(((failed_a == 1) & (failed_b == 0)).sum()), int(((failed_a == 0) & (failed_b == 1)).sum())
     diff, lo, hi, _ = paired_bootstrap(100 * (a - b))
     p = exact_mcnemar(only_a, only_b)
     return {"test": "exact McNemar", "a": 100 * float(a.mean()), "b": 100 * float(b.mean()), "diff": diff,
             "ci": [lo, hi], "p": p, "failed_only_in_a": only_a, "failed_only_in_b": only_b, "n": len(a),
-            "verdict": verdict(diff, p)}
+            "verdict": verdict(diff, p, higher_is_better)}
 
 
-def _mean(a: np.ndarray, b: np.ndarray) -> dict:
+def _mean(a: np.ndarray, b: np.ndarray, higher_is_better: bool = False) -> dict:
     both = ~np.isnan(a) & ~np.isnan(b)  # a scene without evaluated frames has no value
     a, b = a[both], b[both]
     diff, lo, hi, p_bootstrap = paired_bootstrap(a - b)
@@ -189,7 +209,8 @@ def _mean(a: np.ndarray, b: np.ndarray) -> dict:
     p = max(p_bootstrap, p_wilcoxon)
     return {"test": "paired bootstrap + Wilcoxon", "a": float(a.mean()) if len(a) else math.nan,
             "b": float(b.mean()) if len(b) else math.nan, "diff": diff, "ci": [lo, hi], "p": p,
-            "p_bootstrap": p_bootstrap, "p_wilcoxon": p_wilcoxon, "n": len(a), "verdict": verdict(diff, p)}
+            "p_bootstrap": p_bootstrap, "p_wilcoxon": p_wilcoxon, "n": len(a),
+            "verdict": verdict(diff, p, higher_is_better)}
 
 
 def compare(a: Run, b: Run) -> dict:
@@ -199,9 +220,13 @@ def compare(a: Run, b: Run) -> dict:
     metrics = []
     for column, kind in metric_columns(rows_a, rows_b):
         values_a, values_b = rows_a[column].to_numpy(float), rows_b[column].to_numpy(float)
-        result = _rate(column, values_a, values_b, (a.spec, b.spec)) if kind == "rate" else _mean(values_a, values_b)
-        key = report_key(column)
-        metrics.append({"metric": key, "label": LABELS.get(key, f"{column} %"), "kind": kind, **result})
+        higher = column in HIGHER_IS_BETTER
+        result = (_rate(column, values_a, values_b, (a.spec, b.spec), higher) if kind == "rate"
+                  else _mean(values_a, values_b, higher))
+        key = column if higher else report_key(column)
+        label = (HIGHER_IS_BETTER[column] + (" %" if kind == "rate" else "")) if higher \
+            else LABELS.get(key, f"{column} %")
+        metrics.append({"metric": key, "label": label, "kind": kind, "higher_is_better": higher, **result})
     return {"a": {"run": a.spec, "policy": a.policy}, "b": {"run": b.spec, "policy": b.policy},
             "dataset": a.dataset, "split": a.split, "paired_on": keys, "notes": notes, "alpha": ALPHA,
             "metrics": metrics}
@@ -227,7 +252,8 @@ def markdown(comparison: dict) -> str:
         lo, hi = m["ci"]
         lines.append(f"| {m['label']} | {_number(m['a'])} | {_number(m['b'])} | {_number(m['diff'])} "
                      f"({_number(lo)} to {_number(hi)}) | {_p_cell(m)} | {m['test']} | {m['n']} | {m['verdict']} |")
-    lines += ["", "Lower is better for every metric; a verdict needs p < 0.05 (L2 and discomfort: both tests). Rates "
+    lines += ["", "Lower is better for every metric not marked higher is better; a verdict needs p < 0.05 (L2 and "
+              "discomfort: both tests). Rates "
               "are % of the paired scenes, their difference in points with a paired bootstrap interval; L2 and "
               "discomfort are means of the per-scene values (the reports' own pool frames)."]
     return "\n".join(lines) + "\n"

@@ -207,14 +207,16 @@ def verdict_lines(rows: list[dict]) -> list[str]:
               for name, v in r["verdicts"].items()]
     if not judged:
         return []
-    lines = ["", "Paired verdicts (lower is better; each scene averaged over the row's seeds, then a sign test for "
-             "the rates, Wilcoxon for discomfort and L2, p < 0.05; `--`: no per-scene rows or other scenes):", "",
-             "| Model | Dataset | against | N | " + " | ".join(name for _, name in METRICS) + " |",
-             "|" + "---|" * (len(METRICS) + 4)]
+    judged_metrics = [*METRICS, ("cls", "nuPlan score")]
+    lines = ["", "Paired verdicts (each scene averaged over the row's seeds, then a sign test for the rates, Wilcoxon "
+             "for discomfort, L2 and nuPlan's score, p < 0.05; better: lower, but a higher score; `--`: no per-scene "
+             "rows, other scenes, or no score):", "",
+             "| Model | Dataset | against | N | " + " | ".join(name for _, name in judged_metrics) + " |",
+             "|" + "---|" * (len(judged_metrics) + 4)]
     for r, name, v in judged:
         n = next((x[2] for x in v.values() if x is not None), "--")
         lines.append(f"| {r['label']} | {r['dataset']} | {name} | {n} | "
-                     + " | ".join(verdict_text(v[m]) for m, _ in METRICS) + " |")
+                     + " | ".join(verdict_text(v[m]) for m, _ in judged_metrics) + " |")
     return lines
 
 

@@ -5,7 +5,8 @@ A row has one run per training seed, each scored on the same scenes as the refer
 would count every scene three times and overstate the evidence, so each scene's value is first averaged over the
 row's runs (a rate becomes the share of seeds that failed the scene), and the test is paired over scenes: for the
 rates an exact two-sided sign test on the scenes where the two rows differ (with one seed a side it is exactly
-McNemar's test), for L2 and discomfort Wilcoxon's signed-rank test on the per-scene differences.
+McNemar's test), for L2, discomfort and nuPlan's score Wilcoxon's signed-rank test on the per-scene differences.
+Lower is better, but for nuPlan's score (CLS-NR or CLS-R, whichever the runs were scored with; nuPlan rows only).
 """
 
 from __future__ import annotations
@@ -15,24 +16,28 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from pipelines.closed_loop.report import MEAN_COLUMNS, distinct_seed_rows
+from pipelines.closed_loop.report import MEAN_COLUMNS, NUPLAN_SCORE, distinct_seed_rows
 from pipelines.statistics import exact_mcnemar, wilcoxon_p
 
 ALPHA = 0.05
 # Table 1's metrics (report key) and their per_scene.csv columns.
-COLUMNS = {"collision_pct": "collision", "offroad_pct": "offroad", "discomfort_pct": "discomfort", "l2_m": "l2"}
+COLUMNS = {"collision_pct": "collision", "offroad_pct": "offroad", "discomfort_pct": "discomfort", "l2_m": "l2",
+           "cls": NUPLAN_SCORE}
+HIGHER_IS_BETTER = {NUPLAN_SCORE}
 
 
 def scene_means(runs_rows: Sequence[pd.DataFrame]) -> pd.DataFrame:
     """Per scene id, each metric's mean over the runs (each run's seeds reduced as its report's)."""
-    rows = pd.concat([distinct_seed_rows(r).groupby("scene_id")[list(COLUMNS.values())].mean() for r in runs_rows])
+    rows = pd.concat([distinct_seed_rows(r).groupby("scene_id")[[c for c in COLUMNS.values() if c in r]].mean()
+                      for r in runs_rows])
     return rows.groupby(level=0).mean()
 
 
 def paired_p(a: np.ndarray, b: np.ndarray, column: str) -> float:
-    """Two-sided p of the paired per-scene values ``a`` and ``b``: a sign test for rates, Wilcoxon for means."""
+    """Two-sided p of the paired per-scene values ``a`` and ``b``: a sign test for rates, Wilcoxon for means and
+    scores."""
     diffs = a - b
-    if column in MEAN_COLUMNS:
+    if column in MEAN_COLUMNS or column in HIGHER_IS_BETTER:
         return wilcoxon_p(diffs)
     return exact_mcnemar(int((diffs > 0).sum()), int((diffs < 0).sum()))
 
@@ -54,7 +59,8 @@ def verdict(row_runs: Sequence[pd.DataFrame | None], reference_runs: Sequence[pd
         keep = a[column].notna() & b[column].notna()
         x, y = a[column][keep].to_numpy(float), b[column][keep].to_numpy(float)
         p = paired_p(x, y, column)
-        word = "not separated" if p >= ALPHA else "better" if x.mean() < y.mean() else "worse"
+        lower = x.mean() < y.mean()
+        word = "not separated" if p >= ALPHA else "better" if lower != (column in HIGHER_IS_BETTER) else "worse"
         out[metric] = (word, p, int(keep.sum()))
     return out
 

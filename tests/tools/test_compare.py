@@ -146,3 +146,23 @@ def test_bad_runs_are_one_line_errors(tmp_path, capsys):
         write_run(tmp_path / name, "physvarmix", pd.concat([rows.assign(seed=s, l2=float(s)) for s in seeds]))
     error = one_line_error(capsys, str(tmp_path / "seeds01"), str(tmp_path / "seeds23"))
     assert "was evaluated with seeds [0, 1] and RUN_B" in error and "compare runs of the same seeds" in error
+
+
+def test_nuplan_scores_are_higher_better(tmp_path):
+    # A makes progress on every scene, B on 3: 7 scenes failed by B only. A's score is above B's on every scene.
+    zeros = [0] * 10
+    b_score = np.linspace(0.3, 0.7, 10)
+    a = write_run(tmp_path / "a", "physvarmix", scene_rows(zeros, zeros, np.ones(10)).assign(
+        nuplan_making_progress=1.0, nuplan_score=b_score + 0.2), dataset="nuplan")
+    b = write_run(tmp_path / "b", "constant_velocity", scene_rows(zeros, zeros, np.ones(10)).assign(
+        nuplan_making_progress=[1.0, 1.0, 1.0] + [0.0] * 7, nuplan_score=b_score), dataset="nuplan")
+    assert main([str(a), str(b), "--json", str(tmp_path / "out.json")]) == 0
+    metrics = by_metric(tmp_path / "out.json")
+    progress = metrics["nuplan_making_progress"]
+    assert progress["higher_is_better"] and progress["kind"] == "rate"
+    assert (progress["failed_only_in_a"], progress["failed_only_in_b"]) == (0, 7)
+    assert progress["p"] == pytest.approx(2 * 0.5 ** 7) and progress["verdict"] == "A better"
+    assert progress["a"] == 100.0 and progress["b"] == 30.0
+    score = metrics["nuplan_score"]
+    assert score["kind"] == "mean" and score["diff"] == pytest.approx(0.2) and score["verdict"] == "A better"
+    assert metrics["collision_pct"]["verdict"] == "not separated" and not metrics["collision_pct"]["higher_is_better"]

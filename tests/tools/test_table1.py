@@ -182,18 +182,23 @@ def test_planner_rows_and_the_cls_nr_column(tmp_path):
         "references": {"constant_velocity": {"collision_pct": 80.0, "offroad_pct": 50.0, "discomfort_pct": 0.0,
                                              "l2_m": 20.0}}}))
     per_scene(planner, [0] * 10, [5.0] * 10, cv)
+    pd.read_csv(planner / "per_scene.csv").assign(nuplan_score=0.95).to_csv(planner / "per_scene.csv", index=False)
     rows = table1.summarise(tmp_path, count_params=False)
     idm = next(r for r in rows if r["label"] == "IDM planner")
     physvarmix = next(r for r in rows if r["label"] == "PhysVarMix" and r["dataset"] == "nuplan")
     assert idm["kind"] == "planner" and idm["runs"] == 1 and idm["dataset"] == "nuplan"
     # the planner fails none of the 8 scenes constant velocity fails: sign test 2 * 0.5^8
     assert idm["verdicts"]["constant velocity"]["collision_pct"] == ("better", pytest.approx(2 * 0.5 ** 8), 10)
+    # a higher score than PhysVarMix's on 9 scenes, tied on one (which Wilcoxon drops): 2 / 2^9
+    assert idm["verdicts"]["PhysVarMix"]["cls"] == ("better", pytest.approx(2 / 2 ** 9), 10)
+    assert idm["verdicts"]["constant velocity"]["cls"] is None
     assert physvarmix["scores"]["cls_nr"] == pytest.approx((0.7, 0.1))  # population std of (0.6, 0.8)
     _, n, mean, (lo, hi) = physvarmix["scores"]["cls_nr_scenes"]
     assert n == 20 and mean == pytest.approx(np.mean(scores)) and lo < mean < hi
     assert next(r for r in rows if r["label"] == "PDM-Closed")["runs"] == 0
     md = table1.markdown(rows)
-    assert "| IDM planner | nuplan |" in md and "| 0.90 ± 0.00 |" in md and "CLS-NR" in md
+    assert "| IDM planner | nuplan |" in md and "| 0.90 ± 0.00 (0.95, 0.95-0.95) |" in md and "CLS-NR" in md
+    assert "| IDM planner | nuplan | PhysVarMix | 10 |" in md and md.count("better (p 0.004)") == 1
 
 
 def test_make_table1_evaluates_a_planner_once_and_resumes(shards, tmp_path):
