@@ -4,8 +4,10 @@ and evaluate the rule-based planners (``table1.PLANNERS``, nuPlan) once on the s
 (``pipelines.tables.table1``).
 
 Each run is a train.py process into ``<out>/<dataset>/<policy>/seed<k>/`` and an evaluate.py process into its
-``closed_loop/`` (the scenes of the dataset's evaluation split, renders off), each logging to a file beside its
-output, so the console shows one progress bar (runs done, rate, ETA) and one line per failure. A rerun resumes:
+``closed_loop/`` (the scenes of the dataset's evaluation split, renders off); a nuPlan run (a planner's too) is
+evaluated a second time with the devkit's CLS-R agents into ``closed_loop_r/`` for Table 1's CLS-R column
+(not with ``--no-cls-r``). Each process logs to a file beside its output, so the console shows one progress bar (runs
+done, rate, ETA) and one line per failure. A rerun resumes:
 finished evaluations are kept, finished trainings are not repeated and an interrupted one resumes from its
 checkpoint (train.py's auto-resume). A failed run does not stop the others; the command then exits 1 naming them.
 A cluster user runs the same rows at the paper's size with ``trainer=ddp_4gpu`` (``--size paper``: the rows' paper
@@ -30,6 +32,8 @@ from pipelines.tables.write import write_table
 
 ROOT = Path(__file__).resolve().parents[2]
 SIZES = ("sample_cpu", "paper")
+# evaluate.py's agents for CLS-R: IDM along the lane graph (the report's key is then cls_r)
+REACTIVE = ("simulation.reactive_agents=true", "simulation.reactive_model=lane_graph")
 
 
 def trained(run_dir: Path) -> bool:
@@ -49,15 +53,21 @@ def train_command(row: table1.Row, seed: int, run_dir: Path, size: str, extra: S
             f"hydra.run.dir={run_dir}", *extra]
 
 
+def evaluation_dir(run_dir: Path, reactive: bool) -> Path:
+    """Where the run's evaluation goes: ``closed_loop/``, or with CLS-R's agents ``closed_loop_r/``."""
+    return run_dir / (table1.REACTIVE_DIR if reactive else "closed_loop")
+
+
 def evaluate_command(row: table1.Row | table1.Planner, run_dir: Path, num_scenes: int | None,
-                     extra: Sequence[str]) -> list[str]:
-    """evaluate.py on the row's dataset into ``run_dir/closed_loop``: a model row's checkpoint of ``run_dir``, a
-    planner row's ``policy=``."""
+                     extra: Sequence[str], reactive: bool = False) -> list[str]:
+    """evaluate.py on the row's dataset into ``evaluation_dir``: a model row's checkpoint of ``run_dir``, a
+    planner row's ``policy=``; ``reactive``: with CLS-R's agents (``REACTIVE``)."""
     scenes = "null" if num_scenes is None else str(num_scenes)
     ckpt = run_dir / "checkpoints" / "last.ckpt"
     what = f"policy={row.policy}" if isinstance(row, table1.Planner) else f"ckpt={ckpt}"
     return [sys.executable, "evaluate.py", what, f"dataset={row.dataset}", f"num_scenes={scenes}",
-            f"hydra.run.dir={run_dir / 'closed_loop'}", "render.figures=0", "render.animations=0", *extra]
+            f"hydra.run.dir={evaluation_dir(run_dir, reactive)}", "render.figures=0", "render.animations=0",
+            *(REACTIVE if reactive else ()), *extra]
 
 
 def run_logged(command: list[str], log: Path) -> int:
@@ -69,47 +79,61 @@ def run_logged(command: list[str], log: Path) -> int:
         return subprocess.run(command, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT).returncode
 
 
+def evaluate(row: table1.Row | table1.Planner, run_dir: Path, num_scenes: int | None, extra: Sequence[str],
+             name: str, cls_r: bool) -> str | None:
+    """The run's evaluations not finished yet (its report.json absent): the normal one and, on nuPlan with
+    ``cls_r``, the one with CLS-R's agents, logged beside their folders; what failed, or None. A failed first
+    evaluation skips the second: the table shows no row without it."""
+    for reactive in (False, True) if cls_r and row.dataset == "nuplan" else (False,):
+        folder = evaluation_dir(run_dir, reactive)
+        if (folder / "report.json").is_file():
+            continue
+        log = folder.with_name(f"{folder.name}.log")
+        status = run_logged(evaluate_command(row, run_dir, num_scenes, extra, reactive), log)
+        if status != 0:
+            return f"{name}: evaluate.py exited {status}, see {log}"
+    return None
+
+
+def fail(failed: list[str], message: str) -> None:
+    """Add ``message`` to the failures and print it above the progress bar."""
+    failed.append(message)
+    tqdm.write(f"error: {message}", file=sys.stderr)
+
+
 def jobs(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path) -> list[tuple[table1.Row, int, Path]]:
     return [(row, seed, out / row.dataset / row.policy / f"seed{seed}") for row in rows for seed in seeds]
 
 
 def run_all(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path, size: str, num_scenes: int | None,
-            train_args: Sequence[str], eval_args: Sequence[str]) -> list[str]:
-    """Train and evaluate every (row, seed) not finished yet; returns what failed."""
-    failed = []
+            train_args: Sequence[str], eval_args: Sequence[str], cls_r: bool = True) -> list[str]:
+    """Train and evaluate every (row, seed) not finished yet (``evaluate``); returns what failed."""
+    failed: list[str] = []
     todo = jobs(rows, seeds, out)
     with tqdm(todo, desc="table1", unit="run", dynamic_ncols=True) as bar:
         for row, seed, run_dir in bar:
             bar.set_postfix_str(f"{row.policy} {row.dataset} seed {seed}")
-            if (run_dir / "closed_loop" / "report.json").is_file():
-                continue
             name = f"{row.label} ({row.dataset}, seed {seed})"
-            if not trained(run_dir):
+            if not (run_dir / "closed_loop" / "report.json").is_file() and not trained(run_dir):
                 status = run_logged(train_command(row, seed, run_dir, size, train_args), run_dir / "train.log")
                 if status != 0 or not trained(run_dir):
-                    failed.append(f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
-                    tqdm.write(f"error: {failed[-1]}", file=sys.stderr)
+                    fail(failed, f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
                     continue
-            status = run_logged(evaluate_command(row, run_dir, num_scenes, eval_args), run_dir / "closed_loop.log")
-            if status != 0:
-                failed.append(f"{name}: evaluate.py exited {status}, see {run_dir / 'closed_loop.log'}")
-                tqdm.write(f"error: {failed[-1]}", file=sys.stderr)
+            if message := evaluate(row, run_dir, num_scenes, eval_args, name, cls_r):
+                fail(failed, message)
     return failed
 
 
 def evaluate_planners(planners: Sequence[table1.Planner], out: Path, num_scenes: int | None,
-                      eval_args: Sequence[str]) -> list[str]:
-    """Evaluate every planner not evaluated yet into ``<out>/<dataset>/<policy>/closed_loop``; returns what failed."""
-    failed = []
+                      eval_args: Sequence[str], cls_r: bool = True) -> list[str]:
+    """Evaluate every planner not evaluated yet into ``<out>/<dataset>/<policy>/`` (``evaluate``); returns what
+    failed."""
+    failed: list[str] = []
     for planner in tqdm(planners, desc="table1 planners", unit="run", dynamic_ncols=True):
         run_dir = out / planner.dataset / planner.policy
-        if (run_dir / "closed_loop" / "report.json").is_file():
-            continue
-        status = run_logged(evaluate_command(planner, run_dir, num_scenes, eval_args), run_dir / "closed_loop.log")
-        if status != 0:
-            failed.append(f"{planner.label} ({planner.dataset}): evaluate.py exited {status}, see "
-                          f"{run_dir / 'closed_loop.log'}")
-            tqdm.write(f"error: {failed[-1]}", file=sys.stderr)
+        if message := evaluate(planner, run_dir, num_scenes, eval_args, f"{planner.label} ({planner.dataset})",
+                               cls_r):
+            fail(failed, message)
     return failed
 
 
@@ -124,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
     parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
     parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
+    parser.add_argument("--no-cls-r", dest="cls_r", action="store_false",
+                        help="no second evaluation of the nuPlan runs with CLS-R's agents (quicker; CLS-R: --)")
     args = parser.parse_args(argv)
     known = {row.policy for row in table1.ROWS} | {p.policy for p in table1.PLANNERS}
     unknown = sorted(set(args.rows or ()) - known)
@@ -139,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     planners = [p for p in table1.PLANNERS if p.available and p.dataset in args.datasets and (args.rows is None or
                                                                                            p.policy in args.rows)]
     failed = run_all([row for row in chosen if row.available], args.seeds, args.out, args.size,
-                     args.num_scenes or None, args.train_arg, args.eval_arg)
-    failed += evaluate_planners(planners, args.out, args.num_scenes or None, args.eval_arg)
+                     args.num_scenes or None, args.train_arg, args.eval_arg, args.cls_r)
+    failed += evaluate_planners(planners, args.out, args.num_scenes or None, args.eval_arg, args.cls_r)
     write_table(1, args.out, args.out)
     if failed:
         print(f"error: {len(failed)} run(s) failed: " + "; ".join(failed), file=sys.stderr)

@@ -7,8 +7,10 @@ paper's order (its Lyft block, then its nuPlan block) with mean +/- std over the
 interval over the scenes of all its runs pooled, followed by each dataset's reference policies (constant velocity
 and log replay, from the same reports: same scenes; their rows from the first report, the scenes are the same), and
 on nuPlan the rule-based planners (``PLANNERS``: the devkit's IDM planner, PDM-Closed), evaluated once on the same
-scenes (they are deterministic and untrained). Beside the paper's four columns, nuPlan's closed-loop score (CLS-NR,
-``cls_nr``: mean over seeds, and the bootstrap interval of the pooled scenes' scores); "--" on Lyft. Each
+scenes (they are deterministic and untrained). Beside the paper's four columns, nuPlan's closed-loop score (``SCORES``:
+mean over seeds, and the bootstrap interval of the pooled scenes' scores) with log-replayed agents (CLS-NR,
+``cls_nr``, the run's report) and with the devkit's reactive agents (CLS-R, ``cls_r``, from the run's second
+evaluation in ``closed_loop_r/`` beside its report's folder); "--" on Lyft. Each
 row has three parameter counts: Table 1's, ours at the paper size (the model built from the row's paper-size
 config) and the evaluated checkpoint's (the CPU size that ran), and the training steps of its runs (from each
 run's resolved config), so a row trained shorter says so. A row that is not on the platform yet or has no
@@ -18,6 +20,7 @@ finished run is printed as such, never dropped.
 from __future__ import annotations
 
 import importlib.util
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
@@ -26,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipelines.closed_loop.report import NUPLAN_SCORE, distinct_seed_rows
+from pipelines.closed_loop.report import CLS_LABELS, NUPLAN_SCORE, distinct_seed_rows
 from pipelines.config import CONF_DIR
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.statistics import bootstrap_interval
@@ -76,9 +79,28 @@ ROWS = (
 )
 DATASETS = ("lyft", "nuplan")
 REFERENCES = (("constant_velocity", "Constant velocity"), ("log_replay", "Log replay"))
-SCORES = (("cls_nr", "CLS-NR"),)  # nuPlan's closed-loop score (report.json key, column title), Table 1 only
-SCORE_CAPTION = ("CLS-NR: nuPlan's closed-loop score with log-replayed agents (higher is better; nuPlan rows only), "
-                 "mean ± std over training seeds; in brackets the mean of the pooled scenes' scores and its "
+REACTIVE_DIR = "closed_loop_r"  # a run's evaluation with the devkit's CLS-R agents, beside its closed_loop/
+
+
+@dataclass(frozen=True)
+class Score:
+    """A column of nuPlan's closed-loop score (Table 1 only): its report.json key, the folder beside the run's
+    report that holds the report scoring it (None: the run's own report), and the agents it is scored with."""
+
+    key: str
+    folder: str | None
+    agents: str
+
+    @property
+    def title(self) -> str:
+        return CLS_LABELS[self.key]
+
+
+SCORES = (Score("cls_nr", None, "log-replayed agents"),
+          Score("cls_r", REACTIVE_DIR, "IDM agents along the lane graph (the devkit's CLS-R agents)"))
+SCORE_CAPTION = ("nuPlan's closed-loop score (higher is better; nuPlan rows only): "
+                 + ", ".join(f"{s.title} with {s.agents}" for s in SCORES)
+                 + "; mean ± std over training seeds; in brackets the mean of the pooled scenes' scores and its "
                  "bootstrap 95 % interval.")
 
 
@@ -100,19 +122,35 @@ PLANNERS = (Planner("idm", "IDM planner", "pipelines.closed_loop.idm_planner"),
             Planner("pdm_closed", "PDM-Closed", "pipelines.closed_loop.pdm_closed"))
 
 
-def score_cells(runs: Sequence[dict], runs_rows: Sequence[pd.DataFrame | None]) -> dict:
-    """``SCORES``' cells: (mean, population std) over the runs that carry the score, and over the pooled scenes
-    (their per-scene ``nuplan_score``) (None, scenes, mean, bootstrap 95 % interval); None where absent."""
+def beside(report: dict, folder: str | None) -> dict | None:
+    """The report of the run's evaluation in ``folder`` beside the report's own folder (None: the report itself),
+    with its ``report_dir``; None where there is none."""
+    if folder is None:
+        return report
+    path = Path(report["report_dir"]).parent / folder / "report.json"
+    return {**json.loads(path.read_text()), "report_dir": str(path.parent)} if path.is_file() else None
+
+
+def score_cells(runs: Sequence[dict], reference: str | None = None) -> dict:
+    """``SCORES``' cells of a row's runs (their reports), or of the reference policy ``reference`` scored beside
+    them, each from the reports in its folder: (mean, population std) over the runs, and over the pooled scenes
+    (their per-scene ``nuplan_score``) (None, scenes, mean, bootstrap 95 % interval); None unless every run has it,
+    so no cell pools a part of the row's runs."""
     out = {}
-    for key, _ in SCORES:
-        values = [r[key] for r in runs if r.get(key) is not None]
-        out[key] = (float(np.mean(values)), float(np.std(values))) if values and len(values) == len(runs) else None
+    for score in SCORES:
+        scored = [s for s in (beside(r, score.folder) for r in runs) if s is not None]
+        entries = [s if reference is None else s.get("references", {}).get(reference, {}) for s in scored]
+        values = [e[score.key] for e in entries if e.get(score.key) is not None]
+        out[score.key] = ((float(np.mean(values)), float(np.std(values))) if values and len(values) == len(runs)
+                          else None)
+        runs_rows = [scene_rows(s, reference) for s in scored]
         pooled = None
-        if runs_rows and all(rows is not None and NUPLAN_SCORE in rows for rows in runs_rows):
+        if runs_rows and len(runs_rows) == len(runs) and all(rows is not None and NUPLAN_SCORE in rows
+                                                             for rows in runs_rows):
             scores = pd.concat([distinct_seed_rows(rows)[NUPLAN_SCORE] for rows in runs_rows]).dropna().to_numpy(float)
             if len(scores):
                 pooled = (None, len(scores), float(scores.mean()), bootstrap_interval(scores))
-        out[f"{key}_scenes"] = pooled
+        out[f"{score.key}_scenes"] = pooled
     return out
 
 
@@ -139,7 +177,10 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
     grouped: dict[tuple[str, str], list[dict]] = {}
     planned: dict[tuple[str, str], list[dict]] = {}
     planners = {p.policy for p in PLANNERS}
+    companions = {s.folder for s in SCORES if s.folder is not None}  # read beside their runs' reports (score_cells)
     for report in reports(runs_dir):  # a checkpoint scored on another dataset than its own is no Table 1 run
+        if Path(report["report_dir"]).name in companions:
+            continue
         if report.get("train_run") is not None and report.get("train_dataset") in (None, report["dataset"]):
             grouped.setdefault((report["policy"], report["dataset"]), []).append(report)
         elif report.get("train_run") is None and report["policy"] in planners:
@@ -157,7 +198,7 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
                         else None,
                         "run_params": sorted({r["num_params"] for r in runs}), "cells": metric_cells(runs),
                         "scenes": scene_cells([scene_rows(r) for r in runs]),
-                        "scores": score_cells(runs, [scene_rows(r) for r in runs]),
+                        "scores": score_cells(runs),
                         "runs_rows": [scene_rows(r) for r in runs],
                         "constant_velocity_rows": [scene_rows(r, "constant_velocity") for r in runs]})
         out += [planner_row(p, planned.get((p.policy, dataset), [])) for p in PLANNERS if p.dataset == dataset]
@@ -170,7 +211,7 @@ def summarise(runs_dir: Path, rows: Sequence[Row] = ROWS, count_params: bool = T
                         "paper_params": None,
                         "run_params": [], "cells": metric_cells(refs),
                         "scenes": scene_cells([scene_rows(r, key) for r in sources]),
-                        "scores": score_cells(refs, [scene_rows(r, key) for r in sources])})
+                        "scores": score_cells(sources, key)})
     add_verdicts(out)
     return out
 
@@ -182,7 +223,7 @@ def planner_row(planner: Planner, runs: list[dict]) -> dict:
     rows = [scene_rows(r) for r in runs]
     return {"label": planner.label, "dataset": planner.dataset, "kind": "planner", "status": status,
             "runs": len(runs), "seeds": [], "steps": [], "table1_params": "", "paper_params": None, "run_params": [],
-            "cells": metric_cells(runs), "scenes": scene_cells(rows), "scores": score_cells(runs, rows),
+            "cells": metric_cells(runs), "scenes": scene_cells(rows), "scores": score_cells(runs),
             "runs_rows": rows, "constant_velocity_rows": [scene_rows(r, "constant_velocity") for r in runs]}
 
 
@@ -235,13 +276,18 @@ def _steps(row: dict) -> str:
 def row_cells(row: dict, latex: bool) -> list[str]:
     """The row's cells: the paper's four columns, then ``SCORES``."""
     return ([cell(row["cells"][m], latex=latex, scenes=row["scenes"][m]) for m, _ in METRICS]
-            + [cell(row["scores"][k], latex=latex, scenes=row["scores"][f"{k}_scenes"]) for k, _ in SCORES])
+            + [cell(row["scores"][s.key], latex=latex, scenes=row["scores"][f"{s.key}_scenes"]) for s in SCORES])
+
+
+def column_titles() -> list[str]:
+    """The titles of ``row_cells``' columns."""
+    return [name for _, name in METRICS] + [s.title for s in SCORES]
 
 
 def markdown(rows: list[dict]) -> str:
     head = ("| Model | Dataset | #Params (Table 1) | #Params (ours, paper size) | #Params (run) | "
-            + " | ".join(name for _, name in METRICS + SCORES) + " | seeds | steps |")
-    lines = [head, "|" + "---|" * (len(METRICS) + len(SCORES) + 7)]
+            + " | ".join(column_titles()) + " | seeds | steps |")
+    lines = [head, "|" + "---|" * (len(column_titles()) + 7)]
     for r in rows:
         cells = " | ".join(row_cells(r, latex=False))
         seeds = ",".join(map(str, r["seeds"])) or r["status"] or "--"
@@ -251,9 +297,10 @@ def markdown(rows: list[dict]) -> str:
 
 
 def latex(rows: list[dict]) -> str:
-    lines = [*caption(rows, latex=True), r"\begin{tabular}{@{}lccccc|ccccc@{}}", r"\toprule",
+    lines = [*caption(rows, latex=True), r"\begin{tabular}{@{}lccccc|" + "c" * len(column_titles()) + "@{}}",
+             r"\toprule",
              r"Model & Dataset & \#Params (Table 1) & \#Params (ours) & \#Params (run) & Steps & "
-             + " & ".join(latex_text(name) for _, name in METRICS + SCORES) + r" \\", r"\midrule"]
+             + " & ".join(map(latex_text, column_titles())) + r" \\", r"\midrule"]
     previous = None
     for r in rows:
         if previous is not None and r["dataset"] != previous:

@@ -134,3 +134,16 @@ def test_first_token_is_the_encoders_token_zero():
     encoder.eval()
     with torch.no_grad():
         assert torch.equal(first_token(encoder, x, padding), encoder(x, src_key_padding_mask=padding)[:, 0])
+
+
+@pytest.mark.parametrize("kind", ["key_padding", "per_row_3d"])
+def test_the_composed_attention_outside_float32_is_the_stock_function(kind, monkeypatch):
+    """float64 (as autocast's lower precisions) takes the composed path, not ``PackedSelfAttention``."""
+    x = torch.randn(BATCH, LENGTH, EMBED, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    stock = stack(nn.TransformerEncoderLayer, dropout=0.0).double()
+    expected = train_pass(stock, x, masks(kind))
+    lean = stack(EncoderLayer, stock.state_dict(), dropout=0.0).double()
+    monkeypatch.setattr(PackedSelfAttention, "apply", lambda *a: pytest.fail("the packed path ran"))
+    got = train_pass(lean, x, masks(kind))
+    for a, b in zip(got, expected, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)

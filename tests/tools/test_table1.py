@@ -1,9 +1,11 @@
-"""Table 1: the paper's rows and order from evaluation reports, the references, Table 1's parameter counts, and
-make table1's driver end to end on the small sample (train.py and evaluate.py processes, resume, a failed run)."""
+"""Table 1: the paper's rows and order from evaluation reports, the references, Table 1's parameter counts, the
+nuPlan score columns (CLS-NR, CLS-R), and make table1's driver end to end on the small sample (train.py and
+evaluate.py processes, resume, a failed run, the second evaluation for CLS-R)."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -11,9 +13,11 @@ import pytest
 from scipy.stats import binomtest
 from train_helpers import SMALL_DATA, TINY_BASELINES
 
+from pipelines.statistics import bootstrap_interval
+from pipelines.tables import make_table1 as driver
 from pipelines.tables import table1
 from pipelines.tables.__main__ import main as tables
-from pipelines.tables.make_table1 import evaluate_command
+from pipelines.tables.make_table1 import REACTIVE, evaluate_command
 from pipelines.tables.make_table1 import main as make_table1
 
 
@@ -54,7 +58,7 @@ def test_rows_in_the_papers_order_with_mean_std_and_references(tmp_path):
     assert physvarmix_lyft["runs"] == 0 and physvarmix_lyft["status"] == "no finished run"
     md = table1.markdown(rows)
     assert ("| BC-perturb | lyft | 1.8M |  | 0.10M | 20.00 ± 8.16 | 10.00 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 2.16 | -- | "
-            "0,1,2 | 1000 |") in md  # CLS-NR: no nuPlan score on Lyft
+            "-- | 0,1,2 | 1000 |") in md  # CLS-NR, CLS-R: no nuPlan score on Lyft
     tex = table1.latex(rows)
     assert r"20.00\,$\pm$\,8.16" in tex and r"\#Params" in tex and tex.count(r"\midrule") == 2
 
@@ -68,6 +72,8 @@ def test_paper_size_parameter_counts_are_within_15_percent_of_table_1(row):
 def test_each_row_is_evaluated_on_its_own_dataset(tmp_path):
     for row in table1.ROWS:
         assert f"dataset={row.dataset}" in evaluate_command(row, tmp_path, 10, [])
+        reactive = evaluate_command(row, tmp_path, 10, ["x=1"], reactive=True)
+        assert f"hydra.run.dir={tmp_path / 'closed_loop_r'}" in reactive and reactive[-3:] == [*REACTIVE, "x=1"]
 
 
 def test_the_tables_command_writes_markdown_latex_and_figure(tmp_path):
@@ -210,6 +216,70 @@ def test_make_table1_evaluates_a_planner_once_and_resumes(shards, tmp_path):
     run = tmp_path / "nuplan" / "idm"
     result = json.loads((run / "closed_loop" / "report.json").read_text())
     assert result["policy"] == "idm" and result["num_scenes"] == 1 and "cls_nr" in result
+    reactive = json.loads((run / "closed_loop_r" / "report.json").read_text())  # the second evaluation, CLS-R
+    assert reactive["num_scenes"] == 1 and "cls_r" in reactive and "cls_nr" not in reactive
     assert "| IDM planner | nuplan |" in (tmp_path / "table1.md").read_text()
-    log = (run / "closed_loop.log").read_text()
-    assert make_table1(argv) == 0 and (run / "closed_loop.log").read_text() == log  # kept, not evaluated again
+    logs = (run / "closed_loop.log").read_text(), (run / "closed_loop_r.log").read_text()
+    assert make_table1(argv) == 0  # both kept, not evaluated again
+    assert ((run / "closed_loop.log").read_text(), (run / "closed_loop_r.log").read_text()) == logs
+
+
+def test_the_cls_r_column_from_the_runs_second_evaluation(tmp_path):
+    """CLS-R is read from ``closed_loop_r/`` beside each run's ``closed_loop/``: the mean and population std over
+    seeds of its report's ``cls_r``, the pooled per-scene ``nuplan_score`` in brackets; that report is no run of
+    its own, and a row whose runs lack it shows "--"."""
+    seed_scores = ([0.3] * 5 + [0.5] * 5, [0.6] * 10)  # pooled: 20 scenes, mean (5 * 0.3 + 5 * 0.5 + 10 * 0.6) / 20
+    for seed, (cls_r, scores) in enumerate(zip((0.5, 0.8), seed_scores, strict=True)):
+        report(tmp_path, "physvarmix", "nuplan", seed, 20.0, 2.0)
+        folder = tmp_path / "nuplan" / "physvarmix" / f"seed{seed}" / "closed_loop_r"
+        folder.mkdir()
+        data = json.loads((folder.parent / "closed_loop" / "report.json").read_text())
+        (folder / "report.json").write_text(json.dumps({**data, "cls_r": cls_r, "reactive_agents": True,
+                                                        "reactive_model": "lane_graph"}))
+        per_scene(folder, [0] * 10, [2.0] * 10)
+        pd.read_csv(folder / "per_scene.csv").assign(nuplan_score=scores).to_csv(folder / "per_scene.csv", index=False)
+    report(tmp_path, "ccil", "nuplan", 0, 5.0, 3.0)  # no closed_loop_r: "--"
+    rows = table1.summarise(tmp_path, count_params=False)
+    physvarmix = next(r for r in rows if r["label"] == "PhysVarMix" and r["dataset"] == "nuplan")
+    ccil = next(r for r in rows if r["label"] == "CCIL" and r["dataset"] == "nuplan")
+    assert physvarmix["runs"] == 2 and physvarmix["seeds"] == [0, 1]
+    assert physvarmix["scores"]["cls_r"] == pytest.approx((0.65, 0.15))  # mean, population std of (0.5, 0.8)
+    failed, n, mean, (lo, hi) = physvarmix["scores"]["cls_r_scenes"]
+    assert (failed, n, mean) == (None, 20, pytest.approx(0.5))
+    assert (lo, hi) == pytest.approx(bootstrap_interval(np.array([0.3] * 5 + [0.5] * 5 + [0.6] * 10)))
+    assert 0.3 < lo < 0.5 < hi < 0.6
+    assert physvarmix["scores"]["cls_nr"] is None and ccil["scores"]["cls_r"] is None
+    md = table1.markdown(rows)
+    assert "| CLS-NR | CLS-R | seeds |" in md and "CLS-R with IDM agents along the lane graph" in md
+    assert f"| 2.00 ± 0.00 | -- | 0.65 ± 0.15 (0.50, {lo:.2f}-{hi:.2f}) | 0,1 |" in md
+    ccil_cells = "5.00 ± 0.00 | 10.00 ± 0.00 | 1.00 ± 0.00 | 3.00 ± 0.00 | -- | -- | 0 |"
+    assert f"| CCIL | nuplan | 1.5M |  | 0.10M | {ccil_cells}" in md
+    tex = table1.latex(rows)
+    assert r"\begin{tabular}{@{}lccccc|cccccc@{}}" in tex and r"L2 (m) & CLS-NR & CLS-R \\" in tex
+    assert rf"0.65\,$\pm$\,0.15 (0.50, {lo:.2f}--{hi:.2f})" in tex
+
+
+def test_no_cls_r_skips_the_second_evaluation_and_lyft_never_gets_one(tmp_path, monkeypatch):
+    """evaluate.py's commands only (each writes the report Table 1 reads): a planner gets the CLS-R evaluation
+    unless ``--no-cls-r``, later on a rerun without it; a Lyft run never."""
+    commands = []
+
+    def run_logged(command, log):
+        commands.append(command)
+        folder = next(Path(a.removeprefix("hydra.run.dir=")) for a in command if a.startswith("hydra.run.dir="))
+        folder.mkdir(parents=True)
+        (folder / "report.json").write_text(json.dumps({
+            "mode": "closed_loop", "policy": "idm", "dataset": "nuplan", "num_params": 0, "collision_pct": 0.0,
+            "offroad_pct": 0.0, "discomfort_pct": 0.0, "l2_m": 5.0, "references": {}}))
+        return 0
+
+    monkeypatch.setattr(driver, "run_logged", run_logged)
+    argv = ["--out", str(tmp_path), "--rows", "idm", "--datasets", "nuplan"]
+    assert make_table1([*argv, "--no-cls-r"]) == 0
+    assert len(commands) == 1 and not (tmp_path / "nuplan" / "idm" / "closed_loop_r").exists()
+    assert make_table1(argv) == 0  # closed_loop/ kept, closed_loop_r/ added
+    assert len(commands) == 2 and commands[1][-2:] == list(REACTIVE)
+    assert f"hydra.run.dir={tmp_path / 'nuplan' / 'idm' / 'closed_loop_r'}" in commands[1]
+    lyft = next(r for r in table1.ROWS if r.dataset == "lyft")
+    assert driver.evaluate(lyft, tmp_path / "lyft", 1, [], "lyft", cls_r=True) is None and len(commands) == 3
+    assert not any(a in REACTIVE for a in commands[2])
