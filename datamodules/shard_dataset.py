@@ -27,6 +27,7 @@ from pipelines.errors import InputError
 from pipelines.features import FeatureConfig, build_sample
 from pipelines.perturbation import EgoPerturbation
 from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
+from pipelines.preprocess.shards import SCENE_TABLES
 from pipelines.scene import MapArrays
 
 
@@ -45,7 +46,7 @@ class SampleIndex:
         parts = tuple(part_names(split_dir))
         ids, frames = [], []
         for name in parts:
-            for table_name in PART_TABLES:  # a truncated file has lost its footer: found here, before training
+            for table_name in SCENE_TABLES:  # a truncated file has lost its footer: found here, before training
                 with unreadable_part(split_dir / table_name / name):
                     pq.read_metadata(split_dir / table_name / name)
             with unreadable_part(split_dir / "scenes" / name):
@@ -61,9 +62,6 @@ class SampleIndex:
         if logs is not None and not any(n for part in frames for n in part):
             raise InputError(f"{split_dir}: no scene of the logs {list(logs)} in these shards")
         return cls(parts, tuple(ids), tuple(frames))
-
-
-PART_TABLES = ("scenes", "frames", "agents", "traffic_lights")  # the tables of one part (docs/shards.md)
 
 
 @contextmanager

@@ -17,10 +17,12 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from train_helpers import run_train_py, train_config
 
+from datamodules.shard_dataset import SampleIndex
 from modules.lightning_module import PhysVarMixModule, load_checkpoint
 from pipelines.callbacks.metrics_csv import MetricsCSV
 from pipelines.config import CONF_DIR, compose_config
 from pipelines.errors import InputError
+from pipelines.preprocess.shards import SCENE_TABLES
 from train import check_choices, resume_from, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -159,6 +161,17 @@ def test_a_truncated_parquet_part_is_one_line_naming_it(shards, tmp_path):
     part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])
     proc = run_train_py(copy, tmp_path / "run", "trainer.max_steps=2")  # the default wandb logger runs by then
     assert_one_line_error(proc, f"error: {part}: unreadable Parquet part, truncated or corrupt")
+
+
+@pytest.mark.parametrize("table", SCENE_TABLES)
+def test_scanning_a_split_names_a_truncated_part_of_any_table(shards, tmp_path, table):
+    """Every table of a part is checked before training (static_objects was left out once)."""
+    copy = tmp_path / "train"
+    shutil.copytree(shards / "lyft" / "train", copy)
+    (part,) = (copy / table).glob("part-*.parquet")
+    part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])
+    with pytest.raises(InputError, match=f"{part}: unreadable Parquet part, truncated or corrupt"):
+        SampleIndex.scan(copy)
 
 
 def datamodule(cfg, **trainer):
