@@ -227,9 +227,10 @@ def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path
         assert proc.returncode == 0, proc.stderr[-3000:]
         reports[trainer] = json.loads((out / "report.json").read_text())
     assert reports["ddp_cpu"]["world_size"] == 2
+    assert "cls_nr" in reports["cpu"] and any(key.startswith("nuplan_") for key in reports["cpu"])
     for key, value in reports["cpu"].items():
-        if key.endswith("_pct") or key == "l2_m":
-            assert reports["ddp_cpu"][key] == pytest.approx(value, abs=1e-9), key
+        if key.endswith("_pct") or key == "l2_m" or key.startswith(("cls_nr", "nuplan_")):  # nuPlan's score too
+            assert reports["ddp_cpu"][key] == pytest.approx(value, abs=1e-9, nan_ok=True), key
     assert len(pq.read_table(tmp_path / "ddp_cpu" / "rollouts").to_pandas().scene_id.unique()) == 3
 
 
