@@ -65,7 +65,6 @@ class EncoderLayer(nn.TransformerEncoderLayer):
         out = F.linear(out, attention.out_proj.weight, attention.out_proj.bias).view(length, batch, embed)
         return self.dropout1(out.transpose(0, 1))
 
-
     def _attention(self, x: Tensor, attn_mask: Tensor | None, key_padding_mask: Tensor | None,
                    is_causal: bool) -> Tensor:
         """Multi-head self-attention of x [B, L, E] with the layer's float masks, in the batch-first layout:
