@@ -52,6 +52,8 @@ NUPLAN_SUB_METRICS = (
     ("nuplan_speed_limit", "Speed limit"),
     ("nuplan_comfort", "Comfort"),
 )
+# per_scene.csv's columns where higher is better (every other metric column: lower is better)
+HIGHER_IS_BETTER = (NUPLAN_SCORE, *(column for column, _ in NUPLAN_SUB_METRICS))
 
 
 # nuPlan's score's report key and title by agent model: log-replayed (the devkit's CLS-NR agents), IDM along the lane

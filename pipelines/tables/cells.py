@@ -26,13 +26,17 @@ _CAPTION = ("Cells: mean ± std (population) over training seeds; in brackets, o
             "pools frames). Rows whose runs lack per_scene.csv have no brackets.")
 
 
+def read_report(path: Path) -> dict:
+    """An evaluate.py ``report.json`` with ``report_dir`` (its folder, where its per-scene rows are) added."""
+    return {**json.loads(path.read_text()), "report_dir": str(path.parent)}
+
+
 def reports(runs_dir: Path) -> Iterator[dict]:
-    """Every closed-loop ``report.json`` under ``runs_dir`` (evaluate.py's), in path order, with ``report_dir``
-    (its folder, where its per-scene rows are) added."""
+    """Every closed-loop ``report.json`` under ``runs_dir`` (``read_report``), in path order."""
     for path in sorted(Path(runs_dir).rglob("report.json")):
-        report = json.loads(path.read_text())
+        report = read_report(path)
         if report.get("mode", "closed_loop") == "closed_loop":
-            yield {**report, "report_dir": str(path.parent)}
+            yield report
 
 
 def scene_rows(report: dict, reference: str | None = None) -> pd.DataFrame | None:

@@ -28,6 +28,7 @@ import pandas as pd
 
 from pipelines.atomic import write_text_atomic
 from pipelines.closed_loop.report import (
+    HIGHER_IS_BETTER,
     MEAN_COLUMNS,
     NUPLAN_SCORE,
     NUPLAN_SUB_METRICS,
@@ -42,9 +43,9 @@ from pipelines.statistics import exact_mcnemar, paired_bootstrap, wilcoxon_p
 
 ALPHA = 0.05
 LABELS = dict(TABLE1 + SECONDARY)  # report key -> label, in the order the comparison lists them
-# per_scene.csv columns where higher is better, with their labels
-HIGHER_IS_BETTER = {NUPLAN_SCORE: "nuPlan score (higher is better)",
-                    **{c: f"nuPlan {label} (higher is better)" for c, label in NUPLAN_SUB_METRICS}}
+# the labels of the columns where higher is better (report.HIGHER_IS_BETTER), in that order
+HIGHER_LABELS = {NUPLAN_SCORE: "nuPlan score (higher is better)",
+                 **{c: f"nuPlan {label} (higher is better)" for c, label in NUPLAN_SUB_METRICS}}
 KEY_COLUMNS = ("scene_id", "seed")
 
 
@@ -175,9 +176,8 @@ def metric_columns(rows_a: pd.DataFrame, rows_b: pd.DataFrame) -> list[tuple[str
         c not in MEAN_COLUMNS and _is_binary(rows_a[c]) and _is_binary(rows_b[c]))]
     order = list(LABELS)
     kinds = sorted(kinds, key=lambda ck: order.index(report_key(ck[0])) if report_key(ck[0]) in order else len(order))
-    order = list(HIGHER_IS_BETTER)
     return kinds + [(c, "rate" if _is_binary(rows_a[c]) and _is_binary(rows_b[c]) else "mean")
-                    for c in sorted(scores, key=order.index)]
+                    for c in sorted(scores, key=HIGHER_IS_BETTER.index)]
 
 
 def verdict(diff: float, p: float, higher_is_better: bool = False) -> str:
@@ -224,7 +224,7 @@ def compare(a: Run, b: Run) -> dict:
         result = (_rate(column, values_a, values_b, (a.spec, b.spec), higher) if kind == "rate"
                   else _mean(values_a, values_b, higher))
         key = column if higher else report_key(column)
-        label = (HIGHER_IS_BETTER[column] + (" %" if kind == "rate" else "")) if higher \
+        label = (HIGHER_LABELS[column] + (" %" if kind == "rate" else "")) if higher \
             else LABELS.get(key, f"{column} %")
         metrics.append({"metric": key, "label": label, "kind": kind, "higher_is_better": higher, **result})
     return {"a": {"run": a.spec, "policy": a.policy}, "b": {"run": b.spec, "policy": b.policy},

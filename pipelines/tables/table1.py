@@ -20,7 +20,6 @@ finished run is printed as such, never dropped.
 from __future__ import annotations
 
 import importlib.util
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
@@ -33,7 +32,17 @@ from pipelines.closed_loop.report import CLS_LABELS, NUPLAN_SCORE, distinct_seed
 from pipelines.config import CONF_DIR
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.statistics import bootstrap_interval
-from pipelines.tables.cells import METRICS, caption, cell, latex_text, metric_cells, reports, scene_cells, scene_rows
+from pipelines.tables.cells import (
+    METRICS,
+    caption,
+    cell,
+    latex_text,
+    metric_cells,
+    read_report,
+    reports,
+    scene_cells,
+    scene_rows,
+)
 from pipelines.tables.verdicts import verdict, verdict_text
 
 
@@ -128,7 +137,7 @@ def beside(report: dict, folder: str | None) -> dict | None:
     if folder is None:
         return report
     path = Path(report["report_dir"]).parent / folder / "report.json"
-    return {**json.loads(path.read_text()), "report_dir": str(path.parent)} if path.is_file() else None
+    return read_report(path) if path.is_file() else None
 
 
 def score_cells(runs: Sequence[dict], reference: str | None = None) -> dict:

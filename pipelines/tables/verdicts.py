@@ -16,14 +16,13 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from pipelines.closed_loop.report import MEAN_COLUMNS, NUPLAN_SCORE, distinct_seed_rows
+from pipelines.closed_loop.report import HIGHER_IS_BETTER, MEAN_COLUMNS, NUPLAN_SCORE, distinct_seed_rows
 from pipelines.statistics import exact_mcnemar, wilcoxon_p
 
 ALPHA = 0.05
 # Table 1's metrics (report key) and their per_scene.csv columns.
 COLUMNS = {"collision_pct": "collision", "offroad_pct": "offroad", "discomfort_pct": "discomfort", "l2_m": "l2",
            "cls": NUPLAN_SCORE}
-HIGHER_IS_BETTER = {NUPLAN_SCORE}
 
 
 def scene_means(runs_rows: Sequence[pd.DataFrame]) -> pd.DataFrame:
