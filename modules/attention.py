@@ -45,12 +45,11 @@ class EncoderLayer(nn.TransformerEncoderLayer):
     def _sa_block(self, x: Tensor, attn_mask: Tensor | None, key_padding_mask: Tensor | None,
                   is_causal: bool = False) -> Tensor:
         attention = self.self_attn
-        if self.dropout_draws != "bernoulli" and self.training and attention.batch_first \
-                and attention._qkv_same_embed_dim and attention.bias_k is None and not attention.add_zero_attn:
-            return self.dropout1(self._attention(x, attn_mask, key_padding_mask, is_causal))
         if not (self.training and attention.batch_first and attention._qkv_same_embed_dim) \
                 or attention.bias_k is not None or attention.add_zero_attn:
             return super()._sa_block(x, attn_mask, key_padding_mask, is_causal)
+        if self.dropout_draws != "bernoulli":
+            return self.dropout1(self._attention(x, attn_mask, key_padding_mask, is_causal))
         batch, length, embed = x.shape
         heads = attention.num_heads
         # [L, N, 3E] from the sequence-first view, as nn.MultiheadAttention computes it (the same matmul path)
