@@ -28,7 +28,7 @@ from tqdm import tqdm
 from datamodules.shard_dataset import ShardWindowDataset
 from modules.batch import InputSpec
 from modules.lightning_module import load_checkpoint
-from pipelines.atomic import write_text_atomic
+from core.atomic import write_text_atomic
 from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.idm_agents import IDMAgentsConfig
@@ -43,13 +43,13 @@ from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig
-from pipelines.config import hydra_entry
-from pipelines.errors import InputError, one_line_errors
+from core.config import hydra_entry
+from core.errors import InputError, one_line_errors
 from pipelines.features import feature_config
 from pipelines.open_loop import constant_velocity_predictor, log_replay_predictor, model_predictor, score_open_loop
 from pipelines.preprocess.shard_reader import load_maps
 from pipelines.run_config import read_run_config, run_config_beside, run_dataset, run_seed
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 from pipelines.setting_checks import is_integer
 from pipelines.visualise.bev import animate_rollout, plot_rollout_overview
 

@@ -30,10 +30,10 @@ from lightning.pytorch.loggers import WandbLogger
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from modules.lightning_module import read_checkpoint
-from pipelines.atomic import write_text_atomic
-from pipelines.config import CONF_DIR, hydra_entry
+from core.atomic import write_text_atomic
+from core.config import CONF_DIR, hydra_entry
 from pipelines.cpu_runtime import keep_freed_memory, use_threads
-from pipelines.errors import InputError, one_line_errors
+from core.errors import InputError, one_line_errors
 from pipelines.run_config import read_run_config
 from pipelines.setting_checks import check_resumable, check_train_settings
 

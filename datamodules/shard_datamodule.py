@@ -8,9 +8,9 @@ import lightning as L
 from torch.utils.data.dataloader import default_collate
 
 from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import ego_perturbation, feature_config
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 
 
 class ShardDataModule(L.LightningDataModule):

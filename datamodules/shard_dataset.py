@@ -23,12 +23,12 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import FeatureConfig, build_sample
 from pipelines.perturbation import EgoPerturbation
 from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
 from pipelines.preprocess.shards import SCENE_TABLES
-from pipelines.scene import MapArrays
+from core.scene import MapArrays
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from torch import Tensor, nn
 
 from modules.batch import SCENE_KEYS, InputSpec, PhysVarMixBatch, select_targets
 from modules.scene_encoder import SceneEncoder, TransformerSpec
-from pipelines.errors import InputError
+from core.errors import InputError
 
 AGGREGATIONS = ("mean", "per_position")
 

@@ -16,7 +16,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from pipelines.errors import InputError
+from core.errors import InputError
 
 DropoutDraws = Literal["bits16", "bernoulli"]
 DRAWS: tuple[str, ...] = ("bits16", "bernoulli")

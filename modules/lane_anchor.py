@@ -16,7 +16,7 @@ import math
 import torch
 from torch import Tensor
 
-from modules.geometry import wrap_angle
+from core.geometry import wrap_angle
 
 
 def lane_anchor(centrelines: Tensor, lanes_mask: Tensor, x0: Tensor, steps: int, step_s: float,

@@ -24,7 +24,7 @@ from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
 from modules.planning_module import POLICY_KEY, SCHEDULES, PlanningModule, check_optim, lr_factor
-from pipelines.errors import InputError
+from core.errors import InputError
 
 __all__ = ["MODULES", "SCHEDULES", "PhysVarMixModule", "check_optim", "load_checkpoint", "lr_factor",
            "read_checkpoint"]

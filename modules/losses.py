@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
-from modules.geometry import wrap_angle
+from core.geometry import wrap_angle
 
 if TYPE_CHECKING:
     from modules.physvarmix import PhysVarMixOutput

@@ -24,7 +24,7 @@ import torch
 from scipy.optimize import Bounds, minimize
 from torch import Tensor
 
-from modules.geometry import wrap_angle
+from core.geometry import wrap_angle
 from modules.precision import float32, full_precision
 
 STATE_DIM = 9

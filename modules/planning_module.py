@@ -13,7 +13,7 @@ import lightning as L
 import torch
 
 from modules.metrics.open_loop import OpenLoopMetrics
-from pipelines.errors import InputError
+from core.errors import InputError
 
 # The checkpoint key naming the module that wrote it; a checkpoint without it is PhysVarMix's (written before it).
 POLICY_KEY = "policy"

@@ -13,7 +13,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 from torch import nn
 
-from pipelines.config import compose_config
+from core.config import compose_config
 
 # Overrides of these train-config groups (and of model.* keys) are passed as they are; any other is a key of the
 # model config ("encoder.local_layers=2" is model.encoder.local_layers).

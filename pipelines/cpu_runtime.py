@@ -24,7 +24,7 @@ import ctypes.util
 
 import torch
 
-from pipelines.errors import InputError
+from core.errors import InputError
 
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # glibc's mallopt parameters (malloc.h)
 TRIM_THRESHOLD_BYTES = 1 << 30

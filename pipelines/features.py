@@ -28,12 +28,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from modules.geometry import rotate_into_frames, to_frames, wrap_to_pi
-from pipelines.errors import InputError
+from core.geometry import rotate_into_frames, to_frames, wrap_to_pi
+from core.errors import InputError
 from pipelines.lane_graph import ADJACENCY_KEYS, lane_adjacency, scene_links
 from pipelines.perturbation import EgoPerturbation, blend_past, perturbed_future
 from pipelines.raster import RasterConfig, raster_config, rasterise
-from pipelines.scene import LightState, SceneArrays
+from core.scene import LightState, SceneArrays
 
 # The frame's goal lies this far beyond the scene's stored goal along the logged final heading: near the end of a
 # scene (a queue, a stop) the stored goal is within centimetres of the ego and the direction to it, the frame's

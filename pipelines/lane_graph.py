@@ -18,7 +18,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-from pipelines.scene import MapRecord
+from core.scene import MapRecord
 
 log = logging.getLogger(__name__)
 

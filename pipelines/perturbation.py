@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from modules.geometry import wrap_to_pi
+from core.geometry import wrap_to_pi
 
 
 @dataclass(frozen=True)

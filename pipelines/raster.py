@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from modules.geometry import to_frames
+from core.geometry import to_frames
 from modules.metrics.boxes import box_corners_np
-from pipelines.errors import InputError
-from pipelines.scene import SceneArrays
+from core.errors import InputError
+from core.scene import SceneArrays
 
 MAP_CHANNELS = ("drivable", "lanes", "lanes_green", "lanes_yellow", "lanes_red", "crosswalks")
 LINE_STEP_PX = 0.5  # the spacing of the points sampled along a centre-line segment

@@ -16,8 +16,8 @@ from typing import Any
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from pipelines.config import CONF_DIR
-from pipelines.errors import InputError
+from core.config import CONF_DIR
+from core.errors import InputError
 
 RUN_CONFIG = "config_resolved.yaml"
 

@@ -13,7 +13,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from pipelines.errors import InputError
+from core.errors import InputError
 
 # Trainer arguments that count something (steps, batches, processes): integers, not booleans or strings.
 _TRAINER_INTEGERS = ("max_steps", "min_steps", "max_epochs", "min_epochs", "num_nodes", "accumulate_grad_batches",

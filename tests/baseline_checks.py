@@ -23,9 +23,9 @@ from modules.summary import compose_model_config
 from modules.summary import main as summary
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from pipelines.config import compose_config
+from core.config import compose_config
 from pipelines.features import feature_config
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 from pipelines.visualise.__main__ import main as visualise
 from train import check_choices, train
 

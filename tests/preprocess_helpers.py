@@ -7,7 +7,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from pipelines.config import compose_config
+from core.config import compose_config
 
 
 def preprocess_config(*overrides: str) -> DictConfig:

@@ -16,8 +16,8 @@ from evaluate import evaluate
 from modules.baselines.bc_perturb import BCPerturbModule
 from modules.lightning_module import PhysVarMixModule, load_checkpoint, read_checkpoint
 from pipelines.closed_loop.policies import BCPerturbPolicy
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

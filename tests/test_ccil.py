@@ -20,9 +20,9 @@ from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.policies import CCILPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from pipelines.config import compose_config
+from core.config import compose_config
 from pipelines.features import feature_config
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

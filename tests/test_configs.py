@@ -8,8 +8,8 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 import datamodules.shard_dataset as shard_dataset
-from pipelines.config import CONF_DIR as CONF
-from pipelines.config import compose_config
+from core.config import CONF_DIR as CONF
+from core.config import compose_config
 from pipelines.features import GOAL_LOOKAHEAD_M, index_scene
 from pipelines.tables.table2 import ROWS
 

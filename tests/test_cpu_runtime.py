@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from pipelines.cpu_runtime import use_threads
-from pipelines.errors import InputError
+from core.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipelines.features import GOAL_LOOKAHEAD_M, FeatureConfig, build_sample, build_step, index_scene
-from pipelines.scene import LightState
+from core.scene import LightState
 
 F = 60  # frames at 10 Hz
 

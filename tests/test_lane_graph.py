@@ -17,7 +17,7 @@ from pipelines.features import FeatureConfig, build_sample, build_step, index_sc
 from pipelines.lane_graph import ADJACENCY_KEYS, RELATIONS, attach_links
 from pipelines.preprocess.shard_reader import load_maps
 from pipelines.preprocess.shards import map_tables, write_parquet
-from pipelines.scene import MapRecord
+from core.scene import MapRecord
 
 # ------------------------------------------------------------------------ both samples against their sources
 

@@ -18,8 +18,8 @@ from train_helpers import TINY_BASELINES
 
 from modules.baselines.lanegcn import ActorNet, LaneConv, LaneConvBlock, LaneGCN, LaneGCNModule, LaneGraph
 from modules.batch import LANE_GRAPH_KEYS
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -12,7 +12,7 @@ from test_features import frame_of, straight_scene
 
 from pipelines.features import FeatureConfig, build_sample, ego_perturbation
 from pipelines.perturbation import EgoPerturbation, LoggedPath, perturbed_future, refit_future
-from pipelines.scene import SceneArrays
+from core.scene import SceneArrays
 
 P = EgoPerturbation(prob=1.0)
 STEP_S, STRIDE, STEPS = 0.2, 2, 15

@@ -16,11 +16,11 @@ from datamodules.shard_dataset import ShardWindowDataset
 from pipelines.closed_loop.policies import ConstantVelocityPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import FeatureConfig, build_sample, build_step, index_scene, sample_frame
 from pipelines.perturbation import EgoPerturbation
 from pipelines.raster import RasterConfig, fill_polygons, raster_config, rasterise
-from pipelines.scene import LightState
+from core.scene import LightState
 from pipelines.visualise.raster_figure import save_raster_figure
 
 F = 40  # frames

@@ -14,8 +14,8 @@ from torch import nn
 from modules.baselines.raster_perturb import RasterPerturb, RasterPerturbModule
 from modules.resnet import ResNet
 from pipelines.closed_loop.policies import RasterPerturbPolicy
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 from train import check_choices
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -15,8 +15,8 @@ from preprocess_helpers import preprocess_config
 from train_helpers import ROOT, run_train_py
 
 from evaluate import check_arguments
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 from pipelines.preprocess.driver import run
 from train import train
 

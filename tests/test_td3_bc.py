@@ -43,10 +43,10 @@ from modules.baselines.td3_reward import (
 from modules.batch import SCENE_KEYS, random_batch
 from modules.lightning_module import read_checkpoint
 from pipelines.closed_loop.scenes import load_scenes
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 from pipelines.features import build_sample, feature_config
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

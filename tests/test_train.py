@@ -14,7 +14,7 @@ import torch
 import wandb
 from train_helpers import launch_overrides, train_config, two_rank_run
 
-from pipelines.errors import InputError
+from core.errors import InputError
 from train import train
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,8 +20,8 @@ from train_helpers import run_train_py, train_config
 from datamodules.shard_dataset import SampleIndex
 from modules.lightning_module import PhysVarMixModule, load_checkpoint
 from pipelines.callbacks.metrics_csv import MetricsCSV
-from pipelines.config import CONF_DIR, compose_config
-from pipelines.errors import InputError
+from core.config import CONF_DIR, compose_config
+from core.errors import InputError
 from pipelines.preprocess.shards import SCENE_TABLES
 from train import check_choices, resume_from, train
 

@@ -20,14 +20,14 @@ from train_helpers import TINY_BASELINES
 from modules.baselines.unroll import compose, discounts, reexpress, unroll
 from modules.baselines.urban_driver import UrbanDriver, UrbanDriverModule
 from modules.batch import SCENE_KEYS, random_batch
-from modules.geometry import from_frame
+from core.geometry import from_frame
 from pipelines.closed_loop.policies import MODEL_POLICIES, UrbanDriverPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 from pipelines.features import build_sample, feature_config
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 from train import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -30,11 +30,11 @@ from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.policies import VectorChauffeurPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 from pipelines.features import FeatureConfig, _ego_kinematics, build_sample, ego_perturbation, feature_config
 from pipelines.perturbation import blend_past, offset_pose
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipelines.config import compose_config
+from core.config import compose_config
 
 # Small widths and one layer per transformer; the input shapes stay those of the shards.
 TINY_MODEL = ["model.transformer.d_model=32", "model.transformer.num_heads=4", "model.transformer.dim_feedforward=32",

@@ -21,7 +21,7 @@ from modules.batch import SCENE_KEYS, InputSpec, PhysVarMixBatch
 from modules.losses import normalised_l1
 from modules.planning_module import PlanningModule
 from modules.scene_encoder import MLP, SceneEncoder, TransformerSpec
-from pipelines.errors import InputError
+from core.errors import InputError
 
 
 @dataclass

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule, TrajectoryOutput, step_scale
 from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS, InputSpec, PhysVarMixBatch
 from modules.scene_encoder import MLP, TransformerSpec
-from pipelines.errors import InputError
+from core.errors import InputError
 
 LIGHT_CHANNELS = slice(6, 10)  # the lanes feature's light one-hot (pipelines/features.py)
 POSE_DIM = 5  # ego_mode history: x, y, cos yaw, sin yaw, 1 per pose

@@ -19,7 +19,7 @@ from modules.baselines.bc_perturb import BCPerturbModule, TrajectoryOutput, step
 from modules.batch import InputSpec, PhysVarMixBatch
 from modules.planning_module import PlanningModule
 from modules.resnet import ResNet
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.raster import raster_config
 
 

@@ -40,7 +40,7 @@ from modules.baselines.td3_reward import (
 from modules.batch import SCENE_KEYS, InputSpec, PhysVarMixBatch
 from modules.planning_module import PlanningModule, lr_factor
 from modules.scene_encoder import SceneEncoder, TransformerSpec
-from pipelines.errors import InputError
+from core.errors import InputError
 
 # The normalised scene inputs and the key of the feature's valid-entry mask besides the entity mask.
 NORMALISED = ("ego", "agents", "lanes", "crosswalks")

@@ -34,10 +34,10 @@ import torch
 from torch import Tensor
 
 from modules.batch import SCENE_KEYS, PhysVarMixBatch
-from modules.geometry import to_frame
+from core.geometry import to_frame
 from modules.metrics.boxes import boxes_intersect, footprint_boxes
 from modules.metrics.closed_loop import distance_to_polyline
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.perturbation import EgoPerturbation, LoggedPath, offset_pose, refit_future
 
 # A perturbed state's route runs on straight this far behind the logged start (an ego moved behind it progresses).
@@ -56,7 +56,7 @@ class RewardConfig:
     collision_penalty: float = 10.0
     offroute_penalty: float = 2.0
     offroute_m: float = 2.0
-    # length, width (m) by category: vehicle, pedestrian, cyclist (pipelines.scene.Category)
+    # length, width (m) by category: vehicle, pedestrian, cyclist (core.scene.Category)
     agent_sizes: Sequence[Sequence[float]] = field(default=((4.5, 1.9), (0.6, 0.6), (1.8, 0.7)))
 
     @classmethod

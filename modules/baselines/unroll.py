@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from modules.batch import SCENE_KEYS, PhysVarMixBatch
-from modules.geometry import from_frame, points_to_frame, to_frame
+from core.geometry import from_frame, points_to_frame, to_frame
 
 # Per feature: the first columns of its (x, y) point pairs (translated and rotated) and of its direction pairs
 # (rotated only); every other column (lights, category, the crosswalk's constant) is left as it is.

@@ -17,7 +17,7 @@ from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule, TrajectoryO
 from modules.baselines.unroll import FEATURE_DIMS, Unroll, discounts, unroll
 from modules.batch import PhysVarMixBatch
 from modules.losses import normalised_l1
-from pipelines.errors import InputError
+from core.errors import InputError
 
 
 class UrbanDriver(BCPerturb):

@@ -29,7 +29,7 @@ from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule, TrajectoryO
 from modules.batch import PhysVarMixBatch
 from modules.losses import _masked_mean
 from modules.scene_encoder import MLP
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import EGO_POSE_DIM
 
 DISTANCE_EPS = 1e-9  # under the square roots of distances: a finite gradient at 0

@@ -13,7 +13,7 @@ from scipy.signal import savgol_filter
 from torch import Tensor
 from torchmetrics import Metric
 
-from modules.geometry import wrap_angle
+from core.geometry import wrap_angle
 from modules.metrics.boxes import boxes_intersect, footprint_boxes
 
 

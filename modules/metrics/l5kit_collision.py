@@ -26,7 +26,7 @@ from torch import Tensor
 
 from modules.metrics.boxes import box_corners, boxes_intersect
 from modules.metrics.closed_loop import _SceneRate
-from pipelines.scene import Category
+from core.scene import Category
 
 
 class CollisionType(IntEnum):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from modules.geometry import from_frame, to_frame
+from core.geometry import from_frame, to_frame
 from modules.ring_road.features import ccil_feature_dim, ccil_features
 from modules.ring_road.loss import pose_l1
 from modules.ring_road.policy import PolicyMLP, RingPolicy

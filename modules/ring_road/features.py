@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from modules.geometry import points_to_frame, to_frame
+from core.geometry import points_to_frame, to_frame
 from modules.ring_road.ring import nearest_circle_point
 
 

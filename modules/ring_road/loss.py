@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from modules.geometry import wrap_angle
+from core.geometry import wrap_angle
 
 
 def pose_l1(prediction: Tensor, target: Tensor, discount: float = 1.0) -> Tensor:

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from modules.geometry import from_frame, to_frame, wrap_angle
+from core.geometry import from_frame, to_frame, wrap_angle
 from modules.losses import PhysVarMixLoss
 from modules.mixture_head import VariationalMixtureHead
 from modules.mpc import STATE_DIM, MPCSmoother
@@ -25,7 +25,7 @@ from modules.physvarmix import PhysVarMixOutput
 from modules.ring_road.features import agent_feature_dim, agent_features
 from modules.ring_road.policy import PolicyMLP, RingPolicy
 from modules.ring_road.ring import DT, circle_polyline
-from pipelines.errors import InputError
+from core.errors import InputError
 
 
 def current_state(history: Tensor) -> Tensor:

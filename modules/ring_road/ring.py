@@ -10,7 +10,7 @@ import math
 import torch
 from torch import Tensor
 
-from modules.geometry import from_frame, points_to_frame, to_frame, wrap_angle
+from core.geometry import from_frame, points_to_frame, to_frame, wrap_angle
 
 SPEED = 1.0  # m/s
 DT = 1.0  # s

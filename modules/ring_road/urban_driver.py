@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from modules.geometry import to_frame
+from core.geometry import to_frame
 from modules.ring_road.bc import BCPolicy
 from modules.ring_road.loss import pose_l1
 from modules.ring_road.unroll import unroll

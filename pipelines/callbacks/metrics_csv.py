@@ -8,7 +8,7 @@ from pathlib import Path
 
 import lightning as L
 
-from pipelines.atomic import write_text_atomic
+from core.atomic import write_text_atomic
 
 
 class MetricsCSV(L.Callback):

@@ -10,7 +10,7 @@ import numpy as np
 from lightning.pytorch.loggers import WandbLogger
 from matplotlib.figure import Figure
 
-from pipelines.atomic import atomic_path
+from core.atomic import atomic_path
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 from pipelines.visualise.bev import FUTURE_STEPS, PANEL_IN, render_frame

@@ -35,8 +35,8 @@ import shapely
 
 from modules.metrics.nuplan.trace import ShapelyMap, box_polygons
 from pipelines.closed_loop.nuplan_score import shapely_map
-from pipelines.errors import InputError
-from pipelines.scene import MapArrays
+from core.errors import InputError
+from core.scene import MapArrays
 
 # shapely_map's roadblock ids (pipelines/closed_loop/nuplan_score.py), in the devkit's look-up order
 ROADBLOCK_LAYERS = ("roadblock", "roadblock_connector")

@@ -29,7 +29,7 @@ from modules.baselines.td3_bc import TD3BC
 from modules.baselines.urban_driver import UrbanDriver
 from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS
-from modules.geometry import body_to_world, to_world
+from core.geometry import body_to_world, to_world
 from modules.mixture_head import anchor_trajectory
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
 from pipelines.closed_loop.policy import Plan

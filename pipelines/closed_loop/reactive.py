@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.scene import Category, SceneArrays
+from core.scene import Category, SceneArrays
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipelines.atomic import atomic_path, write_text_atomic
+from core.atomic import atomic_path, write_text_atomic
 from pipelines.statistics import bootstrap_interval, wilson_interval
 
 if TYPE_CHECKING:  # the tables and the compare command read reports without the simulator (and torch)

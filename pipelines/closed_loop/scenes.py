@@ -7,9 +7,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
-from pipelines.scene import SceneArrays
+from core.scene import SceneArrays
 
 
 @dataclass

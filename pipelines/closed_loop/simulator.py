@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from modules.geometry import wrap_to_pi
+from core.geometry import wrap_to_pi
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.idm_agents import IDMAgents, IDMAgentsConfig
 from pipelines.closed_loop.lane_map import LaneMap
@@ -32,9 +32,9 @@ from pipelines.closed_loop.policy import Plan, Policy
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig, LQRTracker
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import FeatureConfig, StepBatch, build_ego_step, build_step
-from pipelines.scene import MapArrays, SceneArrays
+from core.scene import MapArrays, SceneArrays
 
 log = logging.getLogger(__name__)
 # Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
@@ -90,7 +90,7 @@ class Rollout:
     plans: dict[int, Plan] = field(default_factory=dict)  # planning frame -> plan of every scene
     policy_s: float = 0.0  # wall time inside the policy
     total_s: float = 0.0  # wall time of the whole rollout
-    agent_category: np.ndarray | None = None  # int8 [B, T, A] pipelines.scene.Category, -1 absent (l5kit's filter)
+    agent_category: np.ndarray | None = None  # int8 [B, T, A] core.scene.Category, -1 absent (l5kit's filter)
 
 
 def agent_boxes(scenes: list[SceneArrays], frames: int) -> tuple[np.ndarray, np.ndarray]:

@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from modules.geometry import wrap_to_pi
+from core.geometry import wrap_to_pi
 from pipelines.closed_loop.policy import Plan
 
 # tracker_utils.py's INITIAL_CURVATURE_PENALTY: a tiny weight on the initial curvature, so that a plan at rest (whose

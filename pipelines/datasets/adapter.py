@@ -14,8 +14,8 @@ from importlib import import_module
 from pathlib import Path
 from typing import Protocol
 
-from pipelines.errors import InputError
-from pipelines.scene import MapRecord, SceneRecord
+from core.errors import InputError
+from core.scene import MapRecord, SceneRecord
 
 MAP_SPLIT = "maps"
 # dataset config ``name`` -> "module:class" of its adapter (imported on use: a reader's imports cost seconds)

@@ -10,8 +10,8 @@ from __future__ import annotations
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from pipelines.config import hydra_entry
-from pipelines.errors import InputError, one_line_errors
+from core.config import hydra_entry
+from core.errors import InputError, one_line_errors
 from pipelines.preprocess.driver import run
 
 BASIC_LAUNCHER = "hydra._internal.core_plugins.basic_launcher.BasicLauncher"

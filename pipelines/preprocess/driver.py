@@ -22,9 +22,9 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from pipelines.atomic import remove_path, write_text_atomic
+from core.atomic import remove_path, write_text_atomic
 from pipelines.datasets.adapter import MAP_SPLIT, DatasetAdapter, Unit, make_adapter, quick_fingerprint
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.preprocess.shards import (
     MAP_TABLES,
     SCENE_TABLES,

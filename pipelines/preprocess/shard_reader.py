@@ -20,11 +20,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import index_scene
 from pipelines.lane_graph import link_edges
 from pipelines.preprocess.shards import MAP_TABLES, SCENE_TABLES, SCHEMA_VERSION, SCHEMAS
-from pipelines.scene import MapArrays, SceneArrays
+from core.scene import MapArrays, SceneArrays
 
 
 def _points(column, width: int) -> np.ndarray:

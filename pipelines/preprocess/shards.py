@@ -15,9 +15,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
-from pipelines.atomic import atomic_path
+from core.atomic import atomic_path
 from pipelines.lane_graph import record_links
-from pipelines.scene import MapRecord, SceneRecord
+from core.scene import MapRecord, SceneRecord
 
 # 2: the lane graph in maps/lanes; 3: what nuPlan's metrics need (static objects, scene routes, lane speed limits,
 # polygons and roadblocks, intersections). Older shards convert again (the config hash holds it) and readers refuse

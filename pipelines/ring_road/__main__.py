@@ -14,8 +14,8 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from pipelines.config import hydra_entry
-from pipelines.errors import one_line_errors
+from core.config import hydra_entry
+from core.errors import one_line_errors
 from pipelines.ring_road.evaluation import radius_errors, summarize
 from pipelines.ring_road.methods import evaluate, train
 from pipelines.ring_road.report import discussion, write_outputs

@@ -26,9 +26,9 @@ import torch
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
-from pipelines.atomic import write_text_atomic
-from pipelines.config import CONF_DIR, compose_config
-from pipelines.errors import InputError, one_line_errors
+from core.atomic import write_text_atomic
+from core.config import CONF_DIR, compose_config
+from core.errors import InputError, one_line_errors
 from pipelines.ring_road.evaluation import radius_errors, summarize
 from pipelines.ring_road.methods import evaluate, train
 from pipelines.statistics import t_interval

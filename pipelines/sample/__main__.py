@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from pipelines.errors import InputError, print_error
+from core.errors import InputError, print_error
 from pipelines.sample.generate import SampleOptions, generate
 
 

@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipelines.errors import InputError, print_error
+from core.errors import InputError, print_error
 from pipelines.sample.generate import LYFT_SCENE_S, NUPLAN_SCENE_S, SampleOptions
 from pipelines.sample.lyft_writer import lyft_map_bytes, write_lyft_splits
 from pipelines.sample.nuplan_log_writer import write_nuplan

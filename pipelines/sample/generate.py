@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.sample.city import SimulatedCity
 from pipelines.sample.lyft_writer import write_lyft
 from pipelines.sample.nuplan_log_writer import write_nuplan

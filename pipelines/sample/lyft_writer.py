@@ -19,7 +19,7 @@ import numcodecs.blosc
 import numpy as np
 import zarr
 
-from pipelines.atomic import atomic_path, remove_path
+from core.atomic import atomic_path, remove_path
 from pipelines.datasets import geo
 from pipelines.datasets.lyft import map_pb, schema
 from pipelines.sample.city import AgentKind, Crosswalk, Lane, RoadMap, Signal, SimulatedCity, TrafficLight

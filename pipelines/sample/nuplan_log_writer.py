@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from modules.geometry import rotate_into_frames
+from core.geometry import rotate_into_frames
 from pipelines.datasets.nuplan.schema import (
     CATEGORIES,
     LIDAR_CHANNEL,

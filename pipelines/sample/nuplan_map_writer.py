@@ -21,7 +21,7 @@ import pyogrio
 import pyogrio.raw
 import shapely
 
-from pipelines.atomic import write_text_atomic
+from core.atomic import write_text_atomic
 from pipelines.datasets.nuplan.schema import (
     MAP_LAYERS,
     MAPS,

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipelines.atomic import write_text_atomic
+from core.atomic import write_text_atomic
 from pipelines.closed_loop.report import (
     HIGHER_IS_BETTER,
     MEAN_COLUMNS,
@@ -38,7 +38,7 @@ from pipelines.closed_loop.report import (
     distinct_seed_rows,
     report_key,
 )
-from pipelines.errors import InputError, print_error
+from core.errors import InputError, print_error
 from pipelines.statistics import exact_mcnemar, paired_bootstrap, wilcoxon_p
 
 ALPHA = 0.05

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipelines.atomic import atomic_path  # noqa: E402
+from core.atomic import atomic_path  # noqa: E402
 
 
 def plot_rows(rows: list[dict], metrics: tuple[tuple[str, str], ...], out: Path) -> None:

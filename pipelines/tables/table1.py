@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from pipelines.closed_loop.report import CLS_LABELS, NUPLAN_SCORE, distinct_seed_rows
-from pipelines.config import CONF_DIR
+from core.config import CONF_DIR
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.statistics import bootstrap_interval
 from pipelines.tables.cells import (

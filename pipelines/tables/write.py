@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipelines.atomic import write_text_atomic
+from core.atomic import write_text_atomic
 from pipelines.tables import table1, table2
 from pipelines.tables.cells import METRICS
 from pipelines.tables.figure import plot_rows

@@ -46,7 +46,7 @@ def bench_preprocess(work: Path) -> dict:
     The sample converts in seconds, mostly start-up, so its conversion rate is a quick check, not a figure:
     the rates at scale (1x-4x of 200 Lyft scenes + 24 nuPlan logs) are ``python -m
     pipelines.tools.preprocess_bench``, which ``make bench`` runs after this module (``QUICK=1`` skips it)."""
-    from pipelines.config import compose_config
+    from core.config import compose_config
     from pipelines.datasets.adapter import make_adapter
     from pipelines.features import FeatureConfig, build_sample
     from pipelines.preprocess.driver import run
@@ -124,11 +124,11 @@ def bench_raster(work: Path, seconds: float = 3.0) -> dict:
     from dataclasses import replace
 
     from modules.summary import compose_model_config
-    from pipelines.config import compose_config
+    from core.config import compose_config
     from pipelines.features import build_sample, feature_config, sample_frame
     from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
     from pipelines.raster import rasterise
-    from pipelines.scene import frames_per_future_step
+    from core.scene import frames_per_future_step
 
     features = OmegaConf.to_container(compose_config("preprocess").features, resolve=True)
     split = work / "shards" / "lyft" / "train"
@@ -192,7 +192,7 @@ def bench_training(work: Path) -> dict:
 
     from datamodules.shard_datamodule import ShardDataModule
     from modules.summary import compose_model_config
-    from pipelines.config import compose_config
+    from core.config import compose_config
 
     features = OmegaConf.to_container(compose_config("preprocess").features, resolve=True)
     model_cfg = compose_model_config([])

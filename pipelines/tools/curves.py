@@ -13,8 +13,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from pipelines.atomic import atomic_path  # noqa: E402
-from pipelines.errors import InputError, one_line_errors  # noqa: E402
+from core.atomic import atomic_path  # noqa: E402
+from core.errors import InputError, one_line_errors  # noqa: E402
 from pipelines.tools.run_labels import labelled_runs  # noqa: E402
 
 PANELS = (("val/ade", "val ADE (m)"), ("val/min_ade", "val minADE (m)"), ("val/loss", "val loss"))

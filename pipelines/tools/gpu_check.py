@@ -39,7 +39,7 @@ def preflight(cpu: bool) -> str | None:
 
 def compose(config: str, overrides: list[str]):
     """The tree's config (imported here: Hydra may be missing until preflight has said so)."""
-    from pipelines.config import compose_config
+    from core.config import compose_config
 
     return compose_config(config, overrides)
 

@@ -16,10 +16,10 @@ from omegaconf import DictConfig, OmegaConf
 
 import evaluate as ev
 from pipelines.closed_loop.report import rollout_table
-from pipelines.config import compose_config
-from pipelines.errors import InputError, one_line_errors
+from core.config import compose_config
+from core.errors import InputError, one_line_errors
 from pipelines.features import feature_config
-from pipelines.scene import frames_per_future_step
+from core.scene import frames_per_future_step
 from pipelines.tools.drift import path_deviation, scene_trace
 
 AHEAD_S = (1.0, 3.0)

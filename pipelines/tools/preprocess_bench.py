@@ -59,7 +59,7 @@ class BenchPlan:
     seed: int = BENCH_SEED
 
     def validate(self) -> None:
-        from pipelines.errors import InputError
+        from core.errors import InputError
         from pipelines.sample.benchmark import BENCHMARK_SEED
         from pipelines.sample.generate import SampleOptions
 
@@ -253,7 +253,7 @@ def raw_bytes(name: str, source: Path) -> tuple[int, int]:
     """(release bytes of the converted split and its maps, the split's alone), as the adapter lists its sources."""
     from omegaconf import OmegaConf
 
-    from pipelines.config import compose_config
+    from core.config import compose_config
     from pipelines.datasets.adapter import MAP_SPLIT, make_adapter
 
     cfg = compose_config("preprocess", overrides(name, source, source.parent / "unused", 1))
@@ -409,7 +409,7 @@ def parse(argv: list[str] | None) -> tuple[BenchPlan, Path, Path | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipelines.errors import InputError, print_error
+    from core.errors import InputError, print_error
 
     plan, out, keep = parse(argv)
     try:

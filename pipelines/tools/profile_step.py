@@ -189,7 +189,7 @@ def fit(cfg, steps: int, warmup: int) -> tuple[PhaseProfiler, L.LightningModule,
 
 
 def profile(overrides: list[str], steps: int, warmup: int, run_dir: Path) -> dict:
-    from pipelines.config import compose_config
+    from core.config import compose_config
     from pipelines.tools.bench import matmul_peak_flops
     from pipelines.tools.gpu_check import step_flops
 

@@ -22,8 +22,8 @@ from pathlib import Path
 import lightning as L
 import torch
 
-from pipelines.atomic import write_text_atomic
-from pipelines.config import compose_config
+from core.atomic import write_text_atomic
+from core.config import compose_config
 
 OUT = Path("outputs/bench/step_ab.json")
 

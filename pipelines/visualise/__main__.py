@@ -10,8 +10,8 @@ from pathlib import Path
 import pyarrow as pa
 from tqdm import tqdm
 
-from pipelines.config import CONF_DIR
-from pipelines.errors import InputError, print_error
+from core.config import CONF_DIR
+from core.errors import InputError, print_error
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_checked, read_manifest, read_part
 
 FOOTPRINTS = sorted(p.stem for p in (CONF_DIR / "footprint").glob("*.yaml"))
@@ -94,7 +94,7 @@ def _predictor(ckpt: Path, features: dict):
     """items -> Plan with the checkpoint's model on the shards' feature settings."""
     from modules.lightning_module import load_checkpoint
     from pipelines.features import feature_config
-    from pipelines.scene import frames_per_future_step
+    from core.scene import frames_per_future_step
     from pipelines.visualise.predict import predicted_plan
 
     module = load_checkpoint(ckpt)

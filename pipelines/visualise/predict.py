@@ -11,7 +11,7 @@ from torch.utils.data.dataloader import default_collate
 from pipelines.closed_loop.policies import output_plan
 from pipelines.closed_loop.policy import Plan
 from pipelines.features import FeatureConfig, build_sample, sample_frame
-from pipelines.scene import SceneArrays
+from core.scene import SceneArrays
 
 
 @torch.no_grad()

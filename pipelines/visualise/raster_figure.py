@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from pipelines.atomic import atomic_path
-from pipelines.errors import InputError, print_error
+from core.atomic import atomic_path
+from core.errors import InputError, print_error
 from pipelines.raster import RasterConfig, raster_image
 
 COLUMNS = 5  # channel panels per row

@@ -17,7 +17,7 @@ import torch
 
 from evaluate import evaluate
 from modules.batch import SCENE_KEYS
-from modules.geometry import to_world
+from core.geometry import to_world
 from modules.lightning_module import MODULES, load_checkpoint
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from test_closed_loop import ROOT, run_eval
 
-from pipelines.config import compose_config
+from core.config import compose_config
 from pipelines.datasets.nuplan.dataset import log_map_name
 from pipelines.features import FeatureConfig, build_sample
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_part

@@ -21,7 +21,7 @@ from pipelines.closed_loop.lane_map import GREEN, LaneMap
 from pipelines.closed_loop.policies import LogReplayPolicy
 from pipelines.closed_loop.scenes import EvalScene, load_scenes
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import FeatureConfig
 from pipelines.preprocess.shard_reader import load_maps
 

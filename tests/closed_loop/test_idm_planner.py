@@ -20,10 +20,10 @@ from pipelines.closed_loop.idm_planner import IDMPlannerConfig, IDMPlannerPolicy
 from pipelines.closed_loop.lane_route import lane_path, planner_map
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 from pipelines.features import FeatureConfig, index_scene
-from pipelines.scene import Category, LightState, MapArrays, SceneArrays, resample_polyline
+from core.scene import Category, LightState, MapArrays, SceneArrays, resample_polyline
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -31,8 +31,8 @@ from pipelines.closed_loop.nuplan_score import (
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Rollout
-from pipelines.errors import InputError
-from pipelines.scene import Category, MapArrays, SceneArrays
+from core.errors import InputError
+from core.scene import Category, MapArrays, SceneArrays
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

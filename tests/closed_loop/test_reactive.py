@@ -14,7 +14,7 @@ from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.features import FeatureConfig, index_scene
-from pipelines.scene import Category
+from core.scene import Category
 
 F = 120  # 12 s at 10 Hz
 FOOTPRINT = EgoFootprint(4.87, 1.85)

@@ -15,7 +15,7 @@ from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import KINEMATICS, SimulationConfig, Simulator, _interpolate
 from pipelines.closed_loop.tracker import BicycleConfig, BicycleState, KinematicBicycle, LQRTracker
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.features import FeatureConfig
 
 DT = 0.1

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from modules.dropout import Dropout, dropout, keep_mask
-from pipelines.errors import InputError
+from core.errors import InputError
 
 P = 0.1
 THRESHOLD = round(P * 65536) - 32768  # kept when the signed 16-bit draw is at or above it

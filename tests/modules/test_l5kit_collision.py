@@ -25,7 +25,7 @@ from modules.metrics.l5kit_collision import (
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Rollout
-from pipelines.scene import Category
+from core.scene import Category
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -9,7 +9,7 @@ import torch
 from torch import distributions as D
 
 from modules.causal_network import CausalNetwork, SceneEmbeddingCache, mean_over_frames
-from modules.geometry import wrap_angle
+from core.geometry import wrap_angle
 from modules.losses import (
     PhysVarMixLoss,
     categorical_kl_uniform,

@@ -16,7 +16,7 @@ from modules.physics import sector_constraint
 from modules.physvarmix import PhysVarMixOutput
 from modules.summary import compose_model_config
 from modules.summary import main as summary_main
-from pipelines.config import CONF_DIR
+from core.config import CONF_DIR
 
 # Small widths, one layer per transformer, few entities: everything but the size test runs on this.
 TINY = [

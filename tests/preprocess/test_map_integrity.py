@@ -16,7 +16,7 @@ from preprocess_helpers import preprocess_config
 
 from pipelines.datasets.lyft import map_pb
 from pipelines.datasets.nuplan.map_reader import read_map
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.preprocess.driver import ConversionError, run
 from pipelines.preprocess.units import MAX_DANGLING_FRACTION
 

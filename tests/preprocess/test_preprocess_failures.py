@@ -14,7 +14,7 @@ import pytest
 from preprocess_helpers import preprocess_config
 
 from datamodules.shard_dataset import SampleIndex
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.preprocess.driver import run
 from pipelines.preprocess.shard_reader import load_maps, part_names
 

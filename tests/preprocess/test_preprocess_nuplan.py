@@ -13,7 +13,7 @@ import pytest
 from preprocess_helpers import preprocess_config, tree_digest
 
 from datamodules.shard_dataset import SampleIndex
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.preprocess.driver import ConversionError, run
 from pipelines.sample.generate import SampleOptions, generate
 

@@ -13,7 +13,7 @@ import pytest
 from preprocess_helpers import preprocess_config, tree_digest
 
 from pipelines.closed_loop.scenes import load_scenes
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.preprocess.driver import run
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_checked, read_part
 

@@ -18,7 +18,7 @@ import shapely
 from preprocess_helpers import preprocess_config
 from sqlite_helpers import query
 
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.preprocess import driver
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_manifest, read_part
 from pipelines.preprocess.shards import SCHEMA_VERSION

@@ -10,7 +10,7 @@ import math
 import pytest
 from scipy import stats
 
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.ring_road import study
 
 TINY = ["trainer.max_steps=5", "evaluation.repetitions=2", "evaluation.steps=5"]

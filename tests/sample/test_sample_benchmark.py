@@ -14,8 +14,8 @@ from preprocess_helpers import preprocess_config
 from train_helpers import eval_config
 
 from pipelines.closed_loop.scenes import load_scenes
-from pipelines.config import compose_config
-from pipelines.errors import InputError
+from core.config import compose_config
+from core.errors import InputError
 from pipelines.preprocess.driver import run
 from pipelines.sample.benchmark import BenchmarkOptions, write_benchmark
 from pipelines.sample.generate import SampleOptions

@@ -13,7 +13,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from evaluate import training_run
-from pipelines.errors import InputError
+from core.errors import InputError
 from pipelines.run_config import read_run_config
 
 

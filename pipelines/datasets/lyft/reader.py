@@ -17,7 +17,7 @@ import zarr
 from pipelines.datasets.adapter import SceneError
 from pipelines.datasets.lyft import schema
 from pipelines.datasets.lyft.semantic_map import LyftMap, lane_light_rows
-from pipelines.scene import Category, SceneRecord, finite_difference_velocity
+from core.scene import Category, SceneRecord, finite_difference_velocity
 
 _CATEGORY_OF_LABEL = np.full(len(schema.PERCEPTION_LABELS), -1, np.int8)
 for _name, _cat in {"CAR": Category.VEHICLE, "VAN": Category.VEHICLE, "TRAM": Category.VEHICLE,

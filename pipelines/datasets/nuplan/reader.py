@@ -41,7 +41,7 @@ import pandas as pd
 
 from pipelines.datasets.adapter import SceneError
 from pipelines.datasets.nuplan.map_reader import connector_id
-from pipelines.scene import STATIC_CATEGORIES, Category, LightState, SceneRecord, finite_difference_velocity
+from core.scene import STATIC_CATEGORIES, Category, LightState, SceneRecord, finite_difference_velocity
 
 AGENT_CATEGORIES = {"vehicle": Category.VEHICLE, "bicycle": Category.CYCLIST,
                     "pedestrian": Category.PEDESTRIAN}

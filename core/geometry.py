@@ -1,5 +1,5 @@
 """Rigid 2-D transforms and angle wrapping: one home for the model, the feature builder, the simulator, the
-policies and the ring road. It sits in ``modules/`` because that is the bottom room every other one may import.
+policies and the ring road, in the ground package both layers stand on.
 
 Two wraps on purpose: ``wrap_angle`` (torch, atan2, in (-pi, pi]) for the model and the ring road, and
 ``wrap_to_pi`` (numpy, modulo, in [-pi, pi)) for the numpy pipelines; they differ in the last bits, and the
