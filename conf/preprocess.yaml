@@ -3,8 +3,15 @@
 defaults:
   - dataset: lyft
   - features: default
-  - model: physvarmix       # only its inputs are read: the feature counts the shards are cut for
+  - inputs: default         # the feature counts the shards are cut for, the models' (conf/inputs/default.yaml): no model
   - _self_
+
+# No model here: features/default.yaml's ${model.inputs.*} read the same counts from the shared file instead.
+features:
+  history_frames: ${inputs.agent_history}
+  lane_points: ${inputs.lane_points}
+  crosswalk_points: ${inputs.crosswalk_points}
+  future_steps: ${inputs.future_steps}
 
 out_dir: data/shards
 num_workers: 1

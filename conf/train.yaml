@@ -21,7 +21,7 @@ seed: 0
 threads: null             # torch intra-op threads; null: torch's default (one per core). pipelines/cpu_runtime.py
 ckpt_path: null           # a checkpoint to resume from (a path with `=` in it: ckpt_path="'path/with=sign.ckpt'")
 auto_resume: true         # no ckpt_path: resume from the furthest trained of this run folder's checkpoints/last.ckpt
-                          # and hpc_ckpt_<n>.ckpt, if its config_resolved.yaml agrees on train.py's RESUME_KEYS
+                          # and hpc_ckpt_<n>.ckpt, if its config_resolved.yaml agrees on RESUME_KEYS (pipelines/resume.py)
 
 hydra:
   run:

@@ -1,3 +1,3 @@
 """The ground floor both layers stand on: the error type, the scene types, atomic writes, config composition,
 geometry and the data-model contract. It imports nothing of ``modules/``, ``pipelines/`` or ``datamodules/``
-(tests/test_import_rules.py checks it)."""
+(tests/architecture/test_import_rules.py checks it)."""

@@ -7,10 +7,11 @@ from pathlib import Path
 import lightning as L
 from torch.utils.data.dataloader import default_collate
 
-from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
+from core.contract import input_spec
 from core.errors import InputError
-from pipelines.features import ego_perturbation, feature_config
 from core.scene import frames_per_future_step
+from datamodules.shard_dataset import EpochDataLoader, ShardWindowDataset
+from pipelines.features import ego_perturbation
 
 
 class ShardDataModule(L.LightningDataModule):
@@ -31,7 +32,7 @@ class ShardDataModule(L.LightningDataModule):
         self.logs = {True: train_logs, False: val_logs}  # the log splits (nuPlan); None: every scene
         self.fixed_windows = fixed_windows  # train and validate on the same first windows (an overfitting check)
         # Counts and the window come from the model's input spec, radii and rates from the feature config.
-        self.feature_config = feature_config(features, inputs, frames_per_future_step(features))
+        self.input_spec = input_spec(features, inputs, frames_per_future_step(features))
         self.lane_points, self.crosswalk_points = features["lane_points"], features["crosswalk_points"]
         self.perturb_std = float(inputs["perturb_std"])
         self.ego_perturbation = ego_perturbation(inputs)  # BC-perturb's (model.inputs.ego_perturb); None when off
@@ -56,7 +57,7 @@ class ShardDataModule(L.LightningDataModule):
         """The streaming dataset of a split: perturbed (origin noise, ego perturbation) and shuffled for training,
         neither for validation."""
         return ShardWindowDataset(
-            str(self.shards_dir / split), self.feature_config, self.perturb_std if train else 0.0,
+            str(self.shards_dir / split), self.input_spec, self.perturb_std if train else 0.0,
             self.lane_points, self.crosswalk_points, shuffle=train, seed=self.seed,
             sample_stride=self.sample_stride if train else self.val_sample_stride, per_position=self.per_position,
             logs=self.logs[train], max_samples=self.fixed_windows,

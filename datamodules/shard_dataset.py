@@ -23,12 +23,13 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from core.contract import InputSpec
 from core.errors import InputError
-from pipelines.features import FeatureConfig, build_sample
-from pipelines.perturbation import EgoPerturbation
+from core.perturbation import EgoPerturbation
+from core.scene import MapArrays
+from pipelines.features import build_sample
 from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
 from pipelines.preprocess.shards import SCENE_TABLES
-from core.scene import MapArrays
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,7 @@ def distributed_slot() -> tuple[int, int]:
 class ShardWindowDataset(IterableDataset):
     """Causal-window samples of one split as dicts of numpy arrays (collated by the DataLoader)."""
 
-    def __init__(self, split_dir: str, features: FeatureConfig, perturb_std: float, lane_points: int,
+    def __init__(self, split_dir: str, features: InputSpec, perturb_std: float, lane_points: int,
                  crosswalk_points: int, shuffle: bool, seed: int, sample_stride: int = 1, per_position: bool = False,
                  logs: Sequence[str] | None = None, max_samples: int | None = None,
                  ego_perturbation: EgoPerturbation | None = None):

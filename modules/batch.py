@@ -6,7 +6,7 @@ where the entry is valid. B = batch, L = causal_len (oldest frame first, newest 
 agents/lanes/crosswalks, H = agent history frames, Q/R = points per lane/crosswalk, T = future steps.
 
 The features themselves are pipelines/features.py's (docs/shards.md). The model reads the widths from
-`InputSpec` and assumes no layout inside a feature vector (except UrbanDriver's unroll, which re-expresses
+`core.contract.InputSpec` and assumes no layout inside a feature vector (except UrbanDriver's unroll, which re-expresses
 the point and direction columns: modules/baselines/unroll.py); ego dropout zeroes the whole ego vector.
 The MPC state `ego_state0` follows the paper's dynamics: v_x, a_x are along the ego's heading (longitudinal),
 v_y, a_y across it (x_{t+1} = x_t + v_x cos(psi) dt).
@@ -14,14 +14,12 @@ v_y, a_y across it (x_{t+1} = x_t + v_x cos(psi) dt).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any, NotRequired, TypedDict
+from typing import NotRequired, TypedDict
 
 import torch
 from torch import Tensor
 
-from modules.mpc import STATE_DIM
+from core.contract import STATE_DIM, InputSpec
 
 
 class PhysVarMixBatch(TypedDict):
@@ -64,35 +62,6 @@ SCENE_KEYS = (
 # With ``InputSpec.lane_graph``: bool [B, L, P, P] each, [b, l, i, j] True when lane j is lane i's successor
 # (predecessor, left neighbour, right neighbour); pipelines/lane_graph.py builds them.
 LANE_GRAPH_KEYS = ("lane_successor", "lane_predecessor", "lane_left", "lane_right")
-
-
-@dataclass(frozen=True)
-class InputSpec:
-    """What the datamodule feeds (the model config's `inputs` section). Defaults are the paper's table.
-    ego_mode, ego_history, perturb_std, frame, ego_perturb and frame_targets are the datamodule's (Table 2's ego rows,
-    "Data.Std"; the baselines' frame, perturbation and per-frame targets); the model ignores them."""
-
-    causal_len: int = 15
-    causal_interval: int = 2
-    future_steps: int = 15
-    ego_dim: int = 7
-    ego_mode: str = "goal"
-    perturb_std: float = 2.0
-    frame: str = "goal"  # the sample frame's x-axis: towards the goal (the paper's) | along the ego's heading (l5kit)
-    ego_perturb: Mapping[str, Any] | None = None  # BC-perturb's pose perturbation (pipelines.perturbation)
-    ego_history: int = 0  # ego_mode history (Vector-Chauffeur): the ego's past poses in the ego vector, 5 numbers each
-    lane_graph: bool = False  # the lanes' adjacency matrices (LANE_GRAPH_KEYS; LaneGCN), off for every other model
-    raster: Mapping[str, Any] | None = None  # the newest frame's BEV raster (Raster-perturb; pipelines.raster)
-    frame_targets: bool = False  # every window frame's own future (the frame_* keys; UrbanDriver's unroll)
-    num_agents: int = 30
-    agent_history: int = 12
-    agent_feat_dim: int = 7
-    num_lanes: int = 30
-    lane_points: int = 20
-    lane_feat_dim: int = 10
-    num_crosswalks: int = 12
-    crosswalk_points: int = 13
-    cross_feat_dim: int = 5
 
 
 def select_targets(batch: PhysVarMixBatch, per_position: bool) -> tuple[Tensor, Tensor, Tensor]:

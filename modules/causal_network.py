@@ -11,9 +11,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from modules.batch import SCENE_KEYS, InputSpec, PhysVarMixBatch, select_targets
-from modules.scene_encoder import SceneEncoder, TransformerSpec
+from core.contract import InputSpec
 from core.errors import InputError
+from modules.batch import SCENE_KEYS, PhysVarMixBatch, select_targets
+from modules.scene_encoder import SceneEncoder, TransformerSpec
 
 AGGREGATIONS = ("mean", "per_position")
 

@@ -1,6 +1,6 @@
 """LightningModule: the PhysVarMix model and its loss (the optimiser, the schedule and the validation metrics are
-``modules.planning_module.PlanningModule``'s, shared with the baselines); checkpoints read safely and loaded as the
-module that wrote them (``MODULES``)."""
+``modules.planning_module.PlanningModule``'s, shared with the baselines); checkpoints read safely (loaded as the
+module that wrote them by ``pipelines.registry.load_checkpoint``)."""
 
 from __future__ import annotations
 
@@ -13,21 +13,13 @@ from typing import Any
 
 import torch
 
-from modules.baselines.bc_perturb import BCPerturbModule
-from modules.baselines.ccil import CCILModule
-from modules.baselines.lanegcn import LaneGCNModule
-from modules.baselines.raster_perturb import RasterPerturbModule
-from modules.baselines.td3_bc import TD3BCModule
-from modules.baselines.urban_driver import UrbanDriverModule
-from modules.baselines.vector_chauffeur import VectorChauffeurModule
+from core.errors import InputError
 from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
-from modules.planning_module import POLICY_KEY, SCHEDULES, PlanningModule, check_optim, lr_factor
-from core.errors import InputError
+from modules.planning_module import SCHEDULES, PlanningModule, check_optim, lr_factor
 
-__all__ = ["MODULES", "SCHEDULES", "PhysVarMixModule", "check_optim", "load_checkpoint", "lr_factor",
-           "read_checkpoint"]
+__all__ = ["SCHEDULES", "PhysVarMixModule", "check_optim", "lr_factor", "read_checkpoint"]
 
 
 class PhysVarMixModule(PlanningModule):
@@ -60,7 +52,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     data only (all a checkpoint of ours holds: Lightning's loop and callback states, the model's hyper-parameters
     as plain dicts), so a pickle that would run code is refused before anything of it runs. A missing, truncated,
     foreign or refused file is a one-line ``InputError`` naming it. Evaluation (``load_checkpoint``) and training's
-    resume (``train.resume_from``) both read checkpoints through here."""
+    resume (``pipelines.resume.resume_from``) both read checkpoints through here."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"checkpoint not found: {path}")
@@ -86,31 +78,3 @@ def _load_failure(err: Exception) -> str:
     if isinstance(err, EOFError | RuntimeError):
         return f"truncated or corrupt: {first_line}"
     return first_line
-
-
-# The trained policies by the name their checkpoints carry (PlanningModule.policy).
-MODULES: dict[str, type[PlanningModule]] = {
-    m.policy: m for m in (PhysVarMixModule, BCPerturbModule, CCILModule, VectorChauffeurModule, LaneGCNModule,
-                          RasterPerturbModule, TD3BCModule, UrbanDriverModule)}
-
-
-def checkpoint_policy(checkpoint: Mapping[str, Any], path: str | Path) -> type[PlanningModule]:
-    """The module class that wrote a checkpoint (``read_checkpoint``'s contents): its recorded policy name, or
-    PhysVarMix for a checkpoint from before the name was recorded."""
-    name = checkpoint.get(POLICY_KEY, PhysVarMixModule.policy)
-    if name not in MODULES:
-        raise InputError(f"{path}: a checkpoint of policy {name!r}, which this version does not know "
-                         f"({', '.join(MODULES)})")
-    return MODULES[name]
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> PlanningModule:
-    """A train.py checkpoint the user points to, checked by ``read_checkpoint`` (a missing, foreign or unsafe file
-    is a one-line error naming it) and loaded by Lightning with ``weights_only`` too, as the module that wrote it
-    (PhysVarMix, or a baseline: ``MODULES``)."""
-    module = checkpoint_policy(read_checkpoint(path), path)
-    try:
-        return module.load_from_checkpoint(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # e.g. the weights of another architecture
-        raise InputError(f"{path}: not a {module.__name__.removesuffix('Module')} checkpoint "
-                         f"({type(err).__name__}: {err})") from None

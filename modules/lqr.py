@@ -28,7 +28,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from modules.mpc import STATE_DIM, MPCConfig, mpc_config, reference_yaw_rate, unwrap_yaw
+from core.contract import STATE_DIM
+from modules.mpc import MPCConfig, mpc_config, reference_yaw_rate, unwrap_yaw
 from modules.precision import full_precision
 
 AXES = 3  # x, y, psi

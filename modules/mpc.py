@@ -27,7 +27,6 @@ from torch import Tensor
 from core.geometry import wrap_angle
 from modules.precision import float32, full_precision
 
-STATE_DIM = 9
 CONTROL_DIM = 3
 _LINE_SEARCH_STEPS = (1.0, 0.5, 0.25, 0.1, 0.0)
 

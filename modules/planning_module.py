@@ -12,8 +12,8 @@ from typing import Any, ClassVar
 import lightning as L
 import torch
 
-from modules.metrics.open_loop import OpenLoopMetrics
 from core.errors import InputError
+from modules.metrics.open_loop import OpenLoopMetrics
 
 # The checkpoint key naming the module that wrote it; a checkpoint without it is PhysVarMix's (written before it).
 POLICY_KEY = "policy"

@@ -12,7 +12,7 @@ from torch import Tensor, nn
 from modules.attention import EncoderLayer, first_token
 
 if TYPE_CHECKING:
-    from modules.batch import InputSpec
+    from core.contract import InputSpec
 
 
 @dataclass(frozen=True)

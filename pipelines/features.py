@@ -4,7 +4,7 @@ Shared by training (the datamodules build samples from shards) and closed-loop s
 builds the same arrays from its simulated state), so both see exactly the same input representation.
 Every window frame gets its own frame: origin = ego position + N(0, std^2) noise, x-axis towards the scene
 goal (CCIL, ``frame: goal``) or along the ego's heading (``frame: ego``, the l5kit baselines' agent frame).
-With an ego perturbation (BC-perturb, ``pipelines/perturbation.py``) the current ego pose itself moves before the
+With an ego perturbation (BC-perturb, ``core/perturbation.py``) the current ego pose itself moves before the
 frame is built, and the target is the kinematic refit from there back to the logged path. Features (documented in
 docs/shards.md):
 
@@ -13,9 +13,9 @@ docs/shards.md):
   ``position`` (ego coordinate only): x, y, 0, 0, 0, 0, 1; ``history`` (Vector-Chauffeur's past poses,
   5 x ``ego_history`` wide): the ego's poses at the frame and the ``ego_history`` - 1 before it, ``future_stride``
   frames apart, newest first, each x, y, cos yaw, sin yaw, 1 (zeros before the scene start)
-- agents (max_agents x history_frames x 7): x, y, cos yaw, sin yaw, vx, vy, category + 1 (0 = padding)
-- lanes (max_lanes x lane_points x 10): centre x, y, left x, y, right x, y, light green, yellow, red, unknown
-- crosswalks (max_crosswalks x crosswalk_points x 5): x, y, dx, dy to the next point, 1
+- agents (num_agents x agent_history x 7): x, y, cos yaw, sin yaw, vx, vy, category + 1 (0 = padding)
+- lanes (num_lanes x lane_points x 10): centre x, y, left x, y, right x, y, light green, yellow, red, unknown
+- crosswalks (num_crosswalks x crosswalk_points x 5): x, y, dx, dy to the next point, 1
 - raster (C x H x W uint8, only with ``raster`` set: Raster-perturb): the newest frame's BEV image in its frame
   (``pipelines/raster.py``: agents' and the ego's boxes per drawn frame, drivable area, lanes by light, crosswalks)
 - target (future_steps x 3): future ego x, y, yaw in the newest frame's frame; ego_state0 (9): the MPC state
@@ -24,16 +24,17 @@ docs/shards.md):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
-from core.geometry import rotate_into_frames, to_frames, wrap_to_pi
+from core.contract import InputSpec
 from core.errors import InputError
-from pipelines.lane_graph import ADJACENCY_KEYS, lane_adjacency, scene_links
-from pipelines.perturbation import EgoPerturbation, blend_past, perturbed_future
-from pipelines.raster import RasterConfig, raster_config, rasterise
+from core.geometry import rotate_into_frames, to_frames, wrap_to_pi
+from core.perturbation import EgoPerturbation, blend_past, perturbed_future
 from core.scene import LightState, SceneArrays
+from pipelines.lane_graph import ADJACENCY_KEYS, lane_adjacency, scene_links
+from pipelines.raster import rasterise
 
 # The frame's goal lies this far beyond the scene's stored goal along the logged final heading: near the end of a
 # scene (a queue, a stop) the stored goal is within centimetres of the ego and the direction to it, the frame's
@@ -94,57 +95,6 @@ def _boxes_overlap(polylines: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
     return (pmax >= lo).all(axis=1) & (pmin <= hi).all(axis=1)
 
 
-@dataclass(frozen=True)
-class FeatureConfig:
-    history_frames: int = 12
-    max_agents: int = 30
-    agent_radius_m: float = 50.0
-    max_lanes: int = 30
-    lane_points: int = 20
-    lane_radius_m: float = 35.0
-    max_crosswalks: int = 12
-    crosswalk_points: int = 13
-    crosswalk_radius_m: float = 35.0
-    future_steps: int = 15
-    future_stride: int = 2  # stored frames per future step (10 Hz -> 5 Hz)
-    causal_len: int = 15
-    causal_interval: int = 2
-    ego_mode: str = "goal"  # goal (the paper's) | full (explicit ego features) | position (ego coordinate only)
-    # | history (the ego's past poses: Vector-Chauffeur)
-    frame: str = "goal"  # goal (x-axis towards the goal: PhysVarMix, CCIL) | ego (along the ego's heading: l5kit)
-    ego_history: int = 0  # ego_mode history: poses in the ego vector (the frame's and the older ones)
-    lane_graph: bool = False  # the selected lanes' adjacency matrices (LaneGCN: pipelines/lane_graph.py)
-    raster: RasterConfig | None = None  # the newest frame's BEV raster too (Raster-perturb; pipelines/raster.py)
-
-    def __post_init__(self) -> None:
-        if self.frame not in FRAMES:
-            raise InputError(f"model.inputs.frame must be one of {', '.join(FRAMES)}, got {self.frame!r}")
-        if self.ego_mode == "history" and self.ego_history < 1:
-            raise InputError(f"ego_mode history needs model.inputs.ego_history >= 1, got {self.ego_history!r}")
-
-
-FRAMES = ("goal", "ego")
-EGO_POSE_DIM = 5  # ego_mode history: x, y, cos yaw, sin yaw, 1 per pose
-
-
-def feature_config(features: dict, inputs: dict, future_stride: int) -> FeatureConfig:
-    """The builder's settings: counts and the window from the model's input spec (``model.inputs``), radii
-    from the feature config (``conf/features``); an error if the shards' polyline resolution differs."""
-    for key in ("lane_points", "crosswalk_points"):
-        if features[key] != inputs[key]:
-            raise InputError(f"the shards store {features[key]} {key} per polyline but the model expects "
-                             f"{inputs[key]} (model.inputs.{key})")
-    return FeatureConfig(
-        history_frames=inputs["agent_history"], max_agents=inputs["num_agents"],
-        agent_radius_m=features["agent_radius_m"], max_lanes=inputs["num_lanes"], lane_points=features["lane_points"],
-        lane_radius_m=features["lane_radius_m"], max_crosswalks=inputs["num_crosswalks"],
-        crosswalk_points=features["crosswalk_points"], crosswalk_radius_m=features["crosswalk_radius_m"],
-        future_steps=inputs["future_steps"], future_stride=future_stride, causal_len=inputs["causal_len"],
-        causal_interval=inputs["causal_interval"], ego_mode=inputs["ego_mode"], frame=inputs.get("frame", "goal"),
-        ego_history=inputs.get("ego_history", 0), lane_graph=bool(inputs.get("lane_graph", False)),
-        raster=raster_config(inputs.get("raster")))
-
-
 def ego_perturbation(inputs: dict) -> EgoPerturbation | None:
     """The training samples' ego perturbation (``model.inputs.ego_perturb``), None when off."""
     settings = dict(inputs.get("ego_perturb") or {})
@@ -163,14 +113,14 @@ def goal_frame(scene: SceneArrays, origin: np.ndarray) -> np.ndarray:
     return np.arctan2(to_goal[:, 1], to_goal[:, 0])
 
 
-def frame_headings(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+def frame_headings(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, cfg: InputSpec) -> np.ndarray:
     """Headings (n,) of the sample frames at the origins (n, 2) of the given frames: towards the goal, or the
     ego's heading (``cfg.frame``)."""
     return goal_frame(scene, origin) if cfg.frame == "goal" else scene.ego_yaw[frames].astype(np.float64)
 
 
 def frame_features(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, heading: np.ndarray,
-                   cfg: FeatureConfig) -> dict[str, np.ndarray]:
+                   cfg: InputSpec) -> dict[str, np.ndarray]:
     """The scene inputs (ego, agents, lanes, crosswalks and their masks) of the given frames, each in its
     own frame (origin (n, 2), heading (n,)); the ego is ``scene``'s (the log's, or the simulated one). With
     ``cfg.raster`` also ``raster`` (C, H, W): the newest frame's BEV image, in its frame."""
@@ -183,7 +133,7 @@ def frame_features(scene: SceneArrays, frames: np.ndarray, origin: np.ndarray, h
     return out
 
 
-def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: float,
+def build_sample(scene: SceneArrays, t: int, cfg: InputSpec, perturb_std: float,
                  rng: np.random.Generator, per_position: bool = False,
                  ego_perturbation: EgoPerturbation | None = None) -> dict[str, np.ndarray]:
     """All arrays of the causal window ending at frame ``t`` (frames before the scene start are masked).
@@ -215,7 +165,7 @@ def build_sample(scene: SceneArrays, t: int, cfg: FeatureConfig, perturb_std: fl
     return out
 
 
-def _perturb_ego(scene: SceneArrays, t: int, cfg: FeatureConfig, perturbation: EgoPerturbation | None,
+def _perturb_ego(scene: SceneArrays, t: int, cfg: InputSpec, perturbation: EgoPerturbation | None,
                  rng: np.random.Generator) -> tuple[SceneArrays, np.ndarray | None]:
     """(the scene, the ego's future world poses (T, 3) or None for the logged ones): unchanged unless the
     perturbation draws an offset (and the ego moves enough to drive back); then a copy whose ego at frame t is at
@@ -243,13 +193,13 @@ def _perturb_ego(scene: SceneArrays, t: int, cfg: FeatureConfig, perturbation: E
     return replace(scene, ego_xy=xy, ego_yaw=yaw, ego_kinematics=kinematics), poses
 
 
-def sample_frame(scene: SceneArrays, t: int, cfg: FeatureConfig) -> tuple[np.ndarray, float]:
+def sample_frame(scene: SceneArrays, t: int, cfg: InputSpec) -> tuple[np.ndarray, float]:
     """(origin (2,), heading) of the unperturbed sample frame at frame ``t`` (validation, closed loop, renders)."""
     origin = scene.ego_xy[[t]]
     return origin[0], float(frame_headings(scene, np.array([t]), origin, cfg)[0])
 
 
-def build_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.ndarray]:
+def build_step(scene: SceneArrays, t: int, cfg: InputSpec) -> dict[str, np.ndarray]:
     """The closed-loop input at frame ``t``: the newest frame's scene inputs (L = 1, no perturbation, as in
     validation), ``ego_state0`` and the frame itself (``origin`` (2,), ``heading`` ()) to map plans back."""
     origin, heading = sample_frame(scene, t, cfg)
@@ -257,7 +207,7 @@ def build_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.n
             **_ego_step(scene, t, origin, heading)}
 
 
-def build_ego_step(scene: SceneArrays, t: int, cfg: FeatureConfig) -> dict[str, np.ndarray]:
+def build_ego_step(scene: SceneArrays, t: int, cfg: InputSpec) -> dict[str, np.ndarray]:
     """``build_step`` without the scene inputs: what a policy that reads only the ego's state needs."""
     origin, heading = sample_frame(scene, t, cfg)
     return _ego_step(scene, t, origin, heading)
@@ -301,7 +251,7 @@ def _ego_history(scene, frames, origin, heading, cfg) -> np.ndarray:
 
 
 def _agent_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]:
-    n, h, a = len(frames), cfg.history_frames, cfg.max_agents
+    n, h, a = len(frames), cfg.agent_history, cfg.num_agents
     feats = np.zeros((n, a, h, 7), np.float32)
     mask = np.zeros((n, a), bool)
     if scene.slot.shape[1] == 0:
@@ -354,12 +304,12 @@ def _nearest(dist: np.ndarray, radius: float, count: int) -> tuple[np.ndarray, n
 
 
 def lane_arrays(chosen: np.ndarray, lights: np.ndarray, ok: np.ndarray, origin: np.ndarray, heading: np.ndarray,
-                cfg: FeatureConfig) -> dict[str, np.ndarray]:
+                cfg: InputSpec) -> dict[str, np.ndarray]:
     """The lanes inputs from the chosen lanes' world geometry [n, k, P, 6] and light one-hots [n, k, 4] (``ok``:
     which of the k are real), in each row's frame: the per-scene builder's and ``StepBatch``'s common last step."""
     n, k, p = chosen.shape[0], chosen.shape[1], cfg.lane_points
-    feats = np.zeros((n, cfg.max_lanes, p, 10), np.float32)
-    mask = np.zeros((n, cfg.max_lanes), bool)
+    feats = np.zeros((n, cfg.num_lanes, p, 10), np.float32)
+    mask = np.zeros((n, cfg.num_lanes), bool)
     feats[:, :k, :, :6] = to_frames(chosen.reshape(n, k * p * 3, 2), origin, heading).reshape(n, k, p, 6)
     feats[:, :k, :, 6:] = lights[:, :, None]
     feats[:, :k][~ok] = 0.0
@@ -371,12 +321,12 @@ def _lane_features(scene, frames, origin, heading, cfg) -> dict[str, np.ndarray]
     n = len(frames)
     order, ok = np.zeros((n, 0), np.int64), np.zeros((n, 0), bool)
     if len(scene.lanes):
-        order, ok = _nearest(_min_distances(scene.lanes[:, :, 0:2], origin), cfg.lane_radius_m, cfg.max_lanes)
+        order, ok = _nearest(_min_distances(scene.lanes[:, :, 0:2], origin), cfg.lane_radius_m, cfg.num_lanes)
     chosen = scene.lanes[order]  # only the selected lanes are transformed
     lights = np.take_along_axis(scene.light_onehot[frames], order[:, :, None], axis=1)  # (n, k, 4)
     out = lane_arrays(chosen, lights, ok, origin, heading, cfg)
     if cfg.lane_graph:
-        out.update(lane_adjacency(scene.lane_links, order, ok, len(scene.lanes), cfg.max_lanes))
+        out.update(lane_adjacency(scene.lane_links, order, ok, len(scene.lanes), cfg.num_lanes))
     return out
 
 
@@ -384,17 +334,17 @@ def _crosswalk_features(scene, origin, heading, cfg) -> dict[str, np.ndarray]:
     if not len(scene.crosswalks):
         return crosswalk_arrays(None, None, len(origin), cfg)
     pts = to_frames(scene.crosswalks[None], origin, heading)  # (n, M, Q, 2)
-    order, ok = _nearest(_min_distances(scene.crosswalks, origin), cfg.crosswalk_radius_m, cfg.max_crosswalks)
+    order, ok = _nearest(_min_distances(scene.crosswalks, origin), cfg.crosswalk_radius_m, cfg.num_crosswalks)
     return crosswalk_arrays(np.take_along_axis(pts, order[:, :, None, None], axis=1), ok, len(origin), cfg)
 
 
 def crosswalk_arrays(picked: np.ndarray | None, ok: np.ndarray | None, n: int,
-                     cfg: FeatureConfig) -> dict[str, np.ndarray]:
+                     cfg: InputSpec) -> dict[str, np.ndarray]:
     """The crosswalks inputs of n rows from the chosen rings in each row's frame [n, k, Q, 2] (``ok``: which of the
     k are real; None: no crosswalk near any row): the per-scene builder's and ``StepBatch``'s common last step."""
     q = cfg.crosswalk_points
-    feats = np.zeros((n, cfg.max_crosswalks, q, 5), np.float32)
-    mask = np.zeros((n, cfg.max_crosswalks), bool)
+    feats = np.zeros((n, cfg.num_crosswalks, q, 5), np.float32)
+    mask = np.zeros((n, cfg.num_crosswalks), bool)
     if picked is not None:
         k = picked.shape[1]
         step = np.diff(picked, axis=2, append=picked[:, :, :1])
@@ -443,7 +393,7 @@ class StepBatch:
     ``agent_velocity`` here, which the simulator's scenes then view) is read at every step: ``step``'s ego arrays
     [B, F, ...] are the current state of the scenes (padded frames unread)."""
 
-    def __init__(self, scenes: list[SceneArrays], cfg: FeatureConfig) -> None:
+    def __init__(self, scenes: list[SceneArrays], cfg: InputSpec) -> None:
         self.scenes, self.cfg = list(scenes), cfg
         n, frames = len(scenes), max(s.num_frames for s in scenes)
         self.index = np.arange(n)
@@ -541,7 +491,7 @@ class StepBatch:
 
     def _agents(self, t, origin, heading, ego_xy) -> dict[str, np.ndarray]:
         cfg, b = self.cfg, self.index
-        n, h, a = len(t), cfg.history_frames, cfg.max_agents
+        n, h, a = len(t), cfg.agent_history, cfg.num_agents
         feats = np.zeros((n, a, h, 7), np.float32)
         mask = np.zeros((n, a), bool)
         if not self.has_agents:
@@ -573,10 +523,10 @@ class StepBatch:
     def _lanes(self, t, origin, heading) -> dict[str, np.ndarray]:
         cfg, b = self.cfg, self.index
         dist = _point_distances(self.lanes_xy, self.lane_valid, self.lane_boxes, origin, cfg.lane_radius_m)
-        order, ok = _first_finite(np.where(dist <= cfg.lane_radius_m, dist, np.inf), cfg.max_lanes)
+        order, ok = _first_finite(np.where(dist <= cfg.lane_radius_m, dist, np.inf), cfg.num_lanes)
         out = lane_arrays(self.lanes[b[:, None], order], self.light[b, t][b[:, None], order], ok, origin, heading, cfg)
         if cfg.lane_graph:
-            graphs = [lane_adjacency(s.lane_links, order[i: i + 1], ok[i: i + 1], len(s.lanes), cfg.max_lanes)
+            graphs = [lane_adjacency(s.lane_links, order[i: i + 1], ok[i: i + 1], len(s.lanes), cfg.num_lanes)
                       for i, s in enumerate(self.scenes)]
             out.update({key: np.concatenate([g[key] for g in graphs]) for key in ADJACENCY_KEYS})
         return out
@@ -587,7 +537,7 @@ class StepBatch:
             return crosswalk_arrays(None, None, len(origin), cfg)
         dist = _point_distances(self.crosswalks, self.crosswalk_valid, self.crosswalk_boxes, origin,
                                 cfg.crosswalk_radius_m)
-        order, ok = _first_finite(np.where(dist <= cfg.crosswalk_radius_m, dist, np.inf), cfg.max_crosswalks)
+        order, ok = _first_finite(np.where(dist <= cfg.crosswalk_radius_m, dist, np.inf), cfg.num_crosswalks)
         return crosswalk_arrays(to_frames(self.crosswalks[b[:, None], order], origin, heading), ok, len(origin), cfg)
 
 
@@ -632,7 +582,7 @@ def _first_finite(dist: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]
     return order[:, :used], ok[:, :used]
 
 
-def build_steps(scenes: list[SceneArrays], frames, cfg: FeatureConfig, scene_inputs: bool = True) -> dict:
+def build_steps(scenes: list[SceneArrays], frames, cfg: InputSpec, scene_inputs: bool = True) -> dict:
     """``build_step`` of each scene at its frame, stacked (one ``StepBatch`` call: tests, one-off batches)."""
     ego_xy, _ = _padded([s.ego_xy for s in scenes], (2,))
     ego_yaw, _ = _padded([s.ego_yaw[:, None] for s in scenes], (1,))

@@ -1,20 +1,27 @@
-"""Open-loop evaluation (``python evaluate.py mode=open_loop``): validation windows of a split (the caller's
-loader: unperturbed, in order) scored against the logged future. ADE / FDE of the most probable trajectory,
-minADE / minFDE and the miss rate over the kept (NMS) samples, by the same torchmetrics the training validation
-logs, so the two agree; constant velocity is scored on the same windows as the reference row."""
+"""Open-loop evaluation (``python evaluate.py mode=open_loop``): validation windows of a split (unperturbed, in
+order: ``window_loader``) scored against the logged future. ADE / FDE of the most probable trajectory, minADE /
+minFDE and the miss rate over the kept (NMS) samples, by the same torchmetrics the training validation logs, so the
+two agree; constant velocity is scored on the same windows as the reference row, into report.json and report.md."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
+from pathlib import Path
 
 import torch
+from lightning import Fabric
+from omegaconf import DictConfig
 from torch import Tensor, nn
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, default_collate
 from tqdm import tqdm
 
+from core.errors import InputError
+from datamodules.shard_dataset import ShardWindowDataset
 from modules.metrics.open_loop import OpenLoopMetrics
 from modules.mixture_head import anchor_trajectory
+from pipelines.closed_loop.report import summarise, write_report
+from pipelines.registry import MODELS
 
 # report.json keys of the open-loop metrics (OpenLoopMetrics names -> report names)
 REPORT_KEYS = {"ade": "ade_m", "fde": "fde_m", "min_ade": "min_ade_m", "min_fde": "min_fde_m",
@@ -73,3 +80,33 @@ def score_open_loop(predictors: dict[str, Predictor], loader: DataLoader, seeds:
                 metric.update(trajectories.float(), probs.float(), batch["target"], batch["target_mask"])
     return {name: [{REPORT_KEYS[k]: float(v) for k, v in m.compute().items() if k in REPORT_KEYS}
                    for m in per_seed] for name, per_seed in metrics.items()}
+
+
+def window_loader(split_dir: Path, fc, features: dict, sample_stride: int, batch_size: int,
+                  logs: list[str] | None) -> DataLoader:
+    """Every ``sample_stride``-th window of the split in order, unperturbed (each rank of the process group
+    takes its own contiguous share, as in training validation)."""
+    dataset = ShardWindowDataset(str(split_dir), fc, 0.0, features["lane_points"], features["crosswalk_points"],
+                                 shuffle=False, seed=0, sample_stride=sample_stride, logs=logs)
+    if len(dataset) == 0:
+        raise InputError(f"{split_dir}: no window to evaluate (sample_stride {sample_stride})")
+    return DataLoader(dataset, batch_size=batch_size, collate_fn=default_collate)
+
+
+def evaluate_open_loop(cfg: DictConfig, fabric: Fabric, model, fc, features: dict, split_dir: Path,
+                       meta: dict) -> None:
+    """The policy and constant velocity on the same unperturbed validation windows."""
+    loader = window_loader(split_dir, fc, features, cfg.open_loop.sample_stride, cfg.open_loop.batch_size, meta["logs"])
+    step_s = features["future_step_s"]
+    policy = meta["policy"]
+    predictors = {"constant_velocity": constant_velocity_predictor(step_s)}  # the reference, or the policy itself
+    if policy in MODELS:
+        predictors[policy] = model_predictor(model, fabric.autocast)
+    elif policy == "log_replay":
+        predictors["log_replay"] = log_replay_predictor()
+    per_seed = score_open_loop(predictors, loader, cfg.seeds, fabric.device, fabric.global_rank == 0)
+    if fabric.global_rank == 0:
+        meta = {**meta, "num_windows": len(loader.dataset) * fabric.world_size,
+                "sample_stride": cfg.open_loop.sample_stride, "per_seed": per_seed[policy]}
+        references = {name: summarise(rows) for name, rows in per_seed.items() if name != policy}
+        write_report(Path(cfg.paths.run_dir), summarise(per_seed[policy]), meta, None, [], references)

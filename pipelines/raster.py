@@ -21,71 +21,14 @@ so both see the same image of the same state.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import Any
-
 import numpy as np
 
+from core.contract import MAP_CHANNELS, RasterConfig
 from core.geometry import to_frames
-from modules.metrics.boxes import box_corners_np
-from core.errors import InputError
 from core.scene import SceneArrays
+from modules.metrics.boxes import box_corners_np
 
-MAP_CHANNELS = ("drivable", "lanes", "lanes_green", "lanes_yellow", "lanes_red", "crosswalks")
 LINE_STEP_PX = 0.5  # the spacing of the points sampled along a centre-line segment
-
-
-@dataclass(frozen=True)
-class RasterConfig:
-    """``model.inputs.raster``: the image's geometry, what it draws, and the ego's box (the dataset's footprint:
-    the pose is ``ego_centre_offset`` metres behind the box centre, nuPlan's rear axle)."""
-
-    size_px: int = 224
-    pixel_m: float = 0.5
-    ego_center: tuple[float, float] = (0.25, 0.5)
-    history_frames: int = 5  # older frames drawn besides the current one (l5kit's history_num_frames)
-    history_stride: int = 1  # stored frames between two drawn frames (1: 0.1 s at 10 Hz)
-    ego_history: bool = False  # draw the ego's older boxes too (l5kit's render_ego_history)
-    ego_length: float = 4.87
-    ego_width: float = 1.85
-    ego_centre_offset: float = 0.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "ego_center", tuple(float(c) for c in self.ego_center))
-        checks = {"size_px": self.size_px >= 1, "pixel_m": self.pixel_m > 0,
-                  "ego_center": len(self.ego_center) == 2 and all(0.0 <= c <= 1.0 for c in self.ego_center),
-                  "history_frames": self.history_frames >= 0, "history_stride": self.history_stride >= 1,
-                  "ego_length": self.ego_length > 0, "ego_width": self.ego_width > 0}
-        for key, ok in checks.items():
-            if not ok:
-                raise InputError(f"model.inputs.raster.{key} is out of range: {getattr(self, key)!r}")
-
-    @property
-    def ego_channels(self) -> int:
-        return self.history_frames + 1 if self.ego_history else 1
-
-    @property
-    def channel_names(self) -> tuple[str, ...]:
-        agents = tuple(f"agents_t-{k}" for k in range(self.history_frames + 1))
-        ego = tuple(f"ego_t-{k}" for k in range(self.ego_channels))
-        return agents + ego + MAP_CHANNELS
-
-    @property
-    def num_channels(self) -> int:
-        return len(self.channel_names)
-
-
-def raster_config(settings: Mapping[str, Any] | None) -> RasterConfig | None:
-    """``model.inputs.raster`` as a RasterConfig; None (no raster) when unset."""
-    if not settings:
-        return None
-    known = {f.name for f in fields(RasterConfig)}
-    unknown = sorted(set(settings) - known)
-    if unknown:
-        raise InputError(f"model.inputs.raster: unknown key(s) {', '.join(unknown)} "
-                         f"(known: {', '.join(sorted(known))})")
-    return RasterConfig(**settings)
 
 
 def to_pixels(points: np.ndarray, origin: np.ndarray, heading: float, cfg: RasterConfig) -> np.ndarray:

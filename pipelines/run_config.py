@@ -95,3 +95,18 @@ def run_max_steps(cfg: DictConfig, path: Path) -> int:
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise InputError(f"{path}: trainer.max_steps must be a positive integer, got {steps!r}")
     return steps
+
+
+def training_run(ckpt: str | None) -> dict:
+    """The checkpoint's training run (train.py saves its config two levels up): its folder, seed, dataset and
+    Table 2 row, so that ``python -m pipelines.tables`` can group evaluation reports by ablation row. The saved
+    config is read as data (``read_run_config``): nothing in it is resolved or instantiated."""
+    config = run_config_beside(ckpt) if ckpt else None
+    if config is None or not config.is_file():
+        return {}
+    train_cfg = read_run_config(config)
+    row = train_cfg.get("ablation_row")
+    if row is not None and not isinstance(row, str):
+        raise InputError(f"{config}: ablation_row must be a string, got {row!r}")
+    return {"train_run": str(config.parent), "train_seed": run_seed(train_cfg, config),
+            "train_dataset": run_dataset(train_cfg, config), "ablation_row": row}

@@ -13,7 +13,11 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from core.config import CONF_DIR
 from core.errors import InputError
+
+# conf/train.yaml's optional config groups: Hydra silently skips an option that does not exist.
+OPTIONAL_GROUPS = ("size", "experiment", "recipe")
 
 # Trainer arguments that count something (steps, batches, processes): integers, not booleans or strings.
 _TRAINER_INTEGERS = ("max_steps", "min_steps", "max_epochs", "min_epochs", "num_nodes", "accumulate_grad_batches",
@@ -52,6 +56,16 @@ def check_trainer(trainer: DictConfig) -> None:
         value = trainer.get(key)
         if value is not None and not _is_number(value):
             raise InputError(f"trainer.{key} must be a number, got {value!r}")
+
+
+def check_choices(choices: Mapping[str, Any]) -> None:
+    """A mistyped ``experiment=``, ``size=`` or ``recipe=`` is an error listing the options, not a default run."""
+    for group in OPTIONAL_GROUPS:
+        choice = choices.get(group)
+        if choice is not None and not (CONF_DIR / group / f"{choice}.yaml").is_file():
+            options = sorted(str(p.relative_to(CONF_DIR / group).with_suffix(""))
+                             for p in (CONF_DIR / group).rglob("*.yaml"))
+            raise InputError(f"unknown {group} {choice!r}: conf/{group}/ has {', '.join(options)}")
 
 
 def check_train_settings(cfg: DictConfig) -> None:

@@ -14,7 +14,7 @@ from train_helpers import eval_config, train_config
 from pipelines.preprocess.driver import run
 from pipelines.sample.generate import SampleOptions, generate, write_sample
 from pipelines.sample.simulate import simulate
-from train import train
+from pipelines.training import train
 
 
 @pytest.fixture(scope="session")

@@ -2,33 +2,22 @@
 # transformer trained per position, one trajectory smoothed by a batched differentiable LQR on the chain of
 # integrators (python train.py experiment=baseline/ccil). Each section is the constructor of the part of the same
 # name in modules/baselines/ccil.py (lqr: modules/lqr.py); `inputs` is shared with the datamodule.
+defaults:  # the sections every model shares; this file states only where it differs from them
+  - /inputs@inputs: default  # the feature counts and the horizon: conf/inputs/default.yaml (preprocessing's too)
+  - transformer: scene_encoder  # PhysVarMix's: conf/model/transformer/
+  - optim: default  # PhysVarMix's AdamW and schedule: conf/model/optim/default.yaml
+  - _self_
+
 _target_: modules.baselines.ccil.CCILModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their step; this many in a row stop the run
 
-inputs:  # modules.batch.InputSpec: PhysVarMix's data (CCIL's frame, which PhysVarMix inherits)
+inputs:  # core.contract.InputSpec: PhysVarMix's data (CCIL's frame, which PhysVarMix inherits)
   causal_len: 15  # CCIL's (baselines-and-conventions.md: its hyper-parameters coincide with the paper's table)
   causal_interval: 2
-  future_steps: 15  # 3 s at 5 Hz
   ego_dim: 7
   ego_mode: goal  # no ego kinematics as input: the goal in the frame
   frame: goal  # x-axis towards the goal
   perturb_std: 2.0  # the origin's noise (m), every frame its own, training only
-  num_agents: 30
-  agent_history: 12
-  agent_feat_dim: 7
-  num_lanes: 30
-  lane_points: 20
-  lane_feat_dim: 10
-  num_crosswalks: 12
-  crosswalk_points: 13
-  cross_feat_dim: 5
-
-transformer:  # modules.scene_encoder.TransformerSpec: PhysVarMix's (CCIL's d_model 128, 8 heads, dropout 0.1)
-  d_model: 128
-  num_heads: 8
-  dim_feedforward: 128
-  dropout: 0.1
-  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder (depths ours: with the causal network, Table 1's 1.5M parameters)
   local_layers: 4
@@ -57,10 +46,3 @@ lqr:  # modules.lqr.LQRSmoother: MPCConfig's weights, the values of conf/model/p
 
 loss:  # L1 of the smoothed trajectory: modules.losses.position_loss + yaw_weight x yaw_loss
   yaw_weight: 1.0
-
-optim:  # PlanningModule: AdamW and the per-step learning-rate factor, as PhysVarMix's
-  lr: 5.0e-4
-  weight_decay: 0.001
-  schedule: cosine
-  warmup_steps: 500
-  min_lr_ratio: 0.05

@@ -2,25 +2,30 @@
 # 2020) predicting the ego's trajectory, trained with BC-perturb's ego perturbation and L1 loss
 # (python train.py experiment=baseline/lanegcn_perturb dataset=nuplan). Each section is the constructor of the
 # part of the same name in modules/baselines/lanegcn.py; `inputs` is shared with the datamodule.
+defaults:  # the sections every model shares; this file states only where it differs from them
+  - /inputs@inputs: default  # the feature counts and the horizon: conf/inputs/default.yaml (preprocessing's too)
+  - transformer: default  # the feature width (LaneGCN's n_actor = n_map = 128) and the fusion's attention
+  - optim: default  # PhysVarMix's AdamW and schedule: conf/model/optim/default.yaml
+  - _self_
+
 _target_: modules.baselines.lanegcn.LaneGCNModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their step; this many in a row stop the run
 
-inputs:  # modules.batch.InputSpec: what the datamodule feeds
+inputs:  # core.contract.InputSpec: what the datamodule feeds
   causal_len: 1  # one frame
   causal_interval: 1
-  future_steps: 15  # the platform's horizon, 3 s at 5 Hz
   ego_mode: history  # the ego is an actor: its past poses in the ego frame
   ego_history: 6  # poses: now and 0.2 s, ..., 1 s before (agents are read at the same steps)
   ego_dim: 30  # 5 per pose (x, y, cos yaw, sin yaw, 1)
   frame: ego  # the sample frame is the (perturbed) ego pose, x-axis along its heading
   perturb_std: 0.0  # no origin noise
   lane_graph: true  # the selected lanes' successor / predecessor / left / right matrices (pipelines/lane_graph.py)
-  ego_perturb:  # pipelines.perturbation.EgoPerturbation, training only
+  ego_perturb:  # core.perturbation.EgoPerturbation, training only
     prob: 0.5  # BC-perturb's (l5kit's)
     lateral_std: 0.5
     longitudinal_std: 1.5
     yaw_std: 0.5235987755982988  # pi / 6
-    lookahead_s: 1.0  # BC-perturb's refit controller and limits (pipelines/perturbation.py)
+    lookahead_s: 1.0  # BC-perturb's refit controller and limits (core/perturbation.py)
     min_lookahead_m: 4.0
     max_curvature: 0.2
     accel_min: -4.0
@@ -29,21 +34,8 @@ inputs:  # modules.batch.InputSpec: what the datamodule feeds
     speed_gain: 2.8
     min_travel_m: 5.0
     past_blend_s: 1.0  # the ego actor's history bends towards the perturbed pose (Vector-Chauffeur's)
-  num_agents: 30  # the platform's features, as PhysVarMix's
-  agent_history: 12
-  agent_feat_dim: 7
-  num_lanes: 30
-  lane_points: 20  # 19 lane nodes (segments) per lane
-  lane_feat_dim: 10
-  num_crosswalks: 12  # fed but not read (LaneGCN's map is its lane graph)
-  crosswalk_points: 13
-  cross_feat_dim: 5
-
-transformer:  # modules.scene_encoder.TransformerSpec: the feature width and the fusion's attention
-  d_model: 128  # LaneGCN's n_actor = n_map = 128
-  num_heads: 8
-  dim_feedforward: 128
-  dropout: 0.1
+  # the feature counts are PhysVarMix's (conf/inputs/default.yaml): lane_points 20 are 19 lane nodes (segments) per
+  # lane; the crosswalks are fed but not read (LaneGCN's map is its lane graph)
 
 encoder:  # LaneGCN's networks (modules/baselines/lanegcn.py)
   local_layers: 4  # MapNet's residual LaneConv blocks (LaneGCN's 4)
@@ -61,10 +53,3 @@ head:  # the ego's feature -> MLP (Linear, LayerNorm, ReLU, Linear) -> future_st
 
 loss:  # modules.losses.normalised_l1: BC-perturb's L1 in the head's units
   weights: [1.0, 1.0, 1.0]  # x, y, yaw
-
-optim:  # PlanningModule: AdamW and the per-step learning-rate factor, as BC-perturb's
-  lr: 5.0e-4
-  weight_decay: 0.001
-  schedule: cosine
-  warmup_steps: 500
-  min_lr_ratio: 0.05

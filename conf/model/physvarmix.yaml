@@ -1,32 +1,21 @@
 # PhysVarMix (issue 4). Each section is the constructor of the part of the same name in modules/; values are
 # the paper's hyper-parameter table unless a comment says otherwise (the reasons are in docs/paper-notes.md).
 # Table 2 (ablations) as overrides: docs/paper-notes.md, "Table 2 switches".
+defaults:  # the sections every model shares; this file states only where it differs from them
+  - /inputs@inputs: default  # the feature counts and the horizon: conf/inputs/default.yaml (preprocessing's too)
+  - transformer: scene_encoder  # PhysVarMix's: conf/model/transformer/
+  - optim: default  # PhysVarMix's AdamW and schedule: conf/model/optim/default.yaml
+  - _self_
+
 _target_: modules.lightning_module.PhysVarMixModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their step; this many in a row stop the run
 
-inputs:  # modules.batch.InputSpec: what the datamodule feeds (shared with it)
+inputs:  # core.contract.InputSpec: what the datamodule feeds (shared with it)
   causal_len: 15  # causal network history length H
   causal_interval: 2  # causal network interval I (dataset frames between window frames)
-  future_steps: 15  # prediction horizon T (3 s at 5 Hz)
   ego_dim: 7  # width of the ego vector (pipelines/features.py: 7 in every ego mode)
   ego_mode: goal  # datamodule, Table 2 ego rows: goal (the paper's choice) | full | position
   perturb_std: 2.0  # datamodule, Table 2 "Data.Std" (m)
-  num_agents: 30
-  agent_history: 12  # history frames for agents
-  agent_feat_dim: 7
-  num_lanes: 30
-  lane_points: 20
-  lane_feat_dim: 10
-  num_crosswalks: 12
-  crosswalk_points: 13
-  cross_feat_dim: 5
-
-transformer:  # modules.scene_encoder.TransformerSpec: "General Transformer Parameters", all transformers
-  d_model: 128
-  num_heads: 8
-  dim_feedforward: 128  # not in the paper: the reading that gives Table 1's 2.5M parameters
-  dropout: 0.1
-  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder
   local_layers: 6
@@ -94,10 +83,3 @@ loss:  # modules.losses.PhysVarMixLoss
   unc_weight: 0.1
   kl_weight: 0.01
   aux_weight: 0.3  # mu: mixture NLL of the ground truth; 0 = Table 2 "w/o Auxiliary Losses"
-
-optim:  # torch.optim.AdamW and a per-step learning-rate factor (modules.lightning_module.lr_factor)
-  lr: 5.0e-4  # not in the paper (docs/learning.md)
-  weight_decay: 0.001  # regularisation weight lambda; 0 = Table 2 "w/o Regularization"
-  schedule: cosine  # constant | cosine (to min_lr_ratio x lr at the last step); not in the paper
-  warmup_steps: 500  # linear warm-up; not in the paper
-  min_lr_ratio: 0.05

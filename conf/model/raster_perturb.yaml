@@ -2,13 +2,17 @@
 # raster of the current frame, trained with BC-perturb's ego perturbation (python train.py
 # experiment=baseline/raster_perturb). Each section is the constructor of the part of the same name in
 # modules/baselines/raster_perturb.py; `inputs` is shared with the datamodule.
+defaults:  # the sections every model shares; this file states only where it differs from them
+  - /inputs@inputs: default  # the feature counts and the horizon: conf/inputs/default.yaml (preprocessing's too)
+  - optim: default  # PhysVarMix's AdamW and schedule: conf/model/optim/default.yaml
+  - _self_
+
 _target_: modules.baselines.raster_perturb.RasterPerturbModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their step; this many in a row stop the run
 
-inputs:  # modules.batch.InputSpec: what the datamodule feeds
+inputs:  # core.contract.InputSpec: what the datamodule feeds
   causal_len: 1  # one frame: no causal window
   causal_interval: 1
-  future_steps: 15  # the platform's horizon, 3 s at 5 Hz (l5kit: 12 steps of 0.1 s)
   ego_dim: 7
   ego_mode: position  # the vector features are built too (validation figures) but not read by the model
   frame: ego  # the sample frame (and the raster) is the (perturbed) ego pose, x-axis along its heading
@@ -23,7 +27,7 @@ inputs:  # modules.batch.InputSpec: what the datamodule feeds
     ego_length: ${footprint.length}  # the dataset's ego box (conf/footprint/)
     ego_width: ${footprint.width}
     ego_centre_offset: ${footprint.centre_offset}
-  ego_perturb:  # pipelines.perturbation.EgoPerturbation, training only: BC-perturb's (conf/model/bc_perturb.yaml)
+  ego_perturb:  # core.perturbation.EgoPerturbation, training only: BC-perturb's (conf/model/bc_perturb.yaml)
     prob: 0.5
     lateral_std: 0.5
     longitudinal_std: 1.5
@@ -36,15 +40,7 @@ inputs:  # modules.batch.InputSpec: what the datamodule feeds
     progress_gain: 2.0
     speed_gain: 2.8
     min_travel_m: 5.0
-  num_agents: 30  # the platform's vector features (built beside the raster; the model does not read them)
-  agent_history: 12
-  agent_feat_dim: 7
-  num_lanes: 30
-  lane_points: 20
-  lane_feat_dim: 10
-  num_crosswalks: 12
-  crosswalk_points: 13
-  cross_feat_dim: 5
+  # the vector features (conf/inputs/default.yaml) are built beside the raster; the model does not read them
 
 backbone:  # modules.resnet.ResNet: ResNet-50 (bottleneck blocks per stage; the stem's width, 64 ... 2048 out)
   blocks: [3, 4, 6, 3]
@@ -55,10 +51,3 @@ head:  # the ResNet's 2048 features -> Linear (l5kit's fc) -> future_steps x (x,
 
 loss:  # modules.losses.normalised_l1: l5kit's L1 in the head's units
   weights: [1.0, 1.0, 1.0]  # x, y, yaw
-
-optim:  # PlanningModule: AdamW and the per-step learning-rate factor, as BC-perturb's
-  lr: 5.0e-4
-  weight_decay: 0.001
-  schedule: cosine
-  warmup_steps: 500
-  min_lr_ratio: 0.05

@@ -2,33 +2,22 @@
 # PhysVarMix's scene encoder (python train.py experiment=baseline/td3_bc). Each section is the constructor of the
 # part of the same name in modules/baselines/td3_bc.py (the reward: td3_reward.py); `inputs` is shared with the
 # datamodule.
+defaults:  # the sections every model shares; this file states only where it differs from them
+  - /inputs@inputs: default  # the feature counts and the horizon (the action is the 15-step plan): conf/inputs/
+  - transformer: scene_encoder  # PhysVarMix's: conf/model/transformer/
+  - optim: default  # conf/model/optim/default.yaml, every value replaced below (TD3's)
+  - _self_
+
 _target_: modules.baselines.td3_bc.TD3BCModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their update; this many in a row stop the run
 
-inputs:  # modules.batch.InputSpec: what the datamodule feeds
+inputs:  # core.contract.InputSpec: what the datamodule feeds
   causal_len: 2  # a transition: frame 0 is s, frame 1 is s' (with per-frame targets: the experiment's datamodule)
   causal_interval: 2  # the stored frames per 0.2 s plan step (features' future stride at 10 Hz): s' is one step on
-  future_steps: 15  # the platform's horizon, 3 s at 5 Hz: the action is the 15-step plan
   ego_dim: 7
   ego_mode: full  # an RL state carries the ego's velocity: x, y, cos yaw, sin yaw, vx, vy, 1 in its own frame
   frame: ego  # the sample frame is the ego pose, x-axis along its heading (BC-perturb's)
   perturb_std: 0.0  # no origin noise, no ego perturbation: the transitions are the log's
-  num_agents: 30  # the platform's features, as PhysVarMix's
-  agent_history: 12
-  agent_feat_dim: 7
-  num_lanes: 30
-  lane_points: 20
-  lane_feat_dim: 10
-  num_crosswalks: 12
-  crosswalk_points: 13
-  cross_feat_dim: 5
-
-transformer:  # modules.scene_encoder.TransformerSpec: PhysVarMix's
-  d_model: 128
-  num_heads: 8
-  dim_feedforward: 128
-  dropout: 0.1
-  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder, one for the actor and one for the critics (Table 1's 2.8M)
   local_layers: 4
@@ -62,7 +51,7 @@ transitions:  # modules.baselines.td3_reward.TransitionConfig: training rows fro
   noisy_fraction: 0.5  # share of those whose action is the refit moved sideways (leaves the path; critic only)
   noise_lateral_std_m: 2.0  # the sideways move, N(0, this^2) m
   step_s: 0.2  # the plan step (the refit's dt, s''s velocity)
-  perturb:  # pipelines.perturbation.EgoPerturbation: BC-perturb's offsets and refit (conf/model/bc_perturb.yaml)
+  perturb:  # core.perturbation.EgoPerturbation: BC-perturb's offsets and refit (conf/model/bc_perturb.yaml)
     lateral_std: 0.5
     longitudinal_std: 1.5
     yaw_std: 0.5235987755982988  # pi / 6

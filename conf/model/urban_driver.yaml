@@ -2,34 +2,23 @@
 # through a differentiable simulator on PhysVarMix's scene encoder (python train.py experiment=baseline/urban_driver).
 # Each section is the constructor of the part of the same name in modules/baselines/urban_driver.py (BC-perturb's,
 # whose model it shares); `inputs` is shared with the datamodule.
+defaults:  # the sections every model shares; this file states only where it differs from them
+  - /inputs@inputs: default  # PhysVarMix's feature counts and 3 s horizon (l5kit's differ: docs/baselines.md)
+  - transformer: scene_encoder  # PhysVarMix's: conf/model/transformer/
+  - optim: default  # PhysVarMix's AdamW and schedule: conf/model/optim/default.yaml
+  - _self_
+
 _target_: modules.baselines.urban_driver.UrbanDriverModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their step; this many in a row stop the run
 
-inputs:  # modules.batch.InputSpec: what the datamodule feeds
+inputs:  # core.contract.InputSpec: what the datamodule feeds
   causal_len: 15  # the unroll's frames: the whole horizon, 15 plan steps = 3 s (l5kit unrolls its horizon, 1.2 s)
   causal_interval: 2  # one plan step (future_stride frames): frame u + 1 is where frame u's first step should lead
   frame_targets: true  # every window frame's own logged future: the unroll's targets and logged poses
-  future_steps: 15  # the platform's horizon, 3 s at 5 Hz (l5kit: 12 steps of 0.1 s)
   ego_dim: 7
   ego_mode: position  # in the ego's own frame a constant: nothing to re-express (l5kit: history_num_frames_ego 1)
   frame: ego  # every frame in its ego's pose, x-axis along its heading (l5kit's agent frame); the unroll moves it
   perturb_std: 0.0  # no origin noise, no ego perturbation: the unroll's own drift replaces them
-  num_agents: 30  # the platform's features, as PhysVarMix's (docs/baselines.md: l5kit's differ)
-  agent_history: 12
-  agent_feat_dim: 7
-  num_lanes: 30
-  lane_points: 20
-  lane_feat_dim: 10
-  num_crosswalks: 12
-  crosswalk_points: 13
-  cross_feat_dim: 5
-
-transformer:  # modules.scene_encoder.TransformerSpec: PhysVarMix's
-  d_model: 128
-  num_heads: 8
-  dim_feedforward: 128
-  dropout: 0.1
-  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder: PhysVarMix's (with the head: Table 1's 1.8M parameters)
   local_layers: 6
@@ -45,10 +34,3 @@ loss:  # modules.losses.normalised_l1 over the unroll: l5kit's L1 in the head's 
   discount: 0.8  # frame u of the unroll weighs discount ** u (l5kit's discount_factor)
   detach_unroll: true  # no gradient through the driven poses (l5kit's example config; better on the samples:
   # docs/baselines.md); false: back-propagation through time
-
-optim:  # PlanningModule: AdamW and the per-step learning-rate factor, as PhysVarMix's
-  lr: 5.0e-4
-  weight_decay: 0.001
-  schedule: cosine
-  warmup_steps: 500
-  min_lr_ratio: 0.05

@@ -3,24 +3,29 @@
 # vectorised scene encoder (python train.py experiment=baseline/vector_chauffeur). Each section is the
 # constructor of the part of the same name in modules/baselines/vector_chauffeur.py (BC-perturb's, whose model it
 # shares); `inputs` is shared with the datamodule.
+defaults:  # the sections every model shares; this file states only where it differs from them
+  - /inputs@inputs: default  # the feature counts and the horizon: conf/inputs/default.yaml (preprocessing's too)
+  - transformer: scene_encoder  # PhysVarMix's: conf/model/transformer/
+  - optim: default  # PhysVarMix's AdamW and schedule: conf/model/optim/default.yaml
+  - _self_
+
 _target_: modules.baselines.vector_chauffeur.VectorChauffeurModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their step; this many in a row stop the run
 
-inputs:  # modules.batch.InputSpec: what the datamodule feeds
+inputs:  # core.contract.InputSpec: what the datamodule feeds
   causal_len: 1  # one frame: the past is in the ego vector
   causal_interval: 1
-  future_steps: 15  # the platform's horizon, 3 s at 5 Hz
   ego_mode: history  # the ego's past poses in the ego frame (ChauffeurNet's past agent poses)
   ego_history: 6  # poses: now and 0.2 s, ..., 1 s before (future_stride frames apart)
   ego_dim: 30  # 5 per pose (x, y, cos yaw, sin yaw, 1)
   frame: ego  # the sample frame is the (perturbed) ego pose, x-axis along its heading (ChauffeurNet's ego-centred view)
   perturb_std: 0.0  # no origin noise
-  ego_perturb:  # pipelines.perturbation.EgoPerturbation, training only
+  ego_perturb:  # core.perturbation.EgoPerturbation, training only
     prob: 0.5  # as BC-perturb's (l5kit's ChauffeurNet-style perturbation)
     lateral_std: 0.5
     longitudinal_std: 1.5
     yaw_std: 0.5235987755982988  # pi / 6
-    lookahead_s: 1.0  # BC-perturb's refit controller and limits (pipelines/perturbation.py)
+    lookahead_s: 1.0  # BC-perturb's refit controller and limits (core/perturbation.py)
     min_lookahead_m: 4.0
     max_curvature: 0.2
     accel_min: -4.0
@@ -29,22 +34,6 @@ inputs:  # modules.batch.InputSpec: what the datamodule feeds
     speed_gain: 2.8
     min_travel_m: 5.0
     past_blend_s: 1.0  # the history's span bends smoothly towards the perturbed pose (ChauffeurNet refits the past)
-  num_agents: 30  # the platform's features, as PhysVarMix's
-  agent_history: 12
-  agent_feat_dim: 7
-  num_lanes: 30
-  lane_points: 20
-  lane_feat_dim: 10
-  num_crosswalks: 12
-  crosswalk_points: 13
-  cross_feat_dim: 5
-
-transformer:  # modules.scene_encoder.TransformerSpec: PhysVarMix's
-  d_model: 128
-  num_heads: 8
-  dim_feedforward: 128
-  dropout: 0.1
-  dropout_draws: bits16  # modules/dropout.py: four 16-bit draws a 64-bit word; bernoulli: torch's (runs before 2026-12-21)
 
 encoder:  # modules.scene_encoder.SceneEncoder (depths ours: Table 1's 1.5M parameters)
   local_layers: 5
@@ -62,10 +51,3 @@ loss:  # imitation: modules.losses.normalised_l1 (waypoints, heading); the other
   speed_weight: 1.0  # per speed_scale of the speed read-out's L1 to the target's per-step speeds
   geometry_weight: 1.0  # the waypoints' distance to the target's path, step t's in the head's x unit (t x 2 m)
   onroad_weight: 1.0  # how far outside the lanes beyond the target's own, in the same units
-
-optim:  # PlanningModule: AdamW and the per-step learning-rate factor, as PhysVarMix's
-  lr: 5.0e-4
-  weight_decay: 0.001
-  schedule: cosine
-  warmup_steps: 500
-  min_lr_ratio: 0.05

@@ -17,11 +17,12 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
-from modules.batch import SCENE_KEYS, InputSpec, PhysVarMixBatch
+from core.contract import InputSpec
+from core.errors import InputError
+from modules.batch import SCENE_KEYS, PhysVarMixBatch
 from modules.losses import normalised_l1
 from modules.planning_module import PlanningModule
 from modules.scene_encoder import MLP, SceneEncoder, TransformerSpec
-from core.errors import InputError
 
 
 @dataclass

@@ -26,10 +26,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule, TrajectoryOutput, step_scale
-from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS, InputSpec, PhysVarMixBatch
-from modules.scene_encoder import MLP, TransformerSpec
+from core.contract import InputSpec
 from core.errors import InputError
+from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule, TrajectoryOutput, step_scale
+from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS, PhysVarMixBatch
+from modules.scene_encoder import MLP, TransformerSpec
 
 LIGHT_CHANNELS = slice(6, 10)  # the lanes feature's light one-hot (pipelines/features.py)
 POSE_DIM = 5  # ego_mode history: x, y, cos yaw, sin yaw, 1 per pose

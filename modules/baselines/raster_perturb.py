@@ -15,12 +15,12 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
+from core.contract import InputSpec
+from core.errors import InputError
 from modules.baselines.bc_perturb import BCPerturbModule, TrajectoryOutput, step_scale
-from modules.batch import InputSpec, PhysVarMixBatch
+from modules.batch import PhysVarMixBatch
 from modules.planning_module import PlanningModule
 from modules.resnet import ResNet
-from core.errors import InputError
-from pipelines.raster import raster_config
 
 
 class RasterPerturb(nn.Module):
@@ -31,7 +31,7 @@ class RasterPerturb(nn.Module):
     def __init__(self, inputs: Mapping[str, Any], backbone: Mapping[str, Any], head: Mapping[str, Any]) -> None:
         super().__init__()
         self.inputs = InputSpec(**inputs)
-        self.raster = raster_config(self.inputs.raster)
+        self.raster = self.inputs.raster
         if self.raster is None or self.inputs.causal_len != 1:
             raise InputError(f"{self.title} sees the raster of one frame: model.inputs.raster must be set and "
                              f"model.inputs.causal_len 1, got raster {self.inputs.raster}, causal_len "

@@ -29,6 +29,8 @@ import torch
 from lightning.pytorch.strategies import DDPStrategy
 from torch import Tensor, nn
 
+from core.contract import InputSpec
+from core.errors import InputError
 from modules.baselines.bc_perturb import BCPerturb, TrajectoryOutput
 from modules.baselines.td3_reward import (
     CATEGORY_COLUMN,
@@ -37,10 +39,9 @@ from modules.baselines.td3_reward import (
     Transitions,
     transitions,
 )
-from modules.batch import SCENE_KEYS, InputSpec, PhysVarMixBatch
+from modules.batch import SCENE_KEYS, PhysVarMixBatch
 from modules.planning_module import PlanningModule, lr_factor
 from modules.scene_encoder import SceneEncoder, TransformerSpec
-from core.errors import InputError
 
 # The normalised scene inputs and the key of the feature's valid-entry mask besides the entity mask.
 NORMALISED = ("ego", "agents", "lanes", "crosswalks")

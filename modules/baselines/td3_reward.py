@@ -16,7 +16,7 @@ The batch carries no agent extents, so an agent's box is a nominal size for its 
 
 Perturbed transitions (``TransitionConfig``, the model config's ``transitions``): a share of the rows is replaced by
 a transition from a state off the log, built from the same two frames: s is frame 0 seen from the ego moved by
-BC-perturb's offsets (``pipelines/perturbation.py``: the scene re-expressed in the moved ego's frame), the action
+BC-perturb's offsets (``core/perturbation.py``: the scene re-expressed in the moved ego's frame), the action
 its kinematic refit back to the logged path (BC-perturb's target), s' frame 1 seen from the action's first pose
 (the logged world at t around the ego where the action put it, its velocity the step's backward difference, as the
 closed-loop simulator's). A share of those rows ("noisy") takes the refit moved sideways by N(0, noise_lateral_std_m)
@@ -33,12 +33,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from modules.batch import SCENE_KEYS, PhysVarMixBatch
+from core.errors import InputError
 from core.geometry import to_frame
+from core.perturbation import EgoPerturbation, LoggedPath, offset_pose, refit_future
+from modules.batch import SCENE_KEYS, PhysVarMixBatch
 from modules.metrics.boxes import boxes_intersect, footprint_boxes
 from modules.metrics.closed_loop import distance_to_polyline
-from core.errors import InputError
-from pipelines.perturbation import EgoPerturbation, LoggedPath, offset_pose, refit_future
 
 # A perturbed state's route runs on straight this far behind the logged start (an ego moved behind it progresses).
 ROUTE_BEHIND_M = 200.0

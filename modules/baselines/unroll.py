@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from modules.batch import SCENE_KEYS, PhysVarMixBatch
 from core.geometry import from_frame, points_to_frame, to_frame
+from modules.batch import SCENE_KEYS, PhysVarMixBatch
 
 # Per feature: the first columns of its (x, y) point pairs (translated and rotated) and of its direction pairs
 # (rotated only); every other column (lights, category, the crosswalk's constant) is left as it is.

@@ -13,11 +13,11 @@ from typing import Any
 
 from torch import Tensor
 
+from core.errors import InputError
 from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule, TrajectoryOutput
 from modules.baselines.unroll import FEATURE_DIMS, Unroll, discounts, unroll
 from modules.batch import PhysVarMixBatch
 from modules.losses import normalised_l1
-from core.errors import InputError
 
 
 class UrbanDriver(BCPerturb):

@@ -25,12 +25,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from core.contract import EGO_POSE_DIM
+from core.errors import InputError
 from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule, TrajectoryOutput
 from modules.batch import PhysVarMixBatch
 from modules.losses import _masked_mean
 from modules.scene_encoder import MLP
-from core.errors import InputError
-from pipelines.features import EGO_POSE_DIM
 
 DISTANCE_EPS = 1e-9  # under the square roots of distances: a finite gradient at 0
 AUXILIARY = ("speed", "geometry", "onroad")  # the loss terms besides the imitation L1, weighted by loss.<name>_weight

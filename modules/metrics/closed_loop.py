@@ -129,7 +129,7 @@ class DistanceToReferenceRate(_SceneRate):
 class DrivableAreaRate(_SceneRate):
     """Off-road % for nuPlan (the devkit's drivable_area_compliance): some footprint corner is more than
     ``threshold`` m outside the drivable area. Input: each corner's distance outside [B, T, 4] (0 inside),
-    from ``pipelines.closed_loop.drivable.DrivableArea``."""
+    from ``pipelines.datasets.nuplan.drivable.DrivableArea``."""
 
     def __init__(self, threshold: float = 0.3, **kwargs) -> None:
         super().__init__(**kwargs)

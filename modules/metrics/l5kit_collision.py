@@ -24,9 +24,9 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
+from core.scene import Category
 from modules.metrics.boxes import box_corners, boxes_intersect
 from modules.metrics.closed_loop import _SceneRate
-from core.scene import Category
 
 
 class CollisionType(IntEnum):

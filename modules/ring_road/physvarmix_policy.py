@@ -16,16 +16,17 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from core.contract import STATE_DIM
+from core.errors import InputError
 from core.geometry import from_frame, to_frame, wrap_angle
 from modules.losses import PhysVarMixLoss
 from modules.mixture_head import VariationalMixtureHead
-from modules.mpc import STATE_DIM, MPCSmoother
+from modules.mpc import MPCSmoother
 from modules.physics import SectorConstraint, TrajectorySampler
 from modules.physvarmix import PhysVarMixOutput
 from modules.ring_road.features import agent_feature_dim, agent_features
 from modules.ring_road.policy import PolicyMLP, RingPolicy
 from modules.ring_road.ring import DT, circle_polyline
-from core.errors import InputError
 
 
 def current_state(history: Tensor) -> Tensor:

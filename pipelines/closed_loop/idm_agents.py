@@ -46,11 +46,11 @@ import numpy as np
 import shapely
 
 from core.geometry import wrap_to_pi
+from core.scene import Category, SceneArrays
 from modules.metrics.nuplan.trace import box_polygons
 from pipelines.closed_loop.idm_planner import idm_model_acceleration
 from pipelines.closed_loop.lane_map import GREEN, RED, LaneMap
 from pipelines.closed_loop.lane_route import join_centrelines
-from core.scene import Category, SceneArrays
 
 CURVATURE_STEP_M = 2.0  # NuPlanPolylineMapObject's distance_for_curvature_estimation
 STOP_LINE_M = 1.0  # how much of a red connector's start stands in for its stop line

@@ -38,15 +38,15 @@ from typing import Protocol
 import numpy as np
 import shapely
 
+from core.errors import InputError
 from core.geometry import to_world
+from core.scene import MapArrays
 from modules.metrics.nuplan.trace import box_polygons
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.lane_map import RED, LaneMap
 from pipelines.closed_loop.lane_route import FALLBACKS, lane_path
 from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import EvalScene
-from core.errors import InputError
-from core.scene import MapArrays
 
 log = logging.getLogger(__name__)
 

@@ -9,11 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.errors import InputError
+from core.scene import MapArrays
 from modules.metrics.nuplan.trace import ShapelyMap
 from pipelines.closed_loop.lane_route import planner_map
 from pipelines.closed_loop.scenes import EvalScene
-from core.errors import InputError
-from core.scene import MapArrays
 
 # SceneArrays.light_onehot's columns: green, yellow, red, unknown (pipelines/features.py index_scene)
 GREEN, RED = 0, 2

@@ -33,10 +33,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 import shapely
 
-from modules.metrics.nuplan.trace import ShapelyMap, box_polygons
-from pipelines.closed_loop.nuplan_score import shapely_map
 from core.errors import InputError
 from core.scene import MapArrays
+from modules.metrics.nuplan.trace import ShapelyMap, box_polygons
+from pipelines.closed_loop.nuplan_score import shapely_map
 
 # shapely_map's roadblock ids (pipelines/closed_loop/nuplan_score.py), in the devkit's look-up order
 ROADBLOCK_LAYERS = ("roadblock", "roadblock_connector")

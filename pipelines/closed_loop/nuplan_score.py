@@ -34,13 +34,13 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString
 
+from core.errors import InputError
+from core.scene import Category, MapArrays, SceneArrays
 from modules.metrics.nuplan.aggregate import scenario_metrics
 from modules.metrics.nuplan.progress import expert_route_blocks
 from modules.metrics.nuplan.speed_limit import lane_speed_limit
 from modules.metrics.nuplan.trace import EgoTrace, MapLane, ObjectTrace, ShapelyMap
 from pipelines.closed_loop.footprint import EgoFootprint
-from core.errors import InputError
-from core.scene import Category, MapArrays, SceneArrays
 
 # per_scene.csv / report column -> the devkit metric it is (scenario_metrics' keys). The first four multiply the
 # score, the others are its weighted average (5 progress, 5 TTC, 4 speed limit, 2 comfort).

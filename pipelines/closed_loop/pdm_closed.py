@@ -40,6 +40,7 @@ import shapely
 import shapely.ops
 
 from core.geometry import to_world
+from core.scene import MapArrays
 from modules.metrics.nuplan.trace import box_polygons
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.idm_planner import IDMPlannerConfig, IDMPlannerPolicy, idm_model_acceleration, speed_plan
@@ -48,7 +49,6 @@ from pipelines.closed_loop.pdm_scorer import Scene, score_proposals
 from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig, LQRTracker
-from core.scene import MapArrays
 
 
 @dataclass(frozen=True)

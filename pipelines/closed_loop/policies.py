@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from core.geometry import body_to_world, to_world
 from modules.baselines.bc_perturb import BCPerturb
 from modules.baselines.ccil import CCIL, CCILOutput
 from modules.baselines.lanegcn import LaneGCN
@@ -29,7 +30,6 @@ from modules.baselines.td3_bc import TD3BC
 from modules.baselines.urban_driver import UrbanDriver
 from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS
-from core.geometry import body_to_world, to_world
 from modules.mixture_head import anchor_trajectory
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
 from pipelines.closed_loop.policy import Plan
@@ -152,13 +152,6 @@ class UrbanDriverPolicy(BCPerturbPolicy):
     it drives the same way)."""
 
     model: UrbanDriver
-
-
-# The closed-loop policy of each trained model, by its checkpoints' policy name (modules.lightning_module.MODULES).
-MODEL_POLICIES: dict[str, type[ModelPolicy]] = {"physvarmix": PhysVarMixPolicy, "bc_perturb": BCPerturbPolicy,
-                                                "ccil": CCILPolicy, "vector_chauffeur": VectorChauffeurPolicy,
-                                                "lanegcn_perturb": LaneGCNPolicy, "raster_perturb": RasterPerturbPolicy,
-                                                "td3_bc": TD3BCPolicy, "urban_driver": UrbanDriverPolicy}
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:

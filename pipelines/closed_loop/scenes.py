@@ -8,8 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from core.errors import InputError
-from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
 from core.scene import SceneArrays
+from pipelines.preprocess.shard_reader import in_logs, load_maps, part_names, read_part
 
 
 @dataclass

@@ -5,7 +5,10 @@ report takes from the gathered per-scene rows, not from a torchmetric)."""
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
+import shapely
 import torch
 
 from modules.metrics.boxes import box_corners, footprint_boxes
@@ -19,7 +22,6 @@ from modules.metrics.closed_loop import (
     LateralDeviationRate,
 )
 from modules.metrics.l5kit_collision import L5KitFailureRate, l5kit_failed_under
-from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.nuplan_score import NuplanScorer
 from pipelines.closed_loop.simulator import Rollout
@@ -30,6 +32,17 @@ L5KIT = {"collision_l5kit_front": "collision_front", "collision_l5kit_rear": "co
          "collision_l5kit_side": "collision_side", "l5kit_failed": None}
 
 
+class DrivableMap(Protocol):
+    """One map's drivable area as the simulator's scoring reads it; a dataset provides it (nuPlan's:
+    ``pipelines.datasets.nuplan.drivable.DrivableArea``), so this room reads no release."""
+
+    geometry: shapely.Geometry
+
+    def outside_m(self, points: np.ndarray) -> np.ndarray:
+        """points (..., 2) world -> (...) metres outside the drivable area (0 inside)."""
+        ...
+
+
 class RolloutScorer:
     """Metric names are the report's keys without ``_pct`` / ``_m``; ``offroad`` is the dataset's primary
     definition (``lateral`` for Lyft, ``drivable`` for nuPlan); ``l5kit_horizon_frames`` cuts l5kit's accounting
@@ -37,7 +50,7 @@ class RolloutScorer:
     closed-loop score per scene (``pipelines.closed_loop.nuplan_score``; ``update`` then needs the scenes)."""
 
     def __init__(self, footprint: EgoFootprint, frame_s: float, offroad: str,
-                 drivable: dict[str, DrivableArea] | None = None, lateral_m: float = 2.0,
+                 drivable: dict[str, DrivableMap] | None = None, lateral_m: float = 2.0,
                  l5kit_m: float = 4.0, drivable_m: float = 0.3, discomfort_mps2: float = 3.0,
                  l5kit_horizon_frames: int | None = None, nuplan: NuplanScorer | None = None) -> None:
         if offroad not in ("lateral", "drivable"):

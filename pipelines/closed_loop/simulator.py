@@ -24,7 +24,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from core.contract import InputSpec
+from core.errors import InputError
 from core.geometry import wrap_to_pi
+from core.scene import MapArrays, SceneArrays
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.idm_agents import IDMAgents, IDMAgentsConfig
 from pipelines.closed_loop.lane_map import LaneMap
@@ -32,9 +35,7 @@ from pipelines.closed_loop.policy import Plan, Policy
 from pipelines.closed_loop.reactive import IDMConfig, ReactiveAgents
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig, LQRTracker
-from core.errors import InputError
-from pipelines.features import FeatureConfig, StepBatch, build_ego_step, build_step
-from core.scene import MapArrays, SceneArrays
+from pipelines.features import StepBatch, build_ego_step, build_step
 
 log = logging.getLogger(__name__)
 # Columns of SceneArrays.ego_kinematics in a Plan's kinematics order: vx, vy, ax, ay, yaw rate, yaw acceleration.
@@ -138,7 +139,7 @@ def _interpolate(plan: Plan, current: np.ndarray, current_kinematics: np.ndarray
 class Simulator:
     """``maps`` (the shards' maps by id) are what lane-graph agents drive on: at least one with lane polygons."""
 
-    def __init__(self, features: FeatureConfig, cfg: SimulationConfig = SimulationConfig(),
+    def __init__(self, features: InputSpec, cfg: SimulationConfig = SimulationConfig(),
                  maps: Mapping[str, MapArrays] | None = None) -> None:
         self.features, self.cfg, self.maps = features, cfg, dict(maps or {})
         self.lane_maps: dict[str, LaneMap | None] = {}
@@ -281,7 +282,7 @@ class Simulator:
         xy, yaw, state = ego
         xy[rows, t], yaw[rows, t] = pose[:, :2], pose[:, 2]
         prev = state[rows, t - 1]
-        unwrapped = prev[:, 4] + (pose[:, 2] - prev[:, 4] + np.pi) % (2 * np.pi) - np.pi
+        unwrapped = prev[:, 4] + wrap_to_pi(pose[:, 2] - prev[:, 4])
         if kinematics is not None:
             state[rows, t] = np.column_stack([kinematics[:, :4], unwrapped, kinematics[:, 4:]])
             return

@@ -23,8 +23,8 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from core.atomic import remove_path, write_text_atomic
-from pipelines.datasets.adapter import MAP_SPLIT, DatasetAdapter, Unit, make_adapter, quick_fingerprint
 from core.errors import InputError
+from pipelines.datasets.adapter import MAP_SPLIT, DatasetAdapter, Unit, make_adapter, quick_fingerprint
 from pipelines.preprocess.shards import (
     MAP_TABLES,
     SCENE_TABLES,

@@ -21,10 +21,10 @@ import pyarrow.parquet as pq
 import shapely
 
 from core.errors import InputError
+from core.scene import MapArrays, SceneArrays
 from pipelines.features import index_scene
 from pipelines.lane_graph import link_edges
 from pipelines.preprocess.shards import MAP_TABLES, SCENE_TABLES, SCHEMA_VERSION, SCHEMAS
-from core.scene import MapArrays, SceneArrays
 
 
 def _points(column, width: int) -> np.ndarray:

@@ -16,8 +16,8 @@ import pyarrow.parquet as pq
 import shapely
 
 from core.atomic import atomic_path
-from pipelines.lane_graph import record_links
 from core.scene import MapRecord, SceneRecord
+from pipelines.lane_graph import record_links
 
 # 2: the lane graph in maps/lanes; 3: what nuPlan's metrics need (static objects, scene routes, lane speed limits,
 # polygons and roadblocks, intersections). Older shards convert again (the config hash holds it) and readers refuse

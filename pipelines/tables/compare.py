@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from core.atomic import write_text_atomic
+from core.errors import InputError, print_error
 from pipelines.closed_loop.report import (
     HIGHER_IS_BETTER,
     MEAN_COLUMNS,
@@ -38,7 +39,6 @@ from pipelines.closed_loop.report import (
     distinct_seed_rows,
     report_key,
 )
-from core.errors import InputError, print_error
 from pipelines.statistics import exact_mcnemar, paired_bootstrap, wilcoxon_p
 
 ALPHA = 0.05

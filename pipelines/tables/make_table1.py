@@ -24,8 +24,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from modules.lightning_module import read_checkpoint
 from core.errors import InputError
+from modules.lightning_module import read_checkpoint
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.tables import table1
 from pipelines.tables.write import write_table

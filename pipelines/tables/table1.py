@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipelines.closed_loop.report import CLS_LABELS, NUPLAN_SCORE, distinct_seed_rows
 from core.config import CONF_DIR
+from pipelines.closed_loop.report import CLS_LABELS, NUPLAN_SCORE, distinct_seed_rows
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.statistics import bootstrap_interval
 from pipelines.tables.cells import (
@@ -48,7 +48,7 @@ from pipelines.tables.verdicts import verdict, verdict_text
 
 @dataclass(frozen=True)
 class Row:
-    policy: str  # the checkpoint's policy name (modules.lightning_module.MODULES)
+    policy: str  # the checkpoint's policy name (pipelines.registry.MODELS)
     label: str
     dataset: str
     table1_params: str  # Table 1's #Params

@@ -47,8 +47,9 @@ def bench_preprocess(work: Path) -> dict:
     the rates at scale (1x-4x of 200 Lyft scenes + 24 nuPlan logs) are ``python -m
     pipelines.tools.preprocess_bench``, which ``make bench`` runs after this module (``QUICK=1`` skips it)."""
     from core.config import compose_config
+    from core.contract import InputSpec
     from pipelines.datasets.adapter import make_adapter
-    from pipelines.features import FeatureConfig, build_sample
+    from pipelines.features import build_sample
     from pipelines.preprocess.driver import run
     from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
@@ -70,7 +71,7 @@ def bench_preprocess(work: Path) -> dict:
         start = time.perf_counter()
         scenes = [s for d in splits for n in part_names(d) for _, _, s in read_part(d, n, maps)]
         read_s = time.perf_counter() - start
-        rng, fcfg = np.random.default_rng(0), FeatureConfig()
+        rng, fcfg = np.random.default_rng(0), InputSpec()
         start, samples = time.perf_counter(), 0
         while time.perf_counter() - start < 3.0:
             scene = scenes[samples % len(scenes)]
@@ -123,12 +124,13 @@ def bench_raster(work: Path, seconds: float = 3.0) -> dict:
     builder's vector samples/s without it, on the converted Lyft sample."""
     from dataclasses import replace
 
-    from modules.summary import compose_model_config
     from core.config import compose_config
-    from pipelines.features import build_sample, feature_config, sample_frame
+    from core.contract import input_spec
+    from core.scene import frames_per_future_step
+    from modules.summary import compose_model_config
+    from pipelines.features import build_sample, sample_frame
     from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
     from pipelines.raster import rasterise
-    from core.scene import frames_per_future_step
 
     features = OmegaConf.to_container(compose_config("preprocess").features, resolve=True)
     split = work / "shards" / "lyft" / "train"
@@ -147,7 +149,7 @@ def bench_raster(work: Path, seconds: float = 3.0) -> dict:
     for size, overrides in (("paper", []), ("sample_cpu", ["size=sample_cpu"])):
         inputs = OmegaConf.to_container(compose_model_config(["experiment=baseline/raster_perturb", *overrides]).inputs,
                                         resolve=True)
-        fc = feature_config(features, inputs, frames_per_future_step(features))
+        fc = input_spec(features, inputs, frames_per_future_step(features))
         vector = replace(fc, raster=None)
 
         def raster_only(scene, t, rng, fc=fc) -> None:
@@ -190,9 +192,9 @@ def bench_training(work: Path) -> dict:
     from torch.utils.data.dataloader import default_collate
     from torch.utils.flop_counter import FlopCounterMode
 
+    from core.config import compose_config
     from datamodules.shard_datamodule import ShardDataModule
     from modules.summary import compose_model_config
-    from core.config import compose_config
 
     features = OmegaConf.to_container(compose_config("preprocess").features, resolve=True)
     model_cfg = compose_model_config([])
@@ -247,18 +249,19 @@ def bench_closed_loop(work: Path) -> dict:
     import torch
     from hydra.utils import instantiate
 
+    from core.contract import InputSpec
     from modules.summary import compose_model_config
     from pipelines.closed_loop.footprint import EgoFootprint
     from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
     from pipelines.closed_loop.scenes import load_scenes
     from pipelines.closed_loop.scoring import RolloutScorer
     from pipelines.closed_loop.simulator import Simulator
-    from pipelines.features import FeatureConfig, StepBatch, build_step
+    from pipelines.features import StepBatch, build_step
 
     torch.manual_seed(0)
     scenes = load_scenes(work / "shards" / "lyft" / "validate", 20, 13, 0, None, 10)
     model = instantiate(compose_model_config(["size=sample_cpu"]), _convert_="all").model
-    simulator = Simulator(FeatureConfig())
+    simulator = Simulator(InputSpec())
 
     def timed(policy) -> dict:
         rollout = simulator.run(scenes, policy, seed=0)
@@ -268,7 +271,7 @@ def bench_closed_loop(work: Path) -> dict:
         return {"scene_steps": steps, "scene_steps_per_s": round(steps / wall, 1),
                 "policy_share": round(rollout.policy_s / wall, 3)}
 
-    arrays, cfg = [s.arrays for s in scenes], FeatureConfig()
+    arrays, cfg = [s.arrays for s in scenes], InputSpec()
     frames = [np.minimum(t, [a.num_frames - 1 for a in arrays]) for t in range(0, 240, 12)]
     tic = time.perf_counter()
     for t in frames:

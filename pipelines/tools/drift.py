@@ -22,10 +22,10 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
-from core.geometry import wrap_to_pi  # noqa: E402
-from modules.metrics.closed_loop import distance_to_polyline  # noqa: E402
 from core.atomic import atomic_path, write_text_atomic  # noqa: E402
 from core.errors import InputError, one_line_errors  # noqa: E402
+from core.geometry import wrap_to_pi  # noqa: E402
+from modules.metrics.closed_loop import distance_to_polyline  # noqa: E402
 from pipelines.tools.run_labels import labelled_runs  # noqa: E402
 
 MOVING_MPS = 0.5  # a scene whose logged ego averages less is "stopped" in the summary

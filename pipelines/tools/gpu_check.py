@@ -92,10 +92,10 @@ def significant(value: float) -> float:
 def check(args: argparse.Namespace) -> dict:
     from hydra.utils import instantiate
 
-    from evaluate import evaluate
-    from modules.lightning_module import load_checkpoint
+    from pipelines.evaluation import evaluate
+    from pipelines.registry import load_checkpoint
     from pipelines.tools.bench import matmul_peak_flops
-    from train import train
+    from pipelines.training import train
 
     device = torch.device("cpu" if args.cpu else "cuda")
     device_fields = ["trainer.accelerator=cpu"] if args.cpu else []

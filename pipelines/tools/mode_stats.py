@@ -14,11 +14,11 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from datamodules.shard_datamodule import ShardDataModule
-from modules.lightning_module import load_checkpoint
-from modules.metrics.open_loop import OpenLoopMetrics
 from core.errors import InputError, one_line_errors
+from datamodules.shard_datamodule import ShardDataModule
+from modules.metrics.open_loop import OpenLoopMetrics
 from pipelines.open_loop import constant_velocity_predictor
+from pipelines.registry import load_checkpoint
 from pipelines.run_config import read_run_config, run_config_beside
 
 

@@ -11,7 +11,8 @@ from dataclasses import asdict
 import torch
 from torch import Tensor
 
-from modules.mpc import CONTROL_DIM, STATE_DIM, MPCConfig, MPCSmoother, cost, rollout
+from core.contract import STATE_DIM
+from modules.mpc import CONTROL_DIM, MPCConfig, MPCSmoother, cost, rollout
 
 
 def random_references(

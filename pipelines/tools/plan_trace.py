@@ -14,12 +14,13 @@ import numpy as np
 import pandas as pd
 from omegaconf import DictConfig, OmegaConf
 
-import evaluate as ev
-from pipelines.closed_loop.report import rollout_table
 from core.config import compose_config
+from core.contract import input_spec
 from core.errors import InputError, one_line_errors
-from pipelines.features import feature_config
 from core.scene import frames_per_future_step
+from pipelines.closed_loop.report import rollout_table
+from pipelines.closed_loop.runner import make_policy, make_simulator, simulation_scenes
+from pipelines.evaluation import check_arguments, load_model, make_fabric
 from pipelines.tools.drift import path_deviation, scene_trace
 
 AHEAD_S = (1.0, 3.0)
@@ -27,16 +28,16 @@ AHEAD_S = (1.0, 3.0)
 
 def plan_trace(cfg: DictConfig, every_s: float = 1.0) -> pd.DataFrame:
     """One row per scene and traced plan (see the module docstring)."""
-    ev.check_arguments(cfg)
-    fabric = ev.make_fabric(cfg.trainer)
+    check_arguments(cfg)
+    fabric = make_fabric(cfg.trainer)
     features = OmegaConf.to_container(cfg.features, resolve=True)
-    loaded = ev.load_model(cfg, fabric.device)
-    fc = feature_config(features, loaded.inputs, frames_per_future_step(features))
+    loaded = load_model(cfg, fabric.device)
+    fc = input_spec(features, loaded.inputs, frames_per_future_step(features))
     frame_s, step_s = 1.0 / features["frame_rate_hz"], features["future_step_s"]
     logs = None if cfg.logs is None else [str(name) for name in cfg.logs]
-    scenes = ev.simulation_scenes(cfg, fc, frame_s, Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split, logs)
-    simulator, _ = ev.make_simulator(cfg.simulation, fc, frame_s)
-    policy = ev.make_policy(loaded.name, loaded.model, fabric, step_s, frame_s)
+    scenes = simulation_scenes(cfg, fc, frame_s, Path(cfg.paths.shards_dir) / cfg.dataset.name / cfg.split, logs)
+    simulator, _ = make_simulator(cfg.simulation, fc, frame_s)
+    policy = make_policy(loaded.name, loaded.model, fabric, step_s, frame_s)
     every = max(1, round(every_s / frame_s))
     rows = []
     for start in range(0, len(scenes), cfg.batch_scenes):

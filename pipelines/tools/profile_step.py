@@ -169,9 +169,9 @@ def fit(cfg, steps: int, warmup: int) -> tuple[PhaseProfiler, L.LightningModule,
     """Train ``steps`` steps as train.py would, validating once after the last; returns the profiler, the module,
     the datamodule and the fit's wall seconds."""
     from pipelines.cpu_runtime import keep_freed_memory, use_threads
-    from train import build, harmless_warnings_filtered
+    from pipelines.training import build, harmless_warnings_filtered
 
-    use_threads(cfg.get("threads"))  # as train.train does
+    use_threads(cfg.get("threads"))  # as pipelines.training.train does
     keep_freed_memory()
     profiler = PhaseProfiler()
     datamodule = build(cfg.datamodule, _convert_="all")

@@ -31,7 +31,7 @@ OUT = Path("outputs/bench/step_ab.json")
 def build_side(overrides: list[str]):
     """(config, module) of the ``train`` config with ``overrides``, seeded as train.py seeds."""
     from pipelines.cpu_runtime import use_threads
-    from train import build
+    from pipelines.training import build
 
     cfg = compose_config("train", [*overrides, "paths.run_dir=outputs/bench/step_ab_run"])
     use_threads(cfg.get("threads"))  # as train.py, before the first operation
@@ -50,7 +50,7 @@ def timed_step(module: L.LightningModule, optimiser: torch.optim.Optimizer, batc
 
 
 def compare(common: list[str], a: list[str], b: list[str], steps: int) -> dict:
-    from train import build
+    from pipelines.training import build
 
     cfg, module_a = build_side([*common, *a])
     _, module_b = build_side([*common, *b])

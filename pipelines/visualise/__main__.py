@@ -92,13 +92,13 @@ def render(args: argparse.Namespace) -> list[Path]:
 
 def _predictor(ckpt: Path, features: dict):
     """items -> Plan with the checkpoint's model on the shards' feature settings."""
-    from modules.lightning_module import load_checkpoint
-    from pipelines.features import feature_config
+    from core.contract import input_spec
     from core.scene import frames_per_future_step
+    from pipelines.registry import load_checkpoint
     from pipelines.visualise.predict import predicted_plan
 
     module = load_checkpoint(ckpt)
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     return lambda items: predicted_plan(module.model, items, fc, features["future_step_s"])
 
 

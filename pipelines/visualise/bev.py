@@ -21,15 +21,15 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 
-from modules.metrics.boxes import box_corners, footprint_boxes
 from core.atomic import atomic_path
+from modules.metrics.boxes import box_corners, footprint_boxes
 
 if TYPE_CHECKING:  # annotations only: importing the policies and the metrics would load the model and scipy
+    from core.scene import SceneArrays
     from pipelines.closed_loop.footprint import EgoFootprint
     from pipelines.closed_loop.policy import Plan
     from pipelines.closed_loop.scenes import EvalScene
     from pipelines.closed_loop.simulator import Rollout
-    from core.scene import SceneArrays
 
 FUTURE_STEPS = 30  # ground truth drawn: the next 3 s of logged poses at 10 Hz
 PANEL_IN = 4.8  # inches per panel

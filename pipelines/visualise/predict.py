@@ -8,14 +8,15 @@ import torch
 from torch import nn
 from torch.utils.data.dataloader import default_collate
 
+from core.contract import InputSpec
+from core.scene import SceneArrays
 from pipelines.closed_loop.policies import output_plan
 from pipelines.closed_loop.policy import Plan
-from pipelines.features import FeatureConfig, build_sample, sample_frame
-from core.scene import SceneArrays
+from pipelines.features import build_sample, sample_frame
 
 
 @torch.no_grad()
-def predicted_plan(model: nn.Module, items: list[tuple[SceneArrays, int]], features: FeatureConfig,
+def predicted_plan(model: nn.Module, items: list[tuple[SceneArrays, int]], features: InputSpec,
                    step_s: float) -> Plan:
     """Row i of the Plan is the prediction at frame t of scene s for items[i] = (s, t), by any trained model
     (PhysVarMix: with its modes and samples; a baseline: its trajectory)."""

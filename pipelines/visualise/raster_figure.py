@@ -14,8 +14,9 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from core.atomic import atomic_path
+from core.contract import RasterConfig
 from core.errors import InputError, print_error
-from pipelines.raster import RasterConfig, raster_image
+from pipelines.raster import raster_image
 
 COLUMNS = 5  # channel panels per row
 
@@ -46,7 +47,8 @@ def save_raster_figure(raster: np.ndarray, cfg: RasterConfig, path: Path, title:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipelines.features import FeatureConfig, sample_frame
+    from core.contract import InputSpec
+    from pipelines.features import sample_frame
     from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
     from pipelines.raster import rasterise
 
@@ -64,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         if not 0 <= args.scene < len(scenes) or not 0 <= args.frame < scenes[args.scene].num_frames:
             raise InputError(f"{args.shards}: no scene {args.scene} with a frame {args.frame}")
         scene, cfg = scenes[args.scene], RasterConfig()
-        origin, heading = sample_frame(scene, args.frame, FeatureConfig(frame="ego"))
+        origin, heading = sample_frame(scene, args.frame, InputSpec(frame="ego"))
         save_raster_figure(rasterise(scene, args.frame, origin, heading, cfg), cfg, args.out,
                            f"{args.shards.parent.name} scene {args.scene}, frame {args.frame}")
     except InputError as err:

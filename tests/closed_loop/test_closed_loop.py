@@ -15,17 +15,18 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from evaluate import evaluate
-from modules.batch import SCENE_KEYS
+from core.contract import InputSpec
 from core.geometry import to_world
-from modules.lightning_module import MODULES, load_checkpoint
+from modules.batch import SCENE_KEYS
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
 from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Simulator
-from pipelines.features import FeatureConfig, build_sample
+from pipelines.evaluation import evaluate
+from pipelines.features import build_sample
+from pipelines.registry import MODELS, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -61,7 +62,7 @@ def test_reactive_agents_keep_clear_of_the_replayed_ego(cfg_eval, tmp_path):
 
 def test_a_policy_driving_straight_is_flagged_where_the_road_curves(shards):
     scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None)
-    rollout = Simulator(FeatureConfig()).run(scenes, ConstantVelocityPolicy(0.2), seed=0)
+    rollout = Simulator(InputSpec()).run(scenes, ConstantVelocityPolicy(0.2), seed=0)
     scorer = RolloutScorer(EgoFootprint(4.87, 1.85), 0.1, "lateral")
     flagged = scorer.update(rollout)["offroad_lateral"]
     turning = [np.ptp(np.unwrap(s.arrays.ego_yaw)) > 0.5 for s in scenes]
@@ -75,7 +76,7 @@ def test_a_policy_driving_straight_is_flagged_where_the_road_curves(shards):
 
 def test_step_inputs_are_the_training_features_of_the_newest_frame(shards):
     scene = load_scenes(shards / "nuplan" / "mini", 20, 13, 0, None, 1)[0].arrays
-    cfg = FeatureConfig()
+    cfg = InputSpec()
     simulator = Simulator(cfg)
     for t in (0, 37, scene.num_frames - 5):
         step = simulator.inputs([scene], [t])
@@ -93,7 +94,7 @@ def deterministic_policy(checkpoint: Path) -> PhysVarMixPolicy:
 
 def test_batched_and_one_scene_at_a_time_simulation_agree(shards, checkpoint):
     scenes = [replace(s, end=s.start + 12) for s in load_scenes(shards / "nuplan" / "mini", 20, 13, 20, None, 3)]
-    simulator = Simulator(FeatureConfig())
+    simulator = Simulator(InputSpec())
     policy = deterministic_policy(checkpoint)
     batched = simulator.run(scenes, policy, seed=0)
     for b, scene in enumerate(scenes):
@@ -111,7 +112,7 @@ def test_a_policy_declared_deterministic_repeats_its_rollout(shards, checkpoint,
     model.sampler = replace(model.sampler, mean_first=mean_first)
     policy = PhysVarMixPolicy(model, 0.2)
     assert policy.deterministic == mean_first
-    simulator = Simulator(FeatureConfig())
+    simulator = Simulator(InputSpec())
     first, second = (simulator.run(scenes, policy, seed=seed).sim_pose for seed in (0, 1))
     assert np.array_equal(first, second) == mean_first
 
@@ -121,7 +122,7 @@ def test_the_model_drives_through_its_mpc_accelerations(shards, checkpoint):
     position only steps later (through the accelerations), so executing plan poses alone would make every
     model drive at constant velocity. Two models with different head weights must drive differently."""
     scenes = [replace(s, end=25) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)]
-    simulator = Simulator(FeatureConfig())
+    simulator = Simulator(InputSpec())
     model = load_checkpoint(checkpoint).model
     first = simulator.run(scenes, PhysVarMixPolicy(model, 0.2), seed=0)
     generator = torch.Generator().manual_seed(0)
@@ -157,7 +158,7 @@ def test_an_mpc_plans_kinematics_become_the_egos_state(shards):
             kinematics = np.stack([v * c, v * s, 2 * c, 2 * s, 0 * v, 0 * v], -1)
             return Plan(times, poses, {}, kinematics)
 
-    Simulator(FeatureConfig()).run(scenes, Accelerating(), seed=0)
+    Simulator(InputSpec()).run(scenes, Accelerating(), seed=0)
     accel = np.array([x[6] for x in seen])
     assert accel[12:] == pytest.approx(2.0, abs=1e-3)  # halfway to the plan's value every 0.1 s frame
     assert seen[-1][3] > seen[0][3] + 2.0  # and the speed follows
@@ -205,7 +206,7 @@ def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(cfg_eval, 
 def test_the_same_seed_drives_the_same_and_another_seed_samples_differently(shards, checkpoint):
     scenes = [replace(s, end=12) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)]
     policy = PhysVarMixPolicy(load_checkpoint(checkpoint).model, 0.2)
-    simulator = Simulator(FeatureConfig())
+    simulator = Simulator(InputSpec())
     first, again, other = (simulator.run(scenes, policy, seed, keep_plans=True) for seed in (0, 0, 1))
     np.testing.assert_array_equal(first.sim_pose, again.sim_pose)
     for t, plan in first.plans.items():
@@ -238,7 +239,7 @@ def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path
     (["ckpt=/nonexistent/last.ckpt"], "checkpoint not found: /nonexistent/last.ckpt"),
     (["policy=log_replay", "paths.shards_dir=/nonexistent"], "no shards at /nonexistent/lyft/validate"),
     (["policy=magic"], "policy must be one of"),
-    ([], f"a model ({', '.join(MODULES)}: the checkpoint's) needs ckpt=PATH"),  # every checkpoint module has a policy
+    ([], f"a model ({', '.join(MODELS)}: the checkpoint's) needs ckpt=PATH"),  # every registered model has a policy
     (["policy=log_replay", "num_scenes=-1"], "num_scenes must be a positive integer or null"),
     (["policy=log_replay", "num_scenes=0"], "num_scenes must be a positive integer or null"),
     (["policy=log_replay", "seeds=[]"], "seeds must be a non-empty list of integers"),
@@ -276,7 +277,7 @@ def test_a_policy_without_scene_inputs_drives_the_same_without_the_features(shar
     """Constant velocity reads only the ego's state, so the simulator skips the scene features for it: the same
     rollout as with them, and the ego inputs equal build_step's."""
     scenes = [replace(s, end=30) for s in load_scenes(shards / "lyft" / "train", 20, 13, 10, None, 2)]
-    simulator = Simulator(FeatureConfig())
+    simulator = Simulator(InputSpec())
 
     class WithFeatures(ConstantVelocityPolicy):
         scene_inputs = True

@@ -12,8 +12,9 @@ import pytest
 from test_closed_loop import ROOT, run_eval
 
 from core.config import compose_config
+from core.contract import InputSpec
 from pipelines.datasets.nuplan.dataset import log_map_name
-from pipelines.features import FeatureConfig, build_sample
+from pipelines.features import build_sample
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_part
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -24,7 +25,7 @@ def constant_velocity_errors(split_dir: Path, stride: int) -> tuple[float, float
     frames: the ego's speed along its heading from the MPC state, straight on for 15 steps of 0.2 s."""
     maps = load_maps(split_dir.parent, 20, 13)
     ade, fde = [], []
-    cfg = FeatureConfig(causal_len=3)
+    cfg = InputSpec(causal_len=3)
     for name in part_names(split_dir):
         for _, _, scene in read_part(split_dir, name, maps):
             for t in range(0, scene.num_frames - 2, stride):

@@ -15,14 +15,14 @@ import pytest
 import shapely
 from test_idm_planner import PACIFICA, road_map, scene_arrays, straight_log, straight_road
 
-from evaluate import evaluate
+from core.contract import InputSpec
+from core.errors import InputError
 from pipelines.closed_loop.idm_agents import IDMAgents, IDMAgentsConfig, curvature_at_start
 from pipelines.closed_loop.lane_map import GREEN, LaneMap
 from pipelines.closed_loop.policies import LogReplayPolicy
 from pipelines.closed_loop.scenes import EvalScene, load_scenes
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
-from core.errors import InputError
-from pipelines.features import FeatureConfig
+from pipelines.evaluation import evaluate
 from pipelines.preprocess.shard_reader import load_maps
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -187,7 +187,7 @@ def test_lane_graph_agents_drive_the_nuplan_sample_and_the_report_names_cls_r(sh
     reports nuPlan's score as cls_r (not cls_nr, which is the log-replayed agents' score)."""
     scenes = load_scenes(shards / "nuplan" / "mini", 20, 13, 20, 40, 2)
     cfg = SimulationConfig(reactive_agents=True, reactive_model="lane_graph", footprint=PACIFICA)
-    simulator = Simulator(FeatureConfig(), cfg, load_maps(shards / "nuplan", 20, 13))
+    simulator = Simulator(InputSpec(), cfg, load_maps(shards / "nuplan", 20, 13))
     rollout = simulator.run(scenes, LogReplayPolicy(DT), seed=0)
     boxes, valid = rollout.agent_boxes, rollout.agent_valid
     moved = np.linalg.norm(boxes[:, -2, :, :2] - boxes[:, 21, :, :2], axis=-1)[valid[:, -2] & valid[:, 21]]
@@ -207,7 +207,7 @@ def test_a_scene_whose_map_has_no_lane_polygons_replays_the_log_with_one_warning
     bare = replace(road, lane_polygons=np.zeros(0, object))
     arrays = scene_arrays(bare, straight_log(0.0, 5.0, 2.0), parked=[(20.0, 0.0)])
     cfg = SimulationConfig(reactive_agents=True, reactive_model="lane_graph", footprint=PACIFICA)
-    simulator = Simulator(FeatureConfig(), cfg, {"road": road, "bare": bare})
+    simulator = Simulator(InputSpec(), cfg, {"road": road, "bare": bare})
     with caplog.at_level(logging.WARNING, "pipelines.closed_loop.simulator"):
         rollout = simulator.run([EvalScene(f"log/scene-{i}", "bare", arrays, 0, arrays.num_frames) for i in range(2)],
                                 LogReplayPolicy(DT), seed=0)
@@ -218,5 +218,5 @@ def test_a_scene_whose_map_has_no_lane_polygons_replays_the_log_with_one_warning
 
 def test_lane_graph_agents_on_maps_without_lane_polygons_are_an_input_error(shards):
     with pytest.raises(InputError, match="reactive_model=lane_graph"):
-        Simulator(FeatureConfig(), SimulationConfig(reactive_agents=True, reactive_model="lane_graph"),
+        Simulator(InputSpec(), SimulationConfig(reactive_agents=True, reactive_model="lane_graph"),
                   load_maps(shards / "lyft", 20, 13))

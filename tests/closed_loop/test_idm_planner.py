@@ -14,16 +14,17 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from evaluate import check_arguments, evaluate
+from core.config import compose_config
+from core.contract import InputSpec
+from core.errors import InputError
+from core.scene import Category, LightState, MapArrays, SceneArrays, resample_polyline
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.idm_planner import IDMPlannerConfig, IDMPlannerPolicy, idm_model_acceleration
 from pipelines.closed_loop.lane_route import lane_path, planner_map
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
-from core.config import compose_config
-from core.errors import InputError
-from pipelines.features import FeatureConfig, index_scene
-from core.scene import Category, LightState, MapArrays, SceneArrays, resample_polyline
+from pipelines.evaluation import check_arguments, evaluate
+from pipelines.features import index_scene
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -94,7 +95,7 @@ def straight_log(x0: float, speed: float, seconds: float) -> np.ndarray:
 def drive(map_arrays: MapArrays, arrays: SceneArrays) -> tuple[np.ndarray, np.ndarray, IDMPlannerPolicy]:
     """The IDM planner driving the scene from its first frame: rear-axle poses [F, 3] and speeds [F - 1]."""
     policy = IDMPlannerPolicy({"road": map_arrays}, PACIFICA)
-    simulator = Simulator(FeatureConfig(), SimulationConfig(footprint=PACIFICA))
+    simulator = Simulator(InputSpec(), SimulationConfig(footprint=PACIFICA))
     rollout = simulator.run([EvalScene("log/scene", "road", arrays, 0, arrays.num_frames)], policy, seed=0)
     pose = rollout.sim_pose[0]
     return pose, np.linalg.norm(np.diff(pose[:, :2], axis=0), axis=1) / DT, policy

@@ -15,7 +15,8 @@ import pytest
 from shapely.geometry import box
 from test_closed_loop import ROOT
 
-from evaluate import evaluate
+from core.errors import InputError
+from core.scene import Category, MapArrays, SceneArrays
 from pipelines.closed_loop import report
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.nuplan_score import (
@@ -31,8 +32,7 @@ from pipelines.closed_loop.nuplan_score import (
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Rollout
-from core.errors import InputError
-from core.scene import Category, MapArrays, SceneArrays
+from pipelines.evaluation import evaluate
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

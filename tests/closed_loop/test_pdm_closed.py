@@ -10,15 +10,16 @@ import numpy as np
 import pytest
 import shapely
 
-from evaluate import evaluate, make_policy
+from core.contract import InputSpec
 from modules.metrics.nuplan.trace import box_polygons, boxes_collide
 from pipelines.closed_loop import pdm_closed
 from pipelines.closed_loop.pdm_closed import PDMClosedPolicy
 from pipelines.closed_loop.pdm_scorer import _collide, aggregate
+from pipelines.closed_loop.runner import make_policy
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.closed_loop.tracker import BicycleConfig, LQRConfig
-from pipelines.features import FeatureConfig
+from pipelines.evaluation import evaluate
 from tests.closed_loop.test_idm_planner import PACIFICA, road_map, scene_arrays, straight_log, straight_road
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -62,7 +63,7 @@ def drive_recorded(monkeypatch, arrays, road) -> tuple[np.ndarray, list, list]:
     plan, score = policy.plan, pdm_closed.score_proposals
     monkeypatch.setattr(policy, "plan", lambda inputs, t: plans.append((inputs, plan(inputs, t))) or plans[-1][1])
     monkeypatch.setattr(pdm_closed, "score_proposals", lambda *a: scores.append(score(*a)) or scores[-1])
-    rollout = Simulator(FeatureConfig(), SimulationConfig(footprint=PACIFICA)).run(
+    rollout = Simulator(InputSpec(), SimulationConfig(footprint=PACIFICA)).run(
         [EvalScene("log/scene", "road", arrays, 0, arrays.num_frames)], policy, seed=0)
     return rollout.sim_pose[0], plans, scores
 

@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 import shapely
 
+from core.contract import InputSpec
+from core.scene import Category
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.policies import LogReplayPolicy
 from pipelines.closed_loop.reactive import IDMConfig, idm_acceleration
 from pipelines.closed_loop.scenes import EvalScene
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
-from pipelines.features import FeatureConfig, index_scene
-from core.scene import Category
+from pipelines.features import index_scene
 
 F = 120  # 12 s at 10 Hz
 FOOTPRINT = EgoFootprint(4.87, 1.85)
@@ -44,7 +45,7 @@ def scene_with_agent(agent_x: np.ndarray, ego_x: float = 60.0) -> EvalScene:
 
 def simulate(scene: EvalScene, reactive: bool):
     cfg = SimulationConfig(reactive_agents=reactive, footprint=FOOTPRINT)
-    return Simulator(FeatureConfig(), cfg).run([scene], LogReplayPolicy(0.1), seed=0)
+    return Simulator(InputSpec(), cfg).run([scene], LogReplayPolicy(0.1), seed=0)
 
 
 def test_idm_matches_its_formula():

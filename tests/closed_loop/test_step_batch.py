@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from modules.lightning_module import load_checkpoint
+from core.contract import InputSpec, RasterConfig
 from pipelines.closed_loop.policies import (
     ConstantVelocityPolicy,
     LogReplayPolicy,
@@ -18,8 +18,8 @@ from pipelines.closed_loop.policies import (
 from pipelines.closed_loop.reactive import ReactiveAgents
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import KINEMATICS, SimulationConfig, Simulator, _interpolate, agent_boxes
-from pipelines.features import FeatureConfig, build_ego_step, build_step, build_steps
-from pipelines.raster import RasterConfig
+from pipelines.features import build_ego_step, build_step, build_steps
+from pipelines.registry import load_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -54,10 +54,10 @@ def assert_same(expected: dict, got: dict) -> None:
         assert np.array_equal(got[key], value), key
 
 
-CONFIGS = {"default": FeatureConfig(), "full": FeatureConfig(ego_mode="full"),
-           "position_ego_frame": FeatureConfig(ego_mode="position", frame="ego"),
-           "history_lane_graph": FeatureConfig(ego_mode="history", ego_history=4, lane_graph=True),
-           "few_slots": FeatureConfig(max_agents=3, max_lanes=2, max_crosswalks=1, agent_radius_m=200.0)}
+CONFIGS = {"default": InputSpec(), "full": InputSpec(ego_mode="full"),
+           "position_ego_frame": InputSpec(ego_mode="position", frame="ego"),
+           "history_lane_graph": InputSpec(ego_mode="history", ego_history=4, lane_graph=True),
+           "few_slots": InputSpec(num_agents=3, num_lanes=2, num_crosswalks=1, agent_radius_m=200.0)}
 
 
 @pytest.mark.parametrize("name", CONFIGS)
@@ -73,7 +73,7 @@ def test_batched_step_inputs_equal_the_per_scene_builder(mixed_scenes, name):
 
 
 def test_batched_rasters_equal_the_per_scene_builder(mixed_scenes):
-    cfg = FeatureConfig(frame="ego", causal_len=1, causal_interval=1, ego_mode="position",
+    cfg = InputSpec(frame="ego", causal_len=1, causal_interval=1, ego_mode="position",
                         raster=RasterConfig(size_px=48, pixel_m=1.0, history_frames=3))
     frames = np.minimum([s.num_frames - 1 for s in mixed_scenes], 40)
     assert_same(stacked(mixed_scenes, frames, cfg), build_steps(mixed_scenes, frames, cfg))
@@ -138,7 +138,7 @@ def test_a_rollout_equals_the_per_scene_simulators(shards, checkpoint, reactive)
     """Model, constant velocity and log replay (reactive agents too): the same simulated poses and agent boxes bit
     for bit (what the scores are computed from)."""
     scenes = eval_scenes(shards)
-    simulator = Simulator(FeatureConfig(), SimulationConfig(reactive_agents=reactive))
+    simulator = Simulator(InputSpec(), SimulationConfig(reactive_agents=reactive))
     model = load_checkpoint(checkpoint).model
     for policy in (PhysVarMixPolicy(model, 0.2), ConstantVelocityPolicy(0.2), LogReplayPolicy(0.1)):
         rollout = simulator.run(scenes, policy, seed=0)
@@ -152,7 +152,7 @@ def test_the_policy_sees_the_per_scene_inputs_of_the_live_state(shards):
     """Every frame, including the ended scenes', the inputs a policy gets are ``build_step``'s of the simulated
     state."""
     scenes = eval_scenes(shards)
-    cfg = FeatureConfig()
+    cfg = InputSpec()
     checked = []
 
     class Recording(Simulator):

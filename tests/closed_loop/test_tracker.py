@@ -10,13 +10,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from core.contract import InputSpec
+from core.errors import InputError
 from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy
 from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import KINEMATICS, SimulationConfig, Simulator, _interpolate
 from pipelines.closed_loop.tracker import BicycleConfig, BicycleState, KinematicBicycle, LQRTracker
-from core.errors import InputError
-from pipelines.features import FeatureConfig
 
 DT = 0.1
 WHEELBASE = 3.089  # the Pacifica's (get_pacifica_parameters)
@@ -180,7 +180,7 @@ def test_log_replay_through_the_lqr_controller_stays_near_the_log(shards):
     damped lateral LQR answers with overshoots of about a metre (measured 1.2 m at most, 0.22 m on average);
     the longitudinal LQR tracks the speed, not the position, so speed lag on a ramp stays as distance."""
     scenes = [replace(s, end=s.start + 50) for s in load_scenes(shards / "nuplan" / "mini", 20, 13, 20, None)]
-    rollout = Simulator(FeatureConfig(), SimulationConfig(ego_controller="lqr")).run(scenes, LogReplayPolicy(DT), seed=0)
+    rollout = Simulator(InputSpec(), SimulationConfig(ego_controller="lqr")).run(scenes, LogReplayPolicy(DT), seed=0)
     error = np.linalg.norm(rollout.sim_pose[..., :2] - rollout.log_pose[..., :2], axis=-1)[rollout.simulated]
     assert error.max() > 0.1  # the controller, not the log, drove
     assert error.mean() < 0.3 and error.max() < 1.75
@@ -189,7 +189,7 @@ def test_log_replay_through_the_lqr_controller_stays_near_the_log(shards):
 def test_the_perfect_controller_puts_the_ego_on_the_plan(shards):
     """ego_controller=perfect (the default) is the interpolation of the plan, bit for bit."""
     scenes = [replace(s, end=s.start + 20) for s in load_scenes(shards / "nuplan" / "mini", 20, 13, 20, None, 3)]
-    rollout = Simulator(FeatureConfig(), SimulationConfig(ego_controller="perfect")).run(
+    rollout = Simulator(InputSpec(), SimulationConfig(ego_controller="perfect")).run(
         scenes, ConstantVelocityPolicy(0.2), seed=0, keep_plans=True)
     kinematics = np.zeros((len(scenes), len(KINEMATICS)))  # unused: a constant-velocity plan has no kinematics
     for t, plan in rollout.plans.items():

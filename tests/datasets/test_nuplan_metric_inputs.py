@@ -14,11 +14,11 @@ import pytest
 import shapely
 from sqlite_helpers import changed_copy, query
 
+from core.scene import STATIC_CATEGORIES, Category
 from pipelines.datasets.nuplan import schema
 from pipelines.datasets.nuplan.map_reader import read_map, resolve_map
 from pipelines.datasets.nuplan.reader import STATIC_OBJECT_CATEGORIES, read_log
 from pipelines.sample.generate import SampleOptions, generate
-from core.scene import STATIC_CATEGORIES, Category
 
 RATE_HZ = 10.0
 STATIC_CODE = {"traffic_cone": 3, "barrier": 4, "czone_sign": 5, "generic_object": 6}  # written out

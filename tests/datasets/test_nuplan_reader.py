@@ -17,11 +17,11 @@ import pytest
 import shapely
 from sqlite_helpers import changed_copy, query
 
+from core.scene import resample_polyline
 from pipelines.datasets.nuplan import schema
 from pipelines.datasets.nuplan.map_reader import drivable_area, read_map, resolve_map
 from pipelines.datasets.nuplan.reader import AGENT_CATEGORIES, LIGHT_STATES, USED_COLUMNS, read_log, resample_by_time
 from pipelines.sample.generate import SampleOptions, generate
-from core.scene import resample_polyline
 
 RATE_HZ = 10.0
 AGENT_CODE = {"vehicle": 0, "pedestrian": 1, "bicycle": 2}  # Category values, written out

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from modules.dropout import Dropout, dropout, keep_mask
 from core.errors import InputError
+from modules.dropout import Dropout, dropout, keep_mask
 
 P = 0.1
 THRESHOLD = round(P * 65536) - 32768  # kept when the signed 16-bit draw is at or above it

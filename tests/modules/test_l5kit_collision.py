@@ -11,6 +11,7 @@ import pytest
 import torch
 from shapely.geometry import LineString, Polygon
 
+from core.scene import Category
 from modules.metrics.l5kit_collision import (
     VALIDATORS,
     CollisionType,
@@ -25,7 +26,6 @@ from modules.metrics.l5kit_collision import (
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Rollout
-from core.scene import Category
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

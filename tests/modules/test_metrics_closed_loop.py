@@ -29,10 +29,10 @@ from modules.metrics.closed_loop import (
     distance_to_polyline,
 )
 from modules.metrics.open_loop import NAMES, OpenLoopMetrics
-from pipelines.closed_loop.drivable import DrivableArea
 from pipelines.closed_loop.footprint import EgoFootprint
 from pipelines.closed_loop.scoring import RolloutScorer
 from pipelines.closed_loop.simulator import Rollout
+from pipelines.datasets.nuplan.drivable import DrivableArea
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch import distributions as D
 
-from modules.causal_network import CausalNetwork, SceneEmbeddingCache, mean_over_frames
 from core.geometry import wrap_angle
+from modules.causal_network import CausalNetwork, SceneEmbeddingCache, mean_over_frames
 from modules.losses import (
     PhysVarMixLoss,
     categorical_kl_uniform,

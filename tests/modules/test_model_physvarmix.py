@@ -10,13 +10,14 @@ import torch
 from hydra.utils import instantiate
 from torch.utils.data import DataLoader
 
-from modules.batch import SCENE_KEYS, InputSpec, random_batch, select_targets
+from core.config import CONF_DIR
+from core.contract import InputSpec
+from modules.batch import SCENE_KEYS, random_batch, select_targets
 from modules.lightning_module import PhysVarMixModule
 from modules.physics import sector_constraint
 from modules.physvarmix import PhysVarMixOutput
 from modules.summary import compose_model_config
 from modules.summary import main as summary_main
-from core.config import CONF_DIR
 
 # Small widths, one layer per transformer, few entities: everything but the size test runs on this.
 TINY = [
@@ -224,7 +225,7 @@ ABLATIONS = sorted(p.stem for p in (CONF_DIR / "experiment" / "ablation").glob("
 )
 def test_table_2_switches_run(overrides: list[str]) -> None:
     """Every Table 2 row (and the two switches outside it) trains: finite terms, a gradient for the head. What
-    each row changes is asserted by the tests below and in tests/test_configs.py."""
+    each row changes is asserted by the tests below and in tests/conf/test_configs.py."""
     module, spec = build(*overrides)
     batch = batch_for(spec, size=2)
     terms = loss_of(module, batch)

@@ -14,18 +14,19 @@ from hydra.utils import instantiate
 from test_model_physvarmix import TINY
 from train_helpers import train_config
 
-from evaluate import evaluate
+from core.contract import InputSpec
 from modules.batch import random_batch
-from modules.lightning_module import PhysVarMixModule, load_checkpoint
+from modules.lightning_module import PhysVarMixModule
 from modules.mpc import MPCSmoother
 from modules.physvarmix import PhysVarMix
 from modules.summary import compose_model_config
 from pipelines.closed_loop.policies import PhysVarMixPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from pipelines.features import FeatureConfig
+from pipelines.evaluation import evaluate
+from pipelines.registry import load_checkpoint
 from pipelines.tools.mpc_bench import random_references
-from train import train
+from pipelines.training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -106,7 +107,7 @@ def test_closed_loop_rollout_under_autocast(shards, checkpoint, monkeypatch, dty
     scenes = [dataclasses.replace(s, end=12) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)]
     model = load_checkpoint(checkpoint).model
     seen = record_autocast(monkeypatch, PhysVarMix, "step")
-    simulator = Simulator(FeatureConfig())
+    simulator = Simulator(InputSpec())
     full = simulator.run(scenes, PhysVarMixPolicy(model, 0.2), seed=0)
     half = simulator.run(scenes, PhysVarMixPolicy(model, 0.2, autocast=lambda: torch.autocast("cpu", dtype=dtype)),
                          seed=0)

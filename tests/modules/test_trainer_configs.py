@@ -18,7 +18,7 @@ from test_precision import record_autocast
 from train_helpers import launch_overrides, train_config, two_rank_run
 
 from modules.lightning_module import PhysVarMixModule
-from train import train
+from pipelines.training import train
 
 ROOT = Path(__file__).resolve().parents[2]
 ON_TWO_CPU_PROCESSES = ["trainer.accelerator=cpu", "trainer.devices=2", "trainer.num_nodes=1"]

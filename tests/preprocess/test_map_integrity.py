@@ -14,9 +14,9 @@ import pytest
 from google.protobuf.message import DecodeError
 from preprocess_helpers import preprocess_config
 
+from core.errors import InputError
 from pipelines.datasets.lyft import map_pb
 from pipelines.datasets.nuplan.map_reader import read_map
-from core.errors import InputError
 from pipelines.preprocess.driver import ConversionError, run
 from pipelines.preprocess.units import MAX_DANGLING_FRACTION
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from preprocess_helpers import preprocess_config
 
-from datamodules.shard_dataset import SampleIndex
 from core.errors import InputError
+from datamodules.shard_dataset import SampleIndex
 from pipelines.preprocess.driver import run
 from pipelines.preprocess.shard_reader import load_maps, part_names
 

@@ -17,15 +17,15 @@ import pytest
 import zarr
 from preprocess_helpers import preprocess_config, tree_digest
 
-from datamodules.shard_dataset import SampleIndex
 from core.errors import InputError
+from core.scene import LightState
+from datamodules.shard_dataset import SampleIndex
 from pipelines.preprocess.driver import ConversionError, run
 from pipelines.preprocess.shard_reader import part_names
 from pipelines.sample.generate import SampleOptions, generate
 from pipelines.sample.lyft_writer import EPOCH_NS
 from pipelines.sample.road_network import build_road_map
 from pipelines.sample.simulate import simulate
-from core.scene import LightState
 
 SMALL = SampleOptions(lyft_train_scenes=3, lyft_validate_scenes=2, nuplan_logs=1, nuplan_scenes_per_log=5)
 

@@ -12,8 +12,8 @@ import pandas as pd
 import pytest
 from preprocess_helpers import preprocess_config, tree_digest
 
-from datamodules.shard_dataset import SampleIndex
 from core.errors import InputError
+from datamodules.shard_dataset import SampleIndex
 from pipelines.preprocess.driver import ConversionError, run
 from pipelines.sample.generate import SampleOptions, generate
 

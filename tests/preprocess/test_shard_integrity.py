@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from preprocess_helpers import preprocess_config, tree_digest
 
-from pipelines.closed_loop.scenes import load_scenes
 from core.errors import InputError
+from pipelines.closed_loop.scenes import load_scenes
 from pipelines.preprocess.driver import run
 from pipelines.preprocess.shard_reader import load_maps, part_names, read_checked, read_part
 

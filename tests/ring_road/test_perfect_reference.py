@@ -10,10 +10,10 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
+from core.config import compose_config
 from core.geometry import from_frame, to_frame
 from modules.ring_road.physvarmix_policy import current_state
 from modules.ring_road.ring import drift_off_circle, pure_pursuit
-from core.config import compose_config
 from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories
 
 RADIUS, LOOKAHEAD, STARTS = 50.0, 10.0, 20

@@ -14,12 +14,12 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
-from datamodules.ring_road import ExpertStream, Perturbation
+from core.config import compose_config
 from core.geometry import to_frame
+from datamodules.ring_road import ExpertStream, Perturbation
 from modules.ring_road.features import agent_features, ccil_features
 from modules.ring_road.ring import circle_polyline, circle_pose, pure_pursuit, recovery_path
 from modules.ring_road.unroll import unroll
-from core.config import compose_config
 from pipelines.ring_road.__main__ import link_latest, run
 from pipelines.ring_road.evaluation import closed_loop, radius_errors, start_histories
 

@@ -13,9 +13,9 @@ import zarr
 from preprocess_helpers import preprocess_config
 from train_helpers import eval_config
 
-from pipelines.closed_loop.scenes import load_scenes
 from core.config import compose_config
 from core.errors import InputError
+from pipelines.closed_loop.scenes import load_scenes
 from pipelines.preprocess.driver import run
 from pipelines.sample.benchmark import BenchmarkOptions, write_benchmark
 from pipelines.sample.generate import SampleOptions

@@ -12,9 +12,8 @@ import pytest
 import yaml
 from omegaconf import OmegaConf
 
-from evaluate import training_run
 from core.errors import InputError
-from pipelines.run_config import read_run_config
+from pipelines.run_config import read_run_config, training_run
 
 
 def copied_run(checkpoint: Path, tmp_path: Path, edit) -> Path:

@@ -6,11 +6,11 @@ import logging
 from functools import lru_cache
 from pathlib import Path
 
+from core.errors import InputError
+from core.scene import MapRecord, SceneRecord, min_scene_frames
 from pipelines.datasets.adapter import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.datasets.lyft.reader import LyftZarr, read_block, read_world_to_ecef
 from pipelines.datasets.lyft.semantic_map import LyftMap, read_semantic_map
-from core.errors import InputError
-from core.scene import MapRecord, SceneRecord, min_scene_frames
 
 log = logging.getLogger(__name__)
 MAP_ID = "lyft_semantic_map"

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from core.scene import Category, SceneRecord, finite_difference_velocity
 from pipelines.datasets.adapter import SceneError
 from pipelines.datasets.lyft import schema
 from pipelines.datasets.lyft.semantic_map import LyftMap, lane_light_rows
-from core.scene import Category, SceneRecord, finite_difference_velocity
 
 _CATEGORY_OF_LABEL = np.full(len(schema.PERCEPTION_LABELS), -1, np.int8)
 for _name, _cat in {"CAR": Category.VEHICLE, "VAN": Category.VEHICLE, "TRAM": Category.VEHICLE,

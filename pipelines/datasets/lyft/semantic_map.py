@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core.scene import LightState, MapRecord, resample_polyline
 from pipelines.datasets import geo
 from pipelines.datasets.lyft import map_pb
 from pipelines.lane_graph import attach_links
-from core.scene import LightState, MapRecord, resample_polyline
 
 FACE_COLOURS = {"signal_red_face": LightState.RED, "signal_yellow_face": LightState.YELLOW,
                 "signal_green_face": LightState.GREEN}

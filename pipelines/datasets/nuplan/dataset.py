@@ -7,11 +7,11 @@ import sqlite3
 from functools import lru_cache
 from pathlib import Path
 
+from core.errors import InputError
+from core.scene import MapRecord, SceneRecord, min_scene_frames
 from pipelines.datasets.adapter import MAP_SPLIT, Unit, quick_fingerprint
 from pipelines.datasets.nuplan.map_reader import read_map, resolve_map
 from pipelines.datasets.nuplan.reader import read_log
-from core.errors import InputError
-from core.scene import MapRecord, SceneRecord, min_scene_frames
 
 log = logging.getLogger(__name__)
 

@@ -45,9 +45,9 @@ import pyogrio.errors
 import pyogrio.raw
 import shapely
 
+from core.scene import MapRecord, resample_polyline
 from pipelines.datasets.nuplan.schema import MAPS_JSON, META_LAYER, PROJECTED_CRS_KEY
 from pipelines.lane_graph import attach_links
-from core.scene import MapRecord, resample_polyline
 
 SPEED_LIMIT = "speed_limit_mps"  # lanes_polygons and lane_connectors (the devkit's NuPlanLane.speed_limit_mps)
 DEFAULT_LANE_WIDTH_M = 3.7  # a US lane (12 ft): only when an object has neither boundary nor polygon

@@ -39,9 +39,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from core.scene import STATIC_CATEGORIES, Category, LightState, SceneRecord, finite_difference_velocity
 from pipelines.datasets.adapter import SceneError
 from pipelines.datasets.nuplan.map_reader import connector_id
-from core.scene import STATIC_CATEGORIES, Category, LightState, SceneRecord, finite_difference_velocity
 
 AGENT_CATEGORIES = {"vehicle": Category.VEHICLE, "bicycle": Category.CYCLIST,
                     "pedestrian": Category.PEDESTRIAN}

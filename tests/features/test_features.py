@@ -6,38 +6,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scene_helpers import F, frame_of, straight_scene
 
-from pipelines.features import GOAL_LOOKAHEAD_M, FeatureConfig, build_sample, build_step, index_scene
-from core.scene import LightState
-
-F = 60  # frames at 10 Hz
-
-
-def straight_scene(speed: float = 5.0, goal=(400.0, 30.0)):
-    """Ego drives along +x at constant speed; agent 7 parked at (20, 3); agent 9 far away; one lane with a light."""
-    t = np.arange(F) * 0.1
-    ego_xy = np.column_stack([100.0 + speed * t, np.full(F, 30.0)])
-    frames = np.concatenate([np.arange(F), np.arange(F)])
-    tracks = np.concatenate([np.full(F, 7), np.full(F, 9)])
-    agent_xy = np.concatenate([np.tile([120.0, 33.0], (F, 1)), np.tile([900.0, 30.0], (F, 1))])
-    order = np.argsort(frames, kind="stable")
-    lane_center = np.column_stack([np.linspace(90, 190, 20), np.full(20, 30.0)])
-    lane = np.concatenate([lane_center, lane_center + [0, 1.75], lane_center - [0, 1.75]], axis=1)[None]
-    return index_scene(
-        ego_xy=ego_xy, ego_yaw=np.zeros(F), timestamp_ns=(t * 1e9).astype(np.int64), goal=goal,
-        agent_frame=frames[order], agent_track=tracks[order], agent_xy=agent_xy[order],
-        agent_yaw=np.full(2 * F, 0.5, np.float32), agent_velocity=np.zeros((2 * F, 2), np.float32),
-        agent_category=np.ones(2 * F, np.int8), agent_extent=np.tile([4.5, 1.9], (2 * F, 1)),
-        light_frame=np.array([10], np.int32),
-        light_lane_index=np.array([0]), light_state=np.array([LightState.RED], np.int8),
-        lane_geometry=lane, lane_has_light=np.array([True]), crosswalks=np.zeros((0, 13, 2)), margin_m=80.0)
-
-
-def frame_of(points, origin, heading):
-    """Independent transcription: rotate (p - o) by -heading."""
-    c, s = np.cos(heading), np.sin(heading)
-    d = np.asarray(points) - origin
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+from core.contract import InputSpec
+from pipelines.features import GOAL_LOOKAHEAD_M, build_sample, build_step
 
 
 @pytest.fixture
@@ -46,7 +18,7 @@ def scene():
 
 
 def test_agents_in_the_goal_frame(scene):
-    cfg = FeatureConfig()
+    cfg = InputSpec()
     out = build_sample(scene, 40, cfg, 0.0, np.random.default_rng(0))
     origin = scene.ego_xy[40]
     heading = np.arctan2(30.0 - origin[1], 400.0 - origin[0])  # towards the goal: 0 here
@@ -60,14 +32,14 @@ def test_agents_in_the_goal_frame(scene):
 
 
 def test_window_is_masked_before_the_scene_start(scene):
-    out = build_sample(scene, 6, FeatureConfig(), 0.0, np.random.default_rng(0))
+    out = build_sample(scene, 6, InputSpec(), 0.0, np.random.default_rng(0))
     expected = (6 - 2 * np.arange(14, -1, -1)) >= 0
     np.testing.assert_array_equal(out["frame_mask"], expected)
     assert not out["agents_mask"][~expected].any() and not out["lanes_mask"][~expected].any()
 
 
 def test_target_and_its_mask(scene):
-    cfg = FeatureConfig()
+    cfg = InputSpec()
     out = build_sample(scene, 40, cfg, 0.0, np.random.default_rng(0))
     future = 40 + 2 * np.arange(1, 16)
     ok = future < F
@@ -79,7 +51,7 @@ def test_target_and_its_mask(scene):
 
 def test_ego_state_is_in_the_body_frame():
     scene = straight_scene(speed=5.0, goal=(100.0, 400.0))  # goal to the north: frame rotated by ~90 deg
-    out = build_sample(scene, 30, FeatureConfig(), 0.0, np.random.default_rng(0))
+    out = build_sample(scene, 30, InputSpec(), 0.0, np.random.default_rng(0))
     x, y, psi, vx, vy = out["ego_state0"][:5]
     # the frame points at the goal moved GOAL_LOOKAHEAD_M on along the final heading (east here)
     heading = np.arctan2(400.0 - 30.0, 100.0 + GOAL_LOOKAHEAD_M - scene.ego_xy[30, 0])
@@ -90,37 +62,37 @@ def test_ego_state_is_in_the_body_frame():
 
 def test_perturbation_moves_the_origin_with_the_configured_std(scene):
     rng = np.random.default_rng(1)
-    xs = np.array([build_sample(scene, 40, FeatureConfig(), 2.0, rng)["ego"][-1, 0] for _ in range(400)])
-    ego = build_sample(scene, 40, FeatureConfig(ego_mode="full"), 0.0, rng)["ego"][-1]
+    xs = np.array([build_sample(scene, 40, InputSpec(), 2.0, rng)["ego"][-1, 0] for _ in range(400)])
+    ego = build_sample(scene, 40, InputSpec(ego_mode="full"), 0.0, rng)["ego"][-1]
     assert ego[0] == 0.0 and ego[4] == pytest.approx(5.0, abs=1e-4)
-    xs_full = np.array([build_sample(scene, 40, FeatureConfig(ego_mode="full"), 2.0, rng)["ego"][-1, 0]
+    xs_full = np.array([build_sample(scene, 40, InputSpec(ego_mode="full"), 2.0, rng)["ego"][-1, 0]
                         for _ in range(400)])
     assert 1.7 < xs_full.std() < 2.3  # the ego seen from a perturbed origin
     assert xs.std() > 1.0  # goal mode: the goal seen from a perturbed origin
-    position = build_sample(scene, 40, FeatureConfig(ego_mode="position"), 0.0, rng)["ego"][-1]
+    position = build_sample(scene, 40, InputSpec(ego_mode="position"), 0.0, rng)["ego"][-1]
     np.testing.assert_array_equal(position, [0, 0, 0, 0, 0, 0, 1])
     with pytest.raises(ValueError, match="ego_mode"):
-        build_sample(scene, 40, FeatureConfig(ego_mode="bogus"), 0.0, rng)
+        build_sample(scene, 40, InputSpec(ego_mode="bogus"), 0.0, rng)
 
 
 def test_lane_lights_and_radius(scene):
-    out = build_sample(scene, 40, FeatureConfig(), 0.0, np.random.default_rng(0))
+    out = build_sample(scene, 40, InputSpec(), 0.0, np.random.default_rng(0))
     window = 40 - 2 * np.arange(14, -1, -1)
     lights = out["lanes"][:, 0, 0, 6:10]
     for k, frame in enumerate(window):
         expected = [0, 0, 1, 0] if frame == 10 else [0, 0, 0, 1]  # red at frame 10, unknown otherwise
         np.testing.assert_array_equal(lights[k], expected)
     # distance = to the nearest of the 20 lane points (5.3 m apart): the ego on the lane is within 2.7 m
-    near = build_sample(scene, 40, FeatureConfig(lane_radius_m=2.7), 0.0, np.random.default_rng(0))
+    near = build_sample(scene, 40, InputSpec(lane_radius_m=2.7), 0.0, np.random.default_rng(0))
     assert near["lanes_mask"].sum() == 15
-    none = build_sample(scene, 40, FeatureConfig(lane_radius_m=0.01), 0.0, np.random.default_rng(0))
+    none = build_sample(scene, 40, InputSpec(lane_radius_m=0.01), 0.0, np.random.default_rng(0))
     assert none["lanes_mask"].sum() < 15
     assert out["crosswalks_mask"].sum() == 0
 
 
 def test_per_position_targets_are_each_frames_own_future(scene):
     """Frame i of the window gets the target a window ending at its own frame would have (no perturbation)."""
-    cfg = FeatureConfig(causal_len=5, causal_interval=2)
+    cfg = InputSpec(causal_len=5, causal_interval=2)
     t = 6  # window frames -2, 0, 2, 4, 6: the first is before the scene start
     sample = build_sample(scene, t, cfg, 0.0, np.random.default_rng(0), per_position=True)
     assert sample["frame_target"].shape == (5, cfg.future_steps, 3) and sample["frame_ego_state0"].shape == (5, 9)
@@ -143,7 +115,7 @@ def test_the_frame_points_along_the_road_where_a_scene_ends_stopped_on_its_goal(
     base = straight_scene()
     scene = replace(base, ego_xy=ego_xy, ego_yaw=np.full(F, yaw),
                     goal=ego_xy[-1] + GOAL_LOOKAHEAD_M * np.array([np.cos(yaw), np.sin(yaw)]))
-    out = build_step(scene, F - 1, FeatureConfig())
+    out = build_step(scene, F - 1, InputSpec())
     assert float(out["heading"]) == pytest.approx(yaw, abs=1e-9)
     rebuilt = straight_scene(goal=(400.0, 30.0))
     np.testing.assert_allclose(rebuilt.goal, [400.0 + GOAL_LOOKAHEAD_M, 30.0])  # index_scene moves the goal on

@@ -15,7 +15,7 @@ from modules.lightning_module import lr_factor
 from modules.mixture_head import VariationalMixtureHead, anchor_trajectory
 from modules.physics import nms_sampling
 from pipelines.preprocess.shard_reader import in_logs
-from train import train
+from pipelines.training import train
 
 
 def test_constant_velocity_anchor_is_the_straight_line_at_the_current_speed():

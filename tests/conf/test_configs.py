@@ -100,7 +100,7 @@ def built_switches(module, datamodule) -> dict:
     """The Table 2 switches as the built objects hold them: the datamodule's ego mode and origin noise, the
     model's parts, the optimiser's weight decay and the loss weight of the auxiliary term."""
     model = module.model
-    return {"inputs.ego_mode": datamodule.feature_config.ego_mode, "inputs.perturb_std": datamodule.perturb_std,
+    return {"inputs.ego_mode": datamodule.input_spec.ego_mode, "inputs.perturb_std": datamodule.perturb_std,
             "encoder.ego_dropout": model.scene_encoder.ego_dropout,
             "causal.enabled": model.causal_network is not None, "mpc.enabled": model.mpc_enabled,
             "sector.enabled": model.sector.enabled, "nms.enabled": model.sampler.enabled,

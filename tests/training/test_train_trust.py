@@ -17,13 +17,16 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from train_helpers import run_train_py, train_config
 
-from datamodules.shard_dataset import SampleIndex
-from modules.lightning_module import PhysVarMixModule, load_checkpoint
-from pipelines.callbacks.metrics_csv import MetricsCSV
 from core.config import CONF_DIR, compose_config
 from core.errors import InputError
+from datamodules.shard_dataset import SampleIndex
+from modules.lightning_module import PhysVarMixModule
+from pipelines.callbacks.metrics_csv import MetricsCSV
 from pipelines.preprocess.shards import SCENE_TABLES
-from train import check_choices, resume_from, train
+from pipelines.registry import load_checkpoint
+from pipelines.resume import resume_from
+from pipelines.setting_checks import check_choices
+from pipelines.training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

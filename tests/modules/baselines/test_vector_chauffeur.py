@@ -15,9 +15,14 @@ import pytest
 import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
-from test_features import frame_of, straight_scene
+from scene_helpers import frame_of, straight_scene
 from train_helpers import TINY_BASELINES
 
+from core.config import compose_config
+from core.contract import InputSpec, input_spec
+from core.errors import InputError
+from core.perturbation import blend_past, offset_pose
+from core.scene import frames_per_future_step
 from modules.baselines.vector_chauffeur import (
     VectorChauffeur,
     VectorChauffeurModule,
@@ -26,15 +31,11 @@ from modules.baselines.vector_chauffeur import (
     onroad_loss,
     speed_loss,
 )
-from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.policies import VectorChauffeurPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from core.config import compose_config
-from core.errors import InputError
-from pipelines.features import FeatureConfig, _ego_kinematics, build_sample, ego_perturbation, feature_config
-from pipelines.perturbation import blend_past, offset_pose
-from core.scene import frames_per_future_step
+from pipelines.features import _ego_kinematics, build_sample, ego_perturbation
+from pipelines.registry import load_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -74,7 +75,7 @@ def test_vector_chauffeur_evaluates_closed_and_open_loop_by_its_checkpoint(vc_ch
 @pytest.mark.parametrize("t", [40, 6])
 def test_the_ego_vector_holds_the_past_poses_in_the_ego_frame(t):
     scene = arc_scene()
-    cfg = FeatureConfig(causal_len=1, frame="ego", ego_mode="history", ego_history=6)
+    cfg = InputSpec(causal_len=1, frame="ego", ego_mode="history", ego_history=6)
     ego = build_sample(scene, t, cfg, 0.0, np.random.default_rng(0))["ego"][-1].reshape(6, 5)
     origin, heading = scene.ego_xy[t], scene.ego_yaw[t]
     for k in range(6):  # newest first, 2 frames (0.2 s) apart
@@ -86,7 +87,7 @@ def test_the_ego_vector_holds_the_past_poses_in_the_ego_frame(t):
         want = [*frame_of(scene.ego_xy[f], origin, heading), math.cos(yaw), math.sin(yaw), 1.0]
         np.testing.assert_allclose(ego[k], want, atol=1e-5)
     with pytest.raises(InputError, match="ego_mode history needs model.inputs.ego_history >= 1"):
-        FeatureConfig(ego_mode="history")
+        InputSpec(ego_mode="history")
 
 
 def test_the_past_bends_smoothly_towards_the_perturbed_pose():
@@ -103,7 +104,7 @@ def test_the_past_bends_smoothly_towards_the_perturbed_pose():
         np.testing.assert_allclose(xy[f], want, atol=1e-9)
         assert yaw[f] == pytest.approx(scene.ego_yaw[f] + turn)
     # in a sample: the newest pose is the perturbed one (the frame's origin), the history leads up to it
-    cfg = FeatureConfig(causal_len=1, frame="ego", ego_mode="history", ego_history=6)
+    cfg = InputSpec(causal_len=1, frame="ego", ego_mode="history", ego_history=6)
     perturbation = ego_perturbation({"ego_perturb": {"prob": 1.0, "past_blend_s": 1.0}})
     for seed in range(5):
         replay = np.random.default_rng(seed)  # build_sample's draws: the origin noise (std 0 here), the offset
@@ -170,7 +171,7 @@ def test_the_closed_loop_feeds_the_simulated_egos_past(vc_checkpoints, shards):
     """The history the policy sees at each plan is the simulated ego's (the poses it drove), not the log's."""
     module = load_checkpoint(vc_checkpoints["lyft"])
     features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     scenes = load_scenes(shards / "lyft" / "train", 20, 13, 20, 12, 2)
     seen = {}
 
@@ -195,7 +196,7 @@ def test_size_sample_cpu_sizes_vector_chauffeur(tmp_path):
     cfg, datamodule = checks.sample_cpu_config("vector_chauffeur", tmp_path)
     assert cfg.model.inputs.causal_len == 1 and cfg.model.encoder.ego_dropout == 0.5
     assert datamodule.ego_perturbation.prob == 0.5 and datamodule.ego_perturbation.past_blend_s == 1.0
-    fc = datamodule.feature_config
+    fc = datamodule.input_spec
     assert (fc.frame, fc.ego_mode, fc.ego_history, cfg.model.inputs.ego_dim) == ("ego", "history", 6, 30)
 
 

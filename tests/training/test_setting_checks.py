@@ -14,11 +14,11 @@ from omegaconf import OmegaConf
 from preprocess_helpers import preprocess_config
 from train_helpers import ROOT, run_train_py
 
-from evaluate import check_arguments
 from core.config import compose_config
 from core.errors import InputError
+from pipelines.evaluation import check_arguments
 from pipelines.preprocess.driver import run
-from train import train
+from pipelines.training import train
 
 
 def assert_one_line(proc: subprocess.CompletedProcess, message: str) -> None:

@@ -1,5 +1,6 @@
 """The nuPlan drivable area (the devkit's union of road segments, intersections, generic drivable areas and
-car parks), read from the release's GeoPackage, and how far footprint corners lie outside it."""
+car parks), read from the release's GeoPackage, and how far footprint corners lie outside it: the
+``DrivableMap`` the closed loop's scoring (``pipelines.closed_loop.scoring``) takes for a nuPlan map."""
 
 from __future__ import annotations
 

@@ -16,10 +16,10 @@ import torch.nn.functional as F
 from hydra.utils import instantiate
 from train_helpers import TINY_BASELINES
 
-from modules.baselines.lanegcn import ActorNet, LaneConv, LaneConvBlock, LaneGCN, LaneGCNModule, LaneGraph
-from modules.batch import LANE_GRAPH_KEYS
 from core.config import compose_config
 from core.errors import InputError
+from modules.baselines.lanegcn import ActorNet, LaneConv, LaneConvBlock, LaneGCN, LaneGCNModule, LaneGraph
+from modules.batch import LANE_GRAPH_KEYS
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -250,5 +250,5 @@ def test_paper_size_has_table_1s_parameter_count(capsys):
 
 def test_sample_cpu_size(tmp_path):
     cfg, datamodule = checks.sample_cpu_config("lanegcn_perturb", tmp_path, width=32)
-    assert cfg.model.encoder.local_layers == 1 and datamodule.feature_config.lane_graph
+    assert cfg.model.encoder.local_layers == 1 and datamodule.input_spec.lane_graph
     assert cfg.model.transformer.d_model // cfg.model.transformer.num_heads == 16  # the paper's width per head

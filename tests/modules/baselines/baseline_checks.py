@@ -1,4 +1,4 @@
-"""What every Table 1 baseline's tests check (tests/test_bc_perturb.py, test_ccil.py, test_vector_chauffeur.py):
+"""What every Table 1 baseline's tests check (test_bc_perturb.py, test_ccil.py, test_vector_chauffeur.py beside it):
 its tiny model trained a few steps on both samples, the checkpoint naming its policy, closed-loop and open-loop
 evaluation through evaluate() dispatched by the checkpoint, the renders, and Table 1's parameter count."""
 
@@ -16,18 +16,20 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 from train_helpers import TINY_BASELINES
 
-from evaluate import evaluate
-from modules.lightning_module import load_checkpoint, read_checkpoint
+from core.config import compose_config
+from core.contract import input_spec
+from core.scene import frames_per_future_step
+from modules.lightning_module import read_checkpoint
 from modules.planning_module import PlanningModule
 from modules.summary import compose_model_config
 from modules.summary import main as summary
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from core.config import compose_config
-from pipelines.features import feature_config
-from core.scene import frames_per_future_step
+from pipelines.evaluation import evaluate
+from pipelines.registry import load_checkpoint
+from pipelines.setting_checks import check_choices
+from pipelines.training import train
 from pipelines.visualise.__main__ import main as visualise
-from train import check_choices, train
 
 DATASETS = ("lyft", "nuplan")
 SPLITS = {"lyft": "train", "nuplan": "mini"}  # two scenes at least (the small Lyft sample validates on one)
@@ -85,7 +87,7 @@ def simulator_step(ckpt: Path, shards: Path, t: int = 30) -> tuple[PlanningModul
     """(the checkpoint's module, the Lyft sample's first two scenes, the simulator's inputs of both at frame t)."""
     module = load_checkpoint(ckpt)
     features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)
     return module, scenes, Simulator(fc).inputs([s.arrays for s in scenes], [t, t])
 

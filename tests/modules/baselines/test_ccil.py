@@ -14,15 +14,15 @@ import torch
 from hydra.utils import instantiate
 from train_helpers import TINY_BASELINES
 
+from core.config import compose_config
+from core.contract import input_spec
+from core.scene import frames_per_future_step
 from modules.baselines.ccil import CCILModule, CCILOutput
 from modules.batch import random_batch
-from modules.lightning_module import load_checkpoint
 from pipelines.closed_loop.policies import CCILPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from core.config import compose_config
-from pipelines.features import feature_config
-from core.scene import frames_per_future_step
+from pipelines.registry import load_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -89,7 +89,7 @@ def test_the_closed_loop_plan_is_the_lqrs_trajectory_and_kinematics(ccil_checkpo
     a triple integrator ties to the poses: p_{t+1} - p_t = dt (v_t + v_{t+1}) / 2 - dt^2 / 12 (a_{t+1} - a_t)."""
     module = load_checkpoint(ccil_checkpoints["lyft"])
     features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)
     simulator = Simulator(fc)
     policy = CCILPolicy(module.model, 0.2)
@@ -112,7 +112,7 @@ def test_size_sample_cpu_sizes_ccil_and_its_data_is_physvarmixs(tmp_path):
     assert (cfg.model.inputs.causal_len, cfg.model.inputs.causal_interval, cfg.model.causal.num_layers) == (8, 4, 1)
     assert cfg.datamodule.train_aggregation == "per_position"
     assert datamodule.ego_perturbation is None and datamodule.perturb_std == 2.0
-    assert datamodule.feature_config.frame == "goal" and datamodule.feature_config.ego_mode == "goal"
+    assert datamodule.input_spec.frame == "goal" and datamodule.input_spec.ego_mode == "goal"
     physvarmix, paper = compose_config("train", []).model, compose_config("train", ["experiment=baseline/ccil"]).model
     for key in ("causal_len", "causal_interval", "ego_mode", "perturb_std", "num_agents", "num_lanes"):
         assert paper.inputs[key] == physvarmix.inputs[key], key  # PhysVarMix's data at paper size

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from evaluate import evaluate
-from modules.baselines.bc_perturb import BCPerturbModule
-from modules.lightning_module import PhysVarMixModule, load_checkpoint, read_checkpoint
-from pipelines.closed_loop.policies import BCPerturbPolicy
 from core.config import compose_config
 from core.errors import InputError
+from modules.baselines.bc_perturb import BCPerturbModule
+from modules.lightning_module import PhysVarMixModule, read_checkpoint
+from pipelines.closed_loop.policies import BCPerturbPolicy
+from pipelines.evaluation import evaluate
+from pipelines.registry import load_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -66,7 +67,7 @@ def test_size_sample_cpu_sizes_the_baseline_and_still_physvarmix(tmp_path):
     assert cfg.model.inputs.causal_len == 1 and "causal" not in cfg.model
     assert cfg.datamodule.train_aggregation == "mean"
     assert datamodule.ego_perturbation.prob == 0.5 and datamodule.ego_perturbation.yaw_std == pytest.approx(math.pi / 6)
-    assert datamodule.feature_config.frame == "ego" and datamodule.perturb_std == 0.0
+    assert datamodule.input_spec.frame == "ego" and datamodule.perturb_std == 0.0
     physvarmix = compose_config("train", ["size=sample_cpu"]).model
     assert (physvarmix.inputs.causal_len, physvarmix.inputs.causal_interval, physvarmix.causal.num_layers) == (8, 4, 1)
     assert physvarmix.transformer.d_model == 64 and "ego_perturb" not in physvarmix.inputs

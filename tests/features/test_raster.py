@@ -12,15 +12,16 @@ import shapely
 from shapely import affinity
 from shapely.geometry import LineString, Polygon, box
 
+from core.contract import InputSpec, RasterConfig, raster_config
+from core.errors import InputError
+from core.perturbation import EgoPerturbation
+from core.scene import LightState
 from datamodules.shard_dataset import ShardWindowDataset
 from pipelines.closed_loop.policies import ConstantVelocityPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
-from core.errors import InputError
-from pipelines.features import FeatureConfig, build_sample, build_step, index_scene, sample_frame
-from pipelines.perturbation import EgoPerturbation
-from pipelines.raster import RasterConfig, fill_polygons, raster_config, rasterise
-from core.scene import LightState
+from pipelines.features import build_sample, build_step, index_scene, sample_frame
+from pipelines.raster import fill_polygons, rasterise
 from pipelines.visualise.raster_figure import save_raster_figure
 
 F = 40  # frames
@@ -173,7 +174,7 @@ def test_the_raster_settings_are_checked():
 
 def test_the_raster_comes_with_the_samples_only_when_configured():
     scene, rng = hand_scene(), np.random.default_rng(0)
-    plain = FeatureConfig(frame="ego", causal_len=1, causal_interval=1)
+    plain = InputSpec(frame="ego", causal_len=1, causal_interval=1)
     assert "raster" not in build_sample(scene, 20, plain, 0.0, rng) and "raster" not in build_step(scene, 20, plain)
     with_raster = replace(plain, raster=CFG)
     sample = build_sample(scene, 20, with_raster, 0.0, rng)
@@ -189,7 +190,7 @@ def test_a_perturbed_sample_draws_the_perturbed_ego_at_the_image_centre_and_the_
     moving = replace(moving, ego_xy=EGO_XY + 8.0 * ts[:, None] * np.array([math.cos(EGO_YAW), math.sin(EGO_YAW)]))
     moving = replace(moving, ego_kinematics=np.column_stack([np.gradient(moving.ego_xy, ts, axis=0),
                                                              np.zeros((F, 2)), np.full(F, EGO_YAW), np.zeros((F, 2))]))
-    cfg = FeatureConfig(frame="ego", causal_len=1, causal_interval=1, future_steps=10, raster=CFG)
+    cfg = InputSpec(frame="ego", causal_len=1, causal_interval=1, future_steps=10, raster=CFG)
     always = EgoPerturbation(prob=1.0, lateral_std=1.0, longitudinal_std=0.5, yaw_std=0.3)
     logged = build_sample(moving, 10, cfg, 0.0, np.random.default_rng(1))["raster"]
     perturbed = build_sample(moving, 10, cfg, 0.0, np.random.default_rng(1), ego_perturbation=always)["raster"]
@@ -200,7 +201,7 @@ def test_a_perturbed_sample_draws_the_perturbed_ego_at_the_image_centre_and_the_
 
 @pytest.fixture(scope="module")
 def raster_features():
-    return FeatureConfig(frame="ego", causal_len=1, causal_interval=1, ego_mode="position", history_frames=12,
+    return InputSpec(frame="ego", causal_len=1, causal_interval=1, ego_mode="position", agent_history=12,
                          raster=RasterConfig(size_px=96, pixel_m=0.5, history_frames=3))
 
 

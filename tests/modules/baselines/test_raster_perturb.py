@@ -11,12 +11,12 @@ import torch
 from hydra.utils import instantiate
 from torch import nn
 
+from core.config import compose_config
+from core.errors import InputError
 from modules.baselines.raster_perturb import RasterPerturb, RasterPerturbModule
 from modules.resnet import ResNet
 from pipelines.closed_loop.policies import RasterPerturbPolicy
-from core.config import compose_config
-from core.errors import InputError
-from train import check_choices
+from pipelines.setting_checks import check_choices
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -95,7 +95,7 @@ def test_size_sample_cpu_sizes_the_resnet_and_the_raster_without_encoder_keys(tm
     module = instantiate(cfg.model, _convert_="all")
     assert module.policy == "raster_perturb" and module.model.backbone.out_features == 512
     datamodule = instantiate(cfg.datamodule, _convert_="all")
-    assert datamodule.feature_config.raster.size_px == 112 and datamodule.ego_perturbation.prob == 0.5
+    assert datamodule.input_spec.raster.size_px == 112 and datamodule.ego_perturbation.prob == 0.5
     # the vector models keep the encoder's CPU widths (conf/size_model/sample_cpu_vector_encoder.yaml)
     for model in ("physvarmix", "bc_perturb", "ccil", "vector_chauffeur"):
         vector = compose_config("train", [f"model={model}", "size=sample_cpu"]).model

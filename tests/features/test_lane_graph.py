@@ -12,12 +12,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from core.contract import InputSpec
+from core.scene import MapRecord
 from pipelines.datasets.lyft import map_pb
-from pipelines.features import FeatureConfig, build_sample, build_step, index_scene
+from pipelines.features import build_sample, build_step, index_scene
 from pipelines.lane_graph import ADJACENCY_KEYS, RELATIONS, attach_links
 from pipelines.preprocess.shard_reader import load_maps
 from pipelines.preprocess.shards import map_tables, write_parquet
-from core.scene import MapRecord
 
 # ------------------------------------------------------------------------ both samples against their sources
 
@@ -176,7 +177,7 @@ def slot_names(lanes: np.ndarray, mask: np.ndarray) -> list[str]:
 def test_three_lanes_give_the_expected_adjacency(tmp_path, max_lanes):
     record = attach_links(three_lanes(), {"A": ["C"], "B": ["ghost"]}, {"B": "A"}, {"A": "B"})
     scene = scene_of(record, tmp_path)
-    cfg = FeatureConfig(max_lanes=max_lanes, lane_points=P, causal_len=3, causal_interval=10, lane_graph=True)
+    cfg = InputSpec(num_lanes=max_lanes, lane_points=P, causal_len=3, causal_interval=10, lane_graph=True)
     for out in (build_step(scene, 5, cfg), build_sample(scene, 25, cfg, 0.0, np.random.default_rng(0))):
         slots = slot_names(out["lanes"][-1], out["lanes_mask"][-1])
         assert slots == (["B", "A", "C"] if max_lanes == 30 else ["B", "A"])  # nearest first
@@ -188,12 +189,12 @@ def test_three_lanes_give_the_expected_adjacency(tmp_path, max_lanes):
 def test_padded_frames_hold_no_links_and_the_switch_is_off_by_default(tmp_path):
     record = attach_links(three_lanes(), {"A": ["C"]}, {"B": "A"}, {"A": "B"})
     scene = scene_of(record, tmp_path)
-    cfg = FeatureConfig(lane_points=P, causal_len=3, causal_interval=10, lane_graph=True)
+    cfg = InputSpec(lane_points=P, causal_len=3, causal_interval=10, lane_graph=True)
     out = build_sample(scene, 5, cfg, 0.0, np.random.default_rng(0))  # frames -15 and -5 are padding
     assert out["frame_mask"].tolist() == [False, False, True]
     for key in ADJACENCY_KEYS:
         assert not out[key][:2].any() and out[key][2].sum() == 1
-    plain = build_sample(scene, 5, FeatureConfig(lane_points=P, causal_len=3, causal_interval=10), 0.0,
+    plain = build_sample(scene, 5, InputSpec(lane_points=P, causal_len=3, causal_interval=10), 0.0,
                          np.random.default_rng(0))
     assert not set(ADJACENCY_KEYS) & set(plain)
     assert set(plain) == set(out) - set(ADJACENCY_KEYS)

@@ -1,4 +1,4 @@
-"""BC-perturb's ego perturbation: the kinematic refit (pipelines/perturbation.py) against an independent numpy
+"""BC-perturb's ego perturbation: the kinematic refit (core/perturbation.py) against an independent numpy
 transcription of its unicycle, its return to the logged path, and the feature builder's perturbed samples (the
 frame is the perturbed pose, the target its refit; probability 0 changes nothing)."""
 
@@ -8,11 +8,12 @@ import math
 
 import numpy as np
 import pytest
-from test_features import frame_of, straight_scene
+from scene_helpers import frame_of, straight_scene
 
-from pipelines.features import FeatureConfig, build_sample, ego_perturbation
-from pipelines.perturbation import EgoPerturbation, LoggedPath, perturbed_future, refit_future
+from core.contract import InputSpec
+from core.perturbation import EgoPerturbation, LoggedPath, perturbed_future, refit_future
 from core.scene import SceneArrays
+from pipelines.features import build_sample, ego_perturbation
 
 P = EgoPerturbation(prob=1.0)
 STEP_S, STRIDE, STEPS = 0.2, 2, 15
@@ -103,7 +104,7 @@ class FixedOffset(EgoPerturbation):
 
 def test_a_perturbed_sample_is_in_the_perturbed_frame_with_the_refit_as_target():
     scene: SceneArrays = straight_scene(speed=8.0)
-    cfg = FeatureConfig(causal_len=1, frame="ego", ego_mode="position")
+    cfg = InputSpec(causal_len=1, frame="ego", ego_mode="position")
     t = 20
     out = build_sample(scene, t, cfg, 0.0, np.random.default_rng(0), ego_perturbation=FixedOffset(prob=1.0))
     logged = build_sample(scene, t, cfg, 0.0, np.random.default_rng(0))
@@ -127,7 +128,7 @@ def test_a_perturbed_sample_is_in_the_perturbed_frame_with_the_refit_as_target()
 
 def test_probability_zero_leaves_every_sample_unchanged():
     scene = straight_scene(speed=8.0)
-    cfg = FeatureConfig(causal_len=3, frame="ego")
+    cfg = InputSpec(causal_len=3, frame="ego")
     assert ego_perturbation({"ego_perturb": {"prob": 0.0}}) is None and ego_perturbation({}) is None
     for t in (0, 10, 25):
         base = build_sample(scene, t, cfg, 0.5, np.random.default_rng(t), per_position=True)
@@ -141,7 +142,7 @@ def test_probability_zero_leaves_every_sample_unchanged():
 
 def test_half_the_samples_are_perturbed_and_the_older_frames_keep_the_logged_ego():
     scene = straight_scene(speed=8.0)
-    cfg = FeatureConfig(causal_len=2, causal_interval=2, frame="ego")
+    cfg = InputSpec(causal_len=2, causal_interval=2, frame="ego")
     perturbation = ego_perturbation({"ego_perturb": {"prob": 0.5}})
     moved = 0
     for seed in range(200):

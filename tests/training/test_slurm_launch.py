@@ -14,9 +14,9 @@ import torch
 from omegaconf import OmegaConf
 from train_helpers import launch_overrides, two_rank_run
 
-from train import resume_from
+from pipelines.resume import resume_from
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "slurm" / "train_ddp_4gpu.sbatch"
 # srun on one node: SLURM_NTASKS copies of the command, each with its task's ranks (the job-wide variables come
 # from sbatch: the test sets them); each task's output is printed when all have ended, labelled "<task>: " as

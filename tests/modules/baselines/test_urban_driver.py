@@ -17,18 +17,20 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from train_helpers import TINY_BASELINES
 
+from core.config import compose_config
+from core.contract import input_spec
+from core.errors import InputError
+from core.geometry import from_frame
+from core.scene import frames_per_future_step
 from modules.baselines.unroll import compose, discounts, reexpress, unroll
 from modules.baselines.urban_driver import UrbanDriver, UrbanDriverModule
 from modules.batch import SCENE_KEYS, random_batch
-from core.geometry import from_frame
-from pipelines.closed_loop.policies import MODEL_POLICIES, UrbanDriverPolicy
+from pipelines.closed_loop.policies import UrbanDriverPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
-from core.config import compose_config
-from core.errors import InputError
-from pipelines.features import build_sample, feature_config
-from core.scene import frames_per_future_step
-from train import train
+from pipelines.features import build_sample
+from pipelines.registry import MODELS
+from pipelines.training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 quiet_log = pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")  # _step's logging, no Trainer
@@ -133,7 +135,7 @@ def test_the_unroll_drives_as_the_closed_loop_simulator(shards, dataset):
                   "num_lanes": len(arrays.lanes), "num_crosswalks": max(len(arrays.crosswalks), 1)}
         features = {**compose_config("train", []).features, "agent_radius_m": 1e5, "lane_radius_m": 1e5,
                     "crosswalk_radius_m": 1e5}
-        fc = feature_config(features, inputs, frames_per_future_step(features))
+        fc = input_spec(features, inputs, frames_per_future_step(features))
         rollout = Simulator(fc, SimulationConfig(replan_every=2)).run([scene], UrbanDriverPolicy(model, 0.2), 0)
         sample = build_sample(arrays, start + 2 * (steps - 1), fc, 0.0, np.random.default_rng(0), per_position=True)
         with torch.no_grad():
@@ -236,7 +238,7 @@ def test_urban_driver_trains_and_its_checkpoint_names_its_policy(ud_checkpoints,
     metrics = (ud_checkpoints[dataset].parent.parent / "metrics.csv").read_text().splitlines()
     header, last = metrics[0].split(","), metrics[-1].split(",")
     assert float(last[header.index("val/drift_m")]) > 0.0  # the validation unrolled the model off the log
-    assert MODEL_POLICIES["urban_driver"] is UrbanDriverPolicy
+    assert MODELS["urban_driver"].policy is UrbanDriverPolicy
 
 
 @pytest.mark.parametrize("dataset", checks.DATASETS)
@@ -262,6 +264,6 @@ def test_size_sample_cpu_sizes_the_baseline(tmp_path):
     cfg, datamodule = checks.sample_cpu_config("urban_driver", tmp_path)
     assert (cfg.model.inputs.causal_len, cfg.model.inputs.causal_interval) == (4, 2)
     assert datamodule.per_position and datamodule.ego_perturbation is None and datamodule.perturb_std == 0.0
-    assert datamodule.feature_config.frame == "ego" and datamodule.feature_config.ego_mode == "position"
+    assert datamodule.input_spec.frame == "ego" and datamodule.input_spec.ego_mode == "position"
     paper = compose_config("train", ["experiment=baseline/urban_driver", f"paths.shards_dir={tmp_path}"]).model
     assert paper.inputs.causal_len == 15 and paper.loss.discount == 0.8 and paper.loss.detach_unroll

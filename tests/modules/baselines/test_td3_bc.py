@@ -22,6 +22,10 @@ from torch.utils.data import DataLoader
 from torch.utils.data.dataloader import default_collate
 from train_helpers import TINY_BASELINES
 
+from core.config import compose_config
+from core.contract import input_spec
+from core.errors import InputError
+from core.scene import frames_per_future_step
 from modules.baselines.td3_bc import (
     StateNormaliser,
     TD3BCModule,
@@ -43,10 +47,7 @@ from modules.baselines.td3_reward import (
 from modules.batch import SCENE_KEYS, random_batch
 from modules.lightning_module import read_checkpoint
 from pipelines.closed_loop.scenes import load_scenes
-from core.config import compose_config
-from core.errors import InputError
-from pipelines.features import build_sample, feature_config
-from core.scene import frames_per_future_step
+from pipelines.features import build_sample
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -289,7 +290,7 @@ def test_the_transitions_of_a_sample_are_the_logs_steps(shards):
     one step on (the origin of its own frame), the logged step is rewarded its distance, no collision."""
     module = tiny_module()
     features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     assert fc.causal_interval == fc.future_stride == 2
     scene = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 1)[0].arrays
     t = 40
@@ -393,7 +394,7 @@ def test_size_sample_cpu_sizes_the_baseline(tmp_path):
     cfg, datamodule = checks.sample_cpu_config("td3_bc", tmp_path)
     assert cfg.model.critic.hidden_dim == 128 and cfg.model.optim.lr == 1.0e-3
     assert datamodule.per_position and datamodule.ego_perturbation is None and datamodule.perturb_std == 0.0
-    assert datamodule.feature_config.frame == "ego" and datamodule.feature_config.ego_mode == "full"
+    assert datamodule.input_spec.frame == "ego" and datamodule.input_spec.ego_mode == "full"
     assert cfg.trainer.gradient_clip_val is None
 
 
@@ -416,7 +417,7 @@ def sample_batch(shards, frames=(40, 60, 80, 100, 120, 140, 160, 180)) -> tuple[
     """Real two-frame windows of a Lyft training scene (their newest frames ``frames``), collated."""
     module = tiny_module()
     features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     scene = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 1)[0].arrays
     frames = [t for t in frames if t + 2 * 15 < scene.num_frames]
     batch = default_collate([build_sample(scene, t, fc, 0.0, np.random.default_rng(0), per_position=True)
@@ -475,7 +476,7 @@ def test_a_perturbed_state_is_its_scene_seen_from_the_moved_ego(shards):
     batch, scene, frames = sample_batch(shards, frames=(60,))
     module = tiny_module()
     features = compose_config("train", []).features
-    fc = feature_config(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
+    fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     tcfg = TransitionConfig.from_config({"perturbed_fraction": 1.0})
     tr = transitions(batch, module.reward, tcfg, torch.Generator().manual_seed(0))
     assert int(tr.kind[0]) == PERTURBED

@@ -15,9 +15,9 @@ import wandb
 from train_helpers import launch_overrides, train_config, two_rank_run
 
 from core.errors import InputError
-from train import train
+from pipelines.training import train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -155,9 +155,9 @@ def test_nan_batches_in_a_row_stop_the_run_with_a_clear_message(shards, tmp_path
 def test_samples_split_exactly_over_ranks_and_workers(shards, monkeypatch):
     """Every rank x worker slice is disjoint, equal-sized per rank, and together they cover the epoch."""
     import datamodules.shard_dataset as sd
-    from pipelines.features import FeatureConfig
+    from core.contract import InputSpec
 
-    dataset = sd.ShardWindowDataset(str(shards / "lyft" / "train"), FeatureConfig(), 2.0, 20, 13, shuffle=True,
+    dataset = sd.ShardWindowDataset(str(shards / "lyft" / "train"), InputSpec(), 2.0, 20, 13, shuffle=True,
                                     seed=0, sample_stride=7)
     dataset.set_epoch(3)
     everything = dataset.epoch_samples()

@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from pipelines.cpu_runtime import use_threads
 from core.errors import InputError
+from pipelines.cpu_runtime import use_threads
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # Faults of paging in a 64 MB block the second time it is allocated (after a free), printed by a fresh process.
 REFAULTS = """
