@@ -72,7 +72,7 @@ class UrbanDriverModule(BCPerturbModule):
     def on_fit_start(self) -> None:
         """The unroll composes frame u's plan step with the logged pose of frame u + 1: the window's frames must be
         one plan step apart (``causal_interval`` = the shards' frames per future step)."""
-        features = getattr(self.trainer.datamodule, "feature_config", None)
+        features = getattr(self.trainer.datamodule, "input_spec", None)
         if features is not None and features.causal_interval != features.future_stride:
             raise InputError(f"{self.model.title} steps one plan step per window frame: model.inputs.causal_interval "
                              f"must be {features.future_stride} (frames per future step), got "

@@ -10,7 +10,9 @@ change and compare the two files. What it digests, each by sha256:
   ``report.json`` without its timings, ``per_scene.csv``, ``per_scene_references.csv``, the rollouts;
 - a short ring-road run's results.
 
-Timings and run-folder paths are left out; everything else must match byte for byte.
+Left out: timings (and ``simulator_share``, a ratio of two), and the conversion records' ``fingerprint`` (a
+source's sizes and modification times, which a regenerated sample changes); everything else must match byte for
+byte. ``--digest-only`` digests the outputs already there.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from pathlib import Path
 import torch
 
 WORK = Path("outputs/fingerprint")
-TIMING_WORDS = ("per_s", "seconds", "_s_", "wall", "time", "elapsed")
+TIMING_WORDS = ("per_s", "seconds", "_s_", "wall", "time", "elapsed", "simulator_share")
+CKPT = WORK / "train" / "checkpoints" / "last.ckpt"
 QUIET = ["render.figures=0", "render.animations=0", "wandb.enabled=false"]
 
 
@@ -39,6 +42,29 @@ def tree_digests(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+def without_key(value, key: str):
+    """``value`` (parsed JSON) without ``key`` at any depth."""
+    if isinstance(value, dict):
+        return {k: without_key(v, key) for k, v in value.items() if k != key}
+    if isinstance(value, list):
+        return [without_key(v, key) for v in value]
+    return value
+
+
+def json_digest(value) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()
+
+
+def shard_digests(root: Path) -> dict[str, str]:
+    """``tree_digests`` of the shards, the conversion records (``_units/``, ``_sources.json``) without the
+    sources' fingerprints."""
+    out = tree_digests(root)
+    for name in out:
+        if "_units/" in name or name.endswith("_sources.json"):
+            out[name] = json_digest(without_key(json.loads((root / name).read_text()), "fingerprint"))
+    return out
+
+
 def without_timings(value):
     """``value`` (parsed JSON) without the keys that name a duration or a rate, at any depth."""
     if isinstance(value, dict):
@@ -49,8 +75,7 @@ def without_timings(value):
 
 
 def evaluation_digests(run: Path) -> dict[str, str]:
-    report = json.dumps(without_timings(json.loads((run / "report.json").read_text())), sort_keys=True)
-    out = {"report.json (no timings)": hashlib.sha256(report.encode()).hexdigest()}
+    out = {"report.json (no timings)": json_digest(without_timings(json.loads((run / "report.json").read_text())))}
     for name in ("per_scene.csv", "per_scene_references.csv"):
         out[name] = sha256(run / name)
     out.update({f"rollouts/{k}": v for k, v in tree_digests(run / "rollouts").items()})
@@ -67,29 +92,31 @@ def run(*args: str) -> None:
     subprocess.run([sys.executable, *args], check=True)
 
 
-def fingerprint() -> dict[str, dict[str, str]]:
+def run_all() -> None:
+    """Everything the digests cover, made again from nothing: sample, shards, a 3-step run, two evaluations and
+    a short ring-road run."""
     shutil.rmtree(WORK, ignore_errors=True)
     for folder in ("data/sample", "data/shards"):
         shutil.rmtree(folder, ignore_errors=True)
     run("-m", "pipelines.sample", "--quiet")
     run("-m", "pipelines.preprocess", "progress=false")
-    train = WORK / "train"
     run("train.py", "experiment=sample_cpu", "dataset=lyft", "trainer.max_steps=3", "logger=csv",
-        f"hydra.run.dir={train}")
-    ckpt = train / "checkpoints" / "last.ckpt"
-    lyft, nuplan, ring = WORK / "eval_lyft", WORK / "eval_nuplan", WORK / "ring_road"
-    run("evaluate.py", f"ckpt={ckpt}", "dataset=lyft", "num_scenes=3", *QUIET, f"hydra.run.dir={lyft}")
+        f"hydra.run.dir={WORK / 'train'}")
+    run("evaluate.py", f"ckpt={CKPT}", "dataset=lyft", "num_scenes=3", *QUIET, f"hydra.run.dir={WORK / 'eval_lyft'}")
     run("evaluate.py", "policy=constant_velocity", "dataset=nuplan", "num_scenes=3", *QUIET,
-        f"hydra.run.dir={nuplan}")
-    run("-m", "pipelines.ring_road", "trainer.max_steps=20", "evaluation.repetitions=3", f"hydra.run.dir={ring}")
-    ring_results = {k: v for k, v in tree_digests(ring).items() if k.endswith((".json", ".csv"))
-                    and not k.startswith(".hydra")}
-    ring_results = {k: hashlib.sha256(json.dumps(without_timings(json.loads((ring / k).read_text())),
-                                                 sort_keys=True).encode()).hexdigest() if k.endswith(".json") else v
-                    for k, v in ring_results.items()}
-    return {"sample": tree_digests(Path("data/sample")), "shards": tree_digests(Path("data/shards")),
-            "checkpoint": checkpoint_digests(ckpt), "evaluate_lyft": evaluation_digests(lyft),
-            "evaluate_nuplan": evaluation_digests(nuplan), "ring_road": ring_results}
+        f"hydra.run.dir={WORK / 'eval_nuplan'}")
+    run("-m", "pipelines.ring_road", "trainer.max_steps=20", "evaluation.repetitions=3",
+        f"hydra.run.dir={WORK / 'ring_road'}")
+
+
+def digests() -> dict[str, dict[str, str]]:
+    ring = WORK / "ring_road"
+    ring_results = {str(p.relative_to(ring)): json_digest(without_timings(json.loads(p.read_text())))
+                    for p in sorted(ring.glob("*.json"))}
+    ring_results.update({str(p.relative_to(ring)): sha256(p) for p in sorted(ring.glob("*.parquet"))})
+    return {"sample": tree_digests(Path("data/sample")), "shards": shard_digests(Path("data/shards")),
+            "checkpoint": checkpoint_digests(CKPT), "evaluate_lyft": evaluation_digests(WORK / "eval_lyft"),
+            "evaluate_nuplan": evaluation_digests(WORK / "eval_nuplan"), "ring_road": ring_results}
 
 
 def compare(a: dict, b: dict) -> list[str]:
@@ -110,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("out", nargs="?", type=Path, help="where to write the digests (JSON)")
     parser.add_argument("--compare", nargs=2, type=Path, metavar=("A", "B"), help="compare two digest files")
+    parser.add_argument("--digest-only", action="store_true", help="digest the outputs already there")
     args = parser.parse_args(argv)
     if args.compare:
         differences = compare(*(json.loads(p.read_text()) for p in args.compare))
@@ -117,10 +145,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1 if differences else 0
     if args.out is None:
         parser.error("give OUT.json or --compare A B")
-    digests = fingerprint()
+    if not args.digest_only:
+        run_all()
+    found = digests()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(digests, indent=1, sort_keys=True))
-    print(f"{sum(len(v) for v in digests.values())} digests -> {args.out}")
+    args.out.write_text(json.dumps(found, indent=1, sort_keys=True))
+    print(f"{sum(len(v) for v in found.values())} digests -> {args.out}")
     return 0
 
 

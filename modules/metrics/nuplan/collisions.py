@@ -2,7 +2,7 @@
 
 Sources (motional/nuplan-devkit): ``EgoAtFaultCollisionStatistics``, ``find_new_collisions``,
 ``_get_collision_type`` and ``classify_at_fault_collisions`` in
-nuplan/planning/metrics/evaluation_metrics/common/no_ego_at_fault_collisions.py; ``CollisionType``,
+nuplan/planning/metrics/evaluation_metrics/common/no_ego_at_fault_collisions.py; ``NuplanCollisionType``,
 ``ego_delta_v_collision`` and the track groups in nuplan/planning/metrics/utils/collision_utils.py;
 ``is_track_stopped`` / ``is_agent_behind`` in nuplan/planning/simulation/observation/idm/utils.py; thresholds from
 nuplan/planning/script/config/common/simulation_metric/high_level/no_ego_at_fault_collisions_statistics.yaml.
@@ -18,8 +18,8 @@ import shapely
 
 from modules.metrics.nuplan.routes import in_common_or_connected
 from modules.metrics.nuplan.trace import (
-    Category,
     EgoTrace,
+    MetricCategory,
     NuplanMap,
     ObjectTrace,
     box_polygons,
@@ -34,8 +34,8 @@ MAX_VIOLATIONS = {"vru": 0, "vehicle": 0, "object": 1}
 MASS_KG = 2000.0  # ego_delta_v_collision's default ego and agent mass
 
 
-class CollisionType(IntEnum):
-    """The devkit's ``CollisionType`` (collision_utils.py), same values."""
+class NuplanCollisionType(IntEnum):
+    """The devkit's ``CollisionType`` (collision_utils.py), same values; named apart from l5kit's."""
 
     STOPPED_EGO = 0
     STOPPED_TRACK = 1
@@ -51,8 +51,8 @@ class Collision:
     frame: int
     track: int  # index into ObjectTrace
     track_id: str
-    category: Category
-    kind: CollisionType
+    category: MetricCategory
+    kind: NuplanCollisionType
     delta_v: float  # ego_delta_v_collision [m/s]
     at_fault: bool
 
@@ -90,29 +90,31 @@ def first_collisions(ego: EgoTrace, objects: ObjectTrace) -> np.ndarray:
     return first
 
 
-def collision_type(ego: EgoTrace, objects: ObjectTrace, frame: int, track: int) -> CollisionType:
+def collision_type(ego: EgoTrace, objects: ObjectTrace, frame: int, track: int) -> NuplanCollisionType:
     """``_get_collision_type``: stopped ego (speed <= 0.05 m/s), else stopped track (a static object, or an agent at
     <= 0.05 m/s), else rear (the track's centre more than 150 degrees off the ego's heading, seen from the rear
     axle), else front (the footprint's front edge FL-FR touches the track's box), else lateral."""
     if ego.speed[frame] <= STOPPED_SPEED_MPS:
-        return CollisionType.STOPPED_EGO
-    if objects.category[track] is Category.STATIC or np.hypot(*objects.velocities[frame, track]) <= STOPPED_SPEED_MPS:
-        return CollisionType.STOPPED_TRACK
+        return NuplanCollisionType.STOPPED_EGO
+    static = objects.category[track] is MetricCategory.STATIC
+    if static or np.hypot(*objects.velocities[frame, track]) <= STOPPED_SPEED_MPS:
+        return NuplanCollisionType.STOPPED_TRACK
     box = objects.boxes[frame, track]
     if bool(is_behind(ego.rear_axle[frame], box[:2])):
-        return CollisionType.ACTIVE_REAR
+        return NuplanCollisionType.ACTIVE_REAR
     corners = ego.corners[frame]
     front = shapely.linestrings(corners[[0, 3]])
     if bool(shapely.intersects(front, box_polygons(box))):
-        return CollisionType.ACTIVE_FRONT
-    return CollisionType.ACTIVE_LATERAL
+        return NuplanCollisionType.ACTIVE_FRONT
+    return NuplanCollisionType.ACTIVE_LATERAL
 
 
 def delta_v(ego: EgoTrace, objects: ObjectTrace, frame: int, track: int) -> float:
     """``ego_delta_v_collision``: mass ratio 2000 / (2000 + 2000) times the law-of-cosines speed difference between
     the ego (rear-axle speed and heading) and the track (speed magnitude, 0 for static; box heading)."""
     v_ego = ego.speed[frame]
-    v_obj = 0.0 if objects.category[track] is Category.STATIC else float(np.hypot(*objects.velocities[frame, track]))
+    static = objects.category[track] is MetricCategory.STATIC
+    v_obj = 0.0 if static else float(np.hypot(*objects.velocities[frame, track]))
     cos_term = 2 * v_ego * v_obj * np.cos(ego.rear_axle[frame, 2] - objects.boxes[frame, track, 2])
     return float(MASS_KG / (MASS_KG + MASS_KG) * np.sqrt(max(v_ego**2 + v_obj**2 - cos_term, 0.0)))
 
@@ -145,15 +147,15 @@ def at_fault_collisions(ego: EgoTrace, objects: ObjectTrace, map_api: NuplanMap,
     for track in np.flatnonzero(first >= 0):
         frame = int(first[track])
         kind = collision_type(ego, objects, frame, int(track))
-        at_fault = kind in (CollisionType.ACTIVE_FRONT, CollisionType.STOPPED_TRACK) or (
-            kind is CollisionType.ACTIVE_LATERAL and not in_one_lane[frame])
+        at_fault = kind in (NuplanCollisionType.ACTIVE_FRONT, NuplanCollisionType.STOPPED_TRACK) or (
+            kind is NuplanCollisionType.ACTIVE_LATERAL and not in_one_lane[frame])
         collisions.append(Collision(frame, int(track), str(objects.track_ids[track]), objects.category[track], kind,
                                     delta_v(ego, objects, frame, int(track)), bool(at_fault)))
     collisions.sort(key=lambda c: (c.frame, c.track))
     fault = [c for c in collisions if c.at_fault]
-    vru = sum(c.category in (Category.PEDESTRIAN, Category.BICYCLE) for c in fault)
-    vehicle = sum(c.category is Category.VEHICLE for c in fault)
-    static = sum(c.category is Category.STATIC for c in fault)
+    vru = sum(c.category in (MetricCategory.PEDESTRIAN, MetricCategory.BICYCLE) for c in fault)
+    vehicle = sum(c.category is MetricCategory.VEHICLE for c in fault)
+    static = sum(c.category is MetricCategory.STATIC for c in fault)
     if not fault:
         score = 1.0
     else:

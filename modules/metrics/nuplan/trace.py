@@ -24,7 +24,7 @@ from modules.metrics.boxes import box_corners_np
 FRAME_PERIOD_S = 0.1  # nuPlan's 10 Hz simulation step (the devkit's 0.1 s interval)
 
 
-class Category(StrEnum):
+class MetricCategory(StrEnum):
     """What an object is, as the metrics group it (nuplan/planning/metrics/utils/collision_utils.py: ``VRU_types`` =
     pedestrian, bicycle; ``object_types`` = traffic cone, barrier, czone sign, generic object; else vehicle)."""
 
@@ -38,15 +38,15 @@ class Category(StrEnum):
 STATIC_NAMES = ("barrier", "traffic_cone", "generic_object", "czone_sign", "static")
 
 
-def as_category(value: str | Category) -> Category:
-    """A ``Category`` from an enum member or a devkit type name (``'traffic_cone'`` -> STATIC)."""
-    if isinstance(value, Category):
+def as_category(value: str | MetricCategory) -> MetricCategory:
+    """A ``MetricCategory`` from an enum member or a devkit type name (``'traffic_cone'`` -> STATIC)."""
+    if isinstance(value, MetricCategory):
         return value
     name = str(value).lower()
     if name in STATIC_NAMES:
-        return Category.STATIC
+        return MetricCategory.STATIC
     try:
-        return Category(name)
+        return MetricCategory(name)
     except ValueError:
         raise ValueError(f"unknown object category {value!r}: expected vehicle, pedestrian, bicycle or one of "
                          f"{', '.join(STATIC_NAMES)}") from None
@@ -212,14 +212,14 @@ class EgoTrace:
 class ObjectTrace:
     """The other objects of a scenario per frame: boxes [T, A, 5] (centre x, y, yaw, length, width), velocities
     [T, A, 2] (world frame; a static object's are ignored: the devkit gives ``StaticObject`` no velocity), valid
-    [T, A], track ids [A] and a category [A] (``Category`` or a devkit type name)."""
+    [T, A], track ids [A] and a category [A] (``MetricCategory`` or a devkit type name)."""
 
     boxes: np.ndarray
     velocities: np.ndarray
     valid: np.ndarray
     track_ids: Sequence[str]
-    categories: Sequence[str | Category]
-    category: tuple[Category, ...] = field(init=False)
+    categories: Sequence[str | MetricCategory]
+    category: tuple[MetricCategory, ...] = field(init=False)
 
     def __post_init__(self) -> None:
         boxes = np.asarray(self.boxes, dtype=np.float64)
@@ -255,7 +255,7 @@ class ObjectTrace:
     @property
     def is_static(self) -> np.ndarray:
         """[A] True for static objects (not an ``Agent`` in the devkit)."""
-        return np.array([c is Category.STATIC for c in self.category], dtype=bool)
+        return np.array([c is MetricCategory.STATIC for c in self.category], dtype=bool)
 
     @property
     def speed(self) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 from nuplan_scenes import DT, ego_trace, lane, moving_box, objects, two_lane_map
 from shapely.geometry import Point, box
 
-from modules.metrics.nuplan.collisions import CollisionType, at_fault_collisions
+from modules.metrics.nuplan.collisions import NuplanCollisionType, at_fault_collisions
 from modules.metrics.nuplan.routes import common_or_connected, corners_route, in_common_or_connected
 from modules.metrics.nuplan.trace import EgoTrace, ObjectTrace, ShapelyMap, box_polygons
 
@@ -31,7 +31,7 @@ def test_rear_collision_while_stopped_is_not_at_fault():
     assert any(_overlaps(ego, car, t) for t in range(T))
     res = at_fault_collisions(ego, objects([{"boxes": car, "velocity": (5.0, 0.0), "category": "vehicle",
                                              "id": "car"}]), two_lane_map())
-    assert [c.kind for c in res.collisions] == [CollisionType.STOPPED_EGO]
+    assert [c.kind for c in res.collisions] == [NuplanCollisionType.STOPPED_EGO]
     assert not res.collisions[0].at_fault and res.score == 1.0
 
 
@@ -42,7 +42,7 @@ def test_rear_collision_while_moving_is_not_at_fault():
     car = moving_box(-6.0, 0.0, 6.0, 0.0, T)
     res = at_fault_collisions(ego, objects([{"boxes": car, "velocity": (6.0, 0.0), "category": "vehicle",
                                              "id": "car"}]), two_lane_map())
-    assert [c.kind for c in res.collisions] == [CollisionType.ACTIVE_REAR] and res.score == 1.0
+    assert [c.kind for c in res.collisions] == [NuplanCollisionType.ACTIVE_REAR] and res.score == 1.0
 
 
 def test_front_collision_while_moving_is_at_fault():
@@ -55,7 +55,7 @@ def test_front_collision_while_moving_is_at_fault():
     assert first == 14
     res = at_fault_collisions(ego, objects([{"boxes": car, "velocity": (2.0, 0.0), "category": "vehicle",
                                              "id": "car"}]), two_lane_map())
-    assert [(c.frame, c.kind, c.at_fault) for c in res.collisions] == [(14, CollisionType.ACTIVE_FRONT, True)]
+    assert [(c.frame, c.kind, c.at_fault) for c in res.collisions] == [(14, NuplanCollisionType.ACTIVE_FRONT, True)]
     assert res.score == 0.0 and res.at_fault_vehicle == 1
     # delta_v: 0.5 * sqrt(5^2 + 2^2 - 2 * 5 * 2 * cos 0) = 0.5 * 3
     assert res.collisions[0].delta_v == pytest.approx(1.5)
@@ -67,7 +67,7 @@ def test_pedestrian_hit_is_zero():
     ego = ego_trace(0.5 * np.arange(T))
     ped = np.tile([6.0, 0.0, 0.0, 0.5, 0.5], (T, 1))
     res = at_fault_collisions(ego, objects([{"boxes": ped, "category": "pedestrian", "id": "p"}]), two_lane_map())
-    assert res.collisions[0].kind is CollisionType.STOPPED_TRACK and res.at_fault_vru == 1 and res.score == 0.0
+    assert res.collisions[0].kind is NuplanCollisionType.STOPPED_TRACK and res.at_fault_vru == 1 and res.score == 0.0
 
 
 def test_static_objects_half_then_zero():
@@ -113,7 +113,7 @@ def test_lateral_collision_across_two_lanes_is_at_fault():
     assert [m.lanes["A"].polygon.contains(Point(*c)) for c in corners] == [False, False, True, True]
     assert [m.lanes["B"].polygon.contains(Point(*c)) for c in corners] == [True, True, False, False]
     res = at_fault_collisions(ego, objs, m)
-    assert [(c.kind, c.at_fault) for c in res.collisions] == [(CollisionType.ACTIVE_LATERAL, True)]
+    assert [(c.kind, c.at_fault) for c in res.collisions] == [(NuplanCollisionType.ACTIVE_LATERAL, True)]
     assert res.score == 0.0
 
 
@@ -123,7 +123,7 @@ def test_lateral_collision_inside_one_lane_is_not_at_fault():
     ego, car, objs = _lateral(0.0, 3.5)
     assert any(_overlaps(ego, car, t) for t in range(T))
     res = at_fault_collisions(ego, objs, two_lane_map())
-    assert [(c.kind, c.at_fault) for c in res.collisions] == [(CollisionType.ACTIVE_LATERAL, False)]
+    assert [(c.kind, c.at_fault) for c in res.collisions] == [(NuplanCollisionType.ACTIVE_LATERAL, False)]
     assert res.score == 1.0
 
 
@@ -132,7 +132,7 @@ def test_lateral_collision_off_the_lanes_is_at_fault():
     # extract_common_or_connecting_route_objs gives None, the frame is not in one lane, the lateral hit is at fault.
     ego, car, objs = _lateral(-2.5, 1.0)
     res = at_fault_collisions(ego, objs, two_lane_map())
-    assert [(c.kind, c.at_fault) for c in res.collisions] == [(CollisionType.ACTIVE_LATERAL, True)]
+    assert [(c.kind, c.at_fault) for c in res.collisions] == [(NuplanCollisionType.ACTIVE_LATERAL, True)]
 
 
 def test_corners_in_connected_lanes_count_as_one_lane():

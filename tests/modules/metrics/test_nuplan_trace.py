@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from nuplan_scenes import lane
 
-from modules.metrics.nuplan.trace import Category, EgoTrace, ShapelyMap, as_category
+from modules.metrics.nuplan.trace import EgoTrace, MetricCategory, ShapelyMap, as_category
 
 
 def _ego(**kw):
@@ -49,7 +49,7 @@ def test_centre_and_rear_axle():
 
 
 def test_categories():
-    assert as_category("czone_sign") is Category.STATIC and as_category("bicycle") is Category.BICYCLE
+    assert as_category("czone_sign") is MetricCategory.STATIC and as_category("bicycle") is MetricCategory.BICYCLE
 
 
 def test_map_route_objects_prefer_a_lane():
