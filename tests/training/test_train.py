@@ -198,8 +198,9 @@ def test_two_nodes_simulated_with_torchrun(shards, tmp_path):
     nodes = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node_rank", str(r),
                                "--nproc_per_node", "1", "--master_addr", "127.0.0.1", "--master_port", "29617",
                                str(ROOT / "train.py"), *overrides], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True) for r in (0, 1)]
-    outputs = [node.communicate(timeout=600)[0] for node in nodes]
-    assert [node.returncode for node in nodes] == [0, 0], outputs[0][-2000:] + outputs[1][-2000:]
+                              stderr=subprocess.PIPE, text=True) for r in (0, 1)]
+    outputs = [node.communicate(timeout=600) for node in nodes]  # (stdout, stderr): torchrun logs to stderr
+    assert [node.returncode for node in nodes] == [0, 0], outputs[0][1][-2000:] + outputs[1][1][-2000:]
     assert two_rank_run(tmp_path)[0]["global_step"] == 3
-    assert all(out.strip().splitlines()[-1] == str(tmp_path) for out in outputs)  # both print the one run folder
+    last_lines = [out.strip().splitlines()[-1:] for out, _ in outputs]
+    assert last_lines == [[str(tmp_path)]] * 2  # both print the one run folder, last
