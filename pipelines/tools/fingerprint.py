@@ -23,6 +23,7 @@ import json
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -42,13 +43,18 @@ def tree_digests(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def without_key(value, key: str):
-    """``value`` (parsed JSON) without ``key`` at any depth."""
+def without_keys(value, drop: Callable[[str], bool]):
+    """``value`` (parsed JSON) without the keys ``drop`` is true of, at any depth."""
     if isinstance(value, dict):
-        return {k: without_key(v, key) for k, v in value.items() if k != key}
+        return {k: without_keys(v, drop) for k, v in value.items() if not drop(k)}
     if isinstance(value, list):
-        return [without_key(v, key) for v in value]
+        return [without_keys(v, drop) for v in value]
     return value
+
+
+def is_timing(key: str) -> bool:
+    """A key that names a duration or a rate (or ``simulator_share``, a ratio of two)."""
+    return any(w in key for w in TIMING_WORDS)
 
 
 def json_digest(value) -> str:
@@ -61,21 +67,13 @@ def shard_digests(root: Path) -> dict[str, str]:
     out = tree_digests(root)
     for name in out:
         if "_units/" in name or name.endswith("_sources.json"):
-            out[name] = json_digest(without_key(json.loads((root / name).read_text()), "fingerprint"))
+            out[name] = json_digest(without_keys(json.loads((root / name).read_text()), "fingerprint".__eq__))
     return out
 
 
-def without_timings(value):
-    """``value`` (parsed JSON) without the keys that name a duration or a rate, at any depth."""
-    if isinstance(value, dict):
-        return {k: without_timings(v) for k, v in value.items() if not any(w in k for w in TIMING_WORDS)}
-    if isinstance(value, list):
-        return [without_timings(v) for v in value]
-    return value
-
-
 def evaluation_digests(run: Path) -> dict[str, str]:
-    out = {"report.json (no timings)": json_digest(without_timings(json.loads((run / "report.json").read_text())))}
+    report = without_keys(json.loads((run / "report.json").read_text()), is_timing)
+    out = {"report.json (no timings)": json_digest(report)}
     for name in ("per_scene.csv", "per_scene_references.csv"):
         out[name] = sha256(run / name)
     out.update({f"rollouts/{k}": v for k, v in tree_digests(run / "rollouts").items()})
@@ -111,7 +109,7 @@ def run_all() -> None:
 
 def digests() -> dict[str, dict[str, str]]:
     ring = WORK / "ring_road"
-    ring_results = {str(p.relative_to(ring)): json_digest(without_timings(json.loads(p.read_text())))
+    ring_results = {str(p.relative_to(ring)): json_digest(without_keys(json.loads(p.read_text()), is_timing))
                     for p in sorted(ring.glob("*.json"))}
     ring_results.update({str(p.relative_to(ring)): sha256(p) for p in sorted(ring.glob("*.parquet"))})
     return {"sample": tree_digests(Path("data/sample")), "shards": shard_digests(Path("data/shards")),

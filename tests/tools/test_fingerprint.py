@@ -6,13 +6,13 @@ from __future__ import annotations
 import hashlib
 import json
 
-from pipelines.tools.fingerprint import compare, shard_digests, without_timings
+from pipelines.tools.fingerprint import compare, is_timing, shard_digests, without_keys
 
 
 def test_timings_are_left_out_at_any_depth_and_nothing_else():
     report = {"cls_nr": 0.9, "scene_steps_per_s": 12.0, "simulator_share": 0.6,
               "references": {"log_replay": {"cls_nr": 1.0, "wall_s_total": 3.0}}, "rows": [{"time_s": 1, "id": 2}]}
-    assert without_timings(report) == {"cls_nr": 0.9, "references": {"log_replay": {"cls_nr": 1.0}},
+    assert without_keys(report, is_timing) == {"cls_nr": 0.9, "references": {"log_replay": {"cls_nr": 1.0}},
                                        "rows": [{"id": 2}]}
 
 
