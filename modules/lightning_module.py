@@ -17,7 +17,7 @@ from core.errors import InputError
 from modules.batch import PhysVarMixBatch, select_targets
 from modules.losses import PhysVarMixLoss
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
-from modules.planning_module import SCHEDULES, PlanningModule, check_optim, lr_factor
+from modules.planning_module import CAUSAL_WINDOW, SCHEDULES, PlanningModule, check_optim, lr_factor
 
 __all__ = ["SCHEDULES", "PhysVarMixModule", "check_optim", "lr_factor", "read_checkpoint"]
 
@@ -28,6 +28,7 @@ class PhysVarMixModule(PlanningModule):
     non-finite step skipping and the validation metrics are `PlanningModule`'s."""
 
     policy = "physvarmix"
+    planning = CAUSAL_WINDOW
 
     def __init__(self, loss: Mapping[str, Any], optim: Mapping[str, Any], max_nonfinite_in_a_row: int = 20,
                  **model: Mapping[str, Any]) -> None:

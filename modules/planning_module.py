@@ -19,12 +19,20 @@ from modules.metrics.open_loop import OpenLoopMetrics
 POLICY_KEY = "policy"
 
 
+# How a model plans in closed loop (``PlanningModule.planning``): a forward pass of the newest frame, or
+# incrementally over its causal window (each frame encoded once into a cache, ``observe`` then ``step``).
+ONE_FRAME, CAUSAL_WINDOW = "one_frame", "causal_window"
+
+
 class PlanningModule(L.LightningModule):
-    """A subclass sets ``policy`` (its name in checkpoints, reports and ``evaluate.py``), builds ``self.model`` and
-    implements ``_step(batch, stage) -> (loss, output)``: the loss and an output with ``trajectories``
-    [B, S, T, >=2] and ``probs`` [B, S] (most probable first), scored against ``batch["target"]``."""
+    """A subclass sets ``policy`` (its name in checkpoints, reports and ``evaluate.py``; declaring it registers the
+    module, pipelines/registry.py), ``planning`` where its model plans over the causal window, builds
+    ``self.model`` and implements ``_step(batch, stage) -> (loss, output)``: the loss and an output with
+    ``trajectories`` [B, S, T, >=2] and ``probs`` [B, S] (most probable first), scored against
+    ``batch["target"]``."""
 
     policy: ClassVar[str]
+    planning: ClassVar[str] = ONE_FRAME
 
     def __init__(self, optim: Mapping[str, Any], max_nonfinite_in_a_row: int = 20) -> None:
         super().__init__()

@@ -1,38 +1,29 @@
 """The one registry of trained models: a model's name, the one its checkpoints carry (``PlanningModule.policy``),
 mapped to its LightningModule and its closed-loop policy; and checkpoint loading, which builds the module a
 checkpoint names. It sits in the data layer because it joins both: the model layer never learns of its policies.
-Adding a baseline is its model file, its configs and one line here (docs/architecture.md, "Add a policy or
-baseline"; tests/modules/baselines/test_registry.py checks the lines against the configs)."""
+The entries are found, not listed: every ``PlanningModule`` under ``modules/`` that declares a ``policy`` name, with
+the policy its ``planning`` names (``PLANNING_POLICIES``). Adding a baseline is its model file and its two configs
+(docs/architecture.md, "Add a policy or baseline"; tests/modules/baselines/test_registry.py checks the entries
+against the configs)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import importlib
+import pkgutil
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
 
+import modules.baselines
 from core.errors import InputError
-from modules.baselines.bc_perturb import BCPerturbModule
-from modules.baselines.ccil import CCILModule
-from modules.baselines.lanegcn import LaneGCNModule
-from modules.baselines.raster_perturb import RasterPerturbModule
-from modules.baselines.td3_bc import TD3BCModule
-from modules.baselines.urban_driver import UrbanDriverModule
-from modules.baselines.vector_chauffeur import VectorChauffeurModule
 from modules.lightning_module import PhysVarMixModule, read_checkpoint
-from modules.planning_module import POLICY_KEY, PlanningModule
-from pipelines.closed_loop.policies import (
-    BCPerturbPolicy,
-    CCILPolicy,
-    LaneGCNPolicy,
-    ModelPolicy,
-    PhysVarMixPolicy,
-    RasterPerturbPolicy,
-    TD3BCPolicy,
-    UrbanDriverPolicy,
-    VectorChauffeurPolicy,
-)
+from modules.planning_module import CAUSAL_WINDOW, ONE_FRAME, POLICY_KEY, PlanningModule
+from pipelines.closed_loop.policies import CausalWindowPolicy, ModelPolicy, OneFramePolicy
+
+# The policy that drives a model, by how the model plans (``PlanningModule.planning``).
+PLANNING_POLICIES: dict[str, type[ModelPolicy]] = {ONE_FRAME: OneFramePolicy, CAUSAL_WINDOW: CausalWindowPolicy}
 
 
 class Model(NamedTuple):
@@ -43,16 +34,39 @@ class Model(NamedTuple):
     policy: type[ModelPolicy]
 
 
-MODELS: dict[str, Model] = {
-    "physvarmix": Model(PhysVarMixModule, PhysVarMixPolicy),
-    "bc_perturb": Model(BCPerturbModule, BCPerturbPolicy),
-    "ccil": Model(CCILModule, CCILPolicy),
-    "vector_chauffeur": Model(VectorChauffeurModule, VectorChauffeurPolicy),
-    "lanegcn_perturb": Model(LaneGCNModule, LaneGCNPolicy),
-    "raster_perturb": Model(RasterPerturbModule, RasterPerturbPolicy),
-    "td3_bc": Model(TD3BCModule, TD3BCPolicy),
-    "urban_driver": Model(UrbanDriverModule, UrbanDriverPolicy),
-}
+def subclasses(cls: type) -> Iterable[type]:
+    """Every subclass of ``cls``, at any depth."""
+    for sub in cls.__subclasses__():
+        yield sub
+        yield from subclasses(sub)
+
+
+def registry(classes: Iterable[type[PlanningModule]]) -> dict[str, Model]:
+    """Name -> Model for the classes that declare their own ``policy`` name, by name. A name declared twice, or a
+    ``planning`` without a policy, is a programming error and stops the import with the class named."""
+    found: dict[str, Model] = {}
+    for cls in classes:
+        name = cls.__dict__.get("policy")
+        if name is None:  # inherits its parent's name: an abstract or helper class, not a model of its own
+            continue
+        where = f"{cls.__module__}.{cls.__qualname__}"
+        if name in found:
+            raise TypeError(f"{where}: policy name {name!r} is already {found[name].module.__qualname__}'s")
+        if cls.planning not in PLANNING_POLICIES:
+            raise TypeError(f"{where}: planning {cls.planning!r} is none of {', '.join(PLANNING_POLICIES)}")
+        found[name] = Model(cls, PLANNING_POLICIES[cls.planning])
+    return dict(sorted(found.items()))
+
+
+def model_classes() -> list[type[PlanningModule]]:
+    """The ``PlanningModule`` subclasses of the model layer: PhysVarMix's and every file of ``modules/baselines/``
+    (each imported here), not those a test or a user script defines."""
+    for info in pkgutil.iter_modules(modules.baselines.__path__, f"{modules.baselines.__name__}."):
+        importlib.import_module(info.name)
+    return [cls for cls in subclasses(PlanningModule) if cls.__module__.startswith("modules.")]
+
+
+MODELS: dict[str, Model] = registry(model_classes())
 
 
 def checkpoint_model(checkpoint: Mapping[str, Any], path: str | Path) -> Model:

@@ -21,7 +21,7 @@ from modules.batch import PhysVarMixBatch, select_targets
 from modules.causal_network import CausalPlanner
 from modules.losses import position_loss, yaw_loss
 from modules.lqr import LQRSmoother
-from modules.planning_module import PlanningModule
+from modules.planning_module import CAUSAL_WINDOW, PlanningModule
 from modules.precision import float32, full_precision
 from modules.scene_encoder import MLP
 
@@ -72,6 +72,7 @@ class CCILModule(PlanningModule):
     `PlanningModule`'s (shared with PhysVarMix)."""
 
     policy = "ccil"
+    planning = CAUSAL_WINDOW
 
     def __init__(self, inputs: Mapping[str, Any], transformer: Mapping[str, Any], encoder: Mapping[str, Any],
                  causal: Mapping[str, Any], head: Mapping[str, Any], lqr: Mapping[str, Any], loss: Mapping[str, Any],

@@ -1,15 +1,13 @@
 """The closed-loop policies, each a ``pipelines.closed_loop.policy.Policy``:
 
-- ``PhysVarMixPolicy``: the model, incrementally (its embedding cache holds the window's frames).
-- ``BCPerturbPolicy``: the BC-perturb baseline: one forward pass of the newest frame, its one trajectory executed.
-- ``CCILPolicy``: the CCIL baseline: incrementally as PhysVarMix's, its LQR-smoothed trajectory executed.
-- ``VectorChauffeurPolicy``: the Vector-Chauffeur baseline: as BC-perturb's (its past poses are in the frame's input).
-- ``LaneGCNPolicy``: the LaneGCN-perturb baseline: as BC-perturb's, fed the lane graph's matrices too.
-- ``RasterPerturbPolicy``: the Raster-perturb baseline: as BC-perturb's, on the raster of the simulated state.
-- ``TD3BCPolicy``: the TD3+BC baseline: as BC-perturb's (its actor's trajectory executed).
-- ``UrbanDriverPolicy``: the UrbanDriver baseline: as BC-perturb's (the unroll is its training only).
+- ``CausalWindowPolicy``: a model that plans incrementally (PhysVarMix, CCIL): its embedding cache holds the
+  window's frames, each encoded once; executes its most probable trajectory with the model's kinematics.
+- ``OneFramePolicy``: a model that plans from the newest frame (BC-perturb and the other baselines): one forward
+  pass per plan, on the step's inputs the model asks for (the raster, the lane graph), its poses executed.
 - ``LogReplayPolicy``: the oracle; replays the logged ego (0 % failures and L2 = 0 by construction).
 - ``ConstantVelocityPolicy``: keeps the current speed and heading: leaves the road in any curve.
+
+pipelines/registry.py gives a trained model the one of the first two its module's ``planning`` names.
 """
 
 from __future__ import annotations
@@ -22,13 +20,7 @@ import torch
 from torch import nn
 
 from core.geometry import body_to_world, to_world
-from modules.baselines.bc_perturb import BCPerturb
 from modules.baselines.ccil import CCIL, CCILOutput
-from modules.baselines.lanegcn import LaneGCN
-from modules.baselines.raster_perturb import RasterPerturb
-from modules.baselines.td3_bc import TD3BC
-from modules.baselines.urban_driver import UrbanDriver
-from modules.baselines.vector_chauffeur import VectorChauffeur
 from modules.batch import LANE_GRAPH_KEYS, SCENE_KEYS
 from modules.mixture_head import anchor_trajectory
 from modules.physvarmix import PhysVarMix, PhysVarMixOutput
@@ -57,18 +49,20 @@ class ModelPolicy:
         return {k: torch.from_numpy(inputs[k]).to(self.device, non_blocking=True) for k in keys}
 
 
-class PhysVarMixPolicy(ModelPolicy):
-    """Encodes every frame once (``observe`` or ``plan``) and plans from the cached causal window; executes
-    the most probable trajectory (index 0), MPC-smoothed when the model's MPC is on."""
+class CausalWindowPolicy(ModelPolicy):
+    """Encodes every frame once (``observe`` or ``plan``) and plans from the cached causal window (PhysVarMix's
+    ``new_cache`` / ``observe`` / ``step``, which CCIL shares); executes the most probable trajectory (index 0),
+    with the kinematics of PhysVarMix's MPC when it is on, or of CCIL's LQR (``output_plan``)."""
 
-    model: PhysVarMix
+    model: PhysVarMix | CCIL
 
     @property
     def deterministic(self) -> bool:
         """The executed trajectory is NMS's first pick: the top mode's mean with ``nms.mean_first`` (or without
-        NMS, the means sorted by weight), a random draw around it otherwise (the paper's setting)."""
-        sampler = self.model.sampler
-        return not sampler.enabled or sampler.mean_first
+        NMS, the means sorted by weight), a random draw around it otherwise (the paper's setting); a model
+        without a sampler (CCIL: one trajectory) is deterministic."""
+        sampler = getattr(self.model, "sampler", None)
+        return sampler is None or not sampler.enabled or sampler.mean_first
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
         self.cache = self.model.new_cache(len(scenes), self.like)
@@ -86,19 +80,15 @@ class PhysVarMixPolicy(ModelPolicy):
         return output_plan(out, inputs["origin"], inputs["heading"], self.step_s)
 
 
-class CCILPolicy(PhysVarMixPolicy):
-    """CCIL on the same causal window and embedding cache as PhysVarMix (``CausalPlanner``); executes its one
-    LQR-smoothed trajectory with the LQR's velocities and accelerations (``output_plan``)."""
-
-    model: CCIL
-    deterministic = True  # one trajectory, no sampler
+# The step's inputs beyond the scene that ``build_step`` gives only to a model whose inputs ask for them.
+ASKED_INPUTS = ("raster", *LANE_GRAPH_KEYS)
 
 
-class BCPerturbPolicy(ModelPolicy):
-    """No memory (one frame): each plan is one forward pass of the newest frame; executes its trajectory's poses
-    (the simulator differentiates them into the ego's velocities)."""
-
-    model: BCPerturb
+class OneFramePolicy(ModelPolicy):
+    """No memory (one frame): each plan is one forward pass of the newest frame, with the step's raster or lane
+    graph where the model's inputs ask for them (Raster-perturb, LaneGCN-perturb); executes its trajectory's poses
+    (the simulator differentiates them into the ego's velocities). Vector-Chauffeur's past poses are in the
+    frame's ego input (the simulator's scene carries the simulated ego); TD3+BC's model normalises the frame."""
 
     def reset(self, scenes: list[EvalScene], seed: int) -> None:
         pass
@@ -106,52 +96,16 @@ class BCPerturbPolicy(ModelPolicy):
     def observe(self, inputs: dict[str, np.ndarray], t: int) -> None:
         pass
 
+    def _frame(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        asked = {k: torch.from_numpy(inputs[k]).to(self.device, non_blocking=True) for k in ASKED_INPUTS
+                 if k in inputs}
+        return {**super()._frame(inputs), **asked}
+
     @torch.no_grad()
     def plan(self, inputs: dict[str, np.ndarray], t: int) -> Plan:
         with self.autocast():
             out = self.model(self._frame(inputs))
         return trajectory_plan(out.trajectories, inputs["origin"], inputs["heading"], self.step_s)
-
-
-class VectorChauffeurPolicy(BCPerturbPolicy):
-    """As BC-perturb's: one forward pass of the newest frame, whose ego input holds the simulated ego's past poses
-    (the simulator's scene carries the simulated ego, ``build_step`` reads its history there)."""
-
-    model: VectorChauffeur
-
-
-class LaneGCNPolicy(BCPerturbPolicy):
-    """As BC-perturb's, with the step's lane-graph matrices (``build_step`` gives them: the model's inputs ask)."""
-
-    model: LaneGCN
-
-    def _frame(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        graph = {k: torch.from_numpy(inputs[k]).to(self.device, non_blocking=True) for k in LANE_GRAPH_KEYS}
-        return {**super()._frame(inputs), **graph}
-
-
-class RasterPerturbPolicy(BCPerturbPolicy):
-    """As BC-perturb's: one forward pass per plan, on the raster ``build_step`` draws of the simulated state (the
-    loader's rasteriser: ``pipelines.features.frame_features``)."""
-
-    model: RasterPerturb
-
-    def _frame(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        return {**super()._frame(inputs), "raster": torch.from_numpy(inputs["raster"]).to(self.device)}
-
-
-class TD3BCPolicy(BCPerturbPolicy):
-    """As BC-perturb's: one forward pass of the newest frame (the model normalises it), the actor's poses
-    executed."""
-
-    model: TD3BC
-
-
-class UrbanDriverPolicy(BCPerturbPolicy):
-    """As BC-perturb's: one forward pass of the newest frame, its trajectory's poses executed (trained closed loop,
-    it drives the same way)."""
-
-    model: UrbanDriver
 
 
 def trajectory_plan(trajectories: torch.Tensor, origin: np.ndarray, heading: np.ndarray, step_s: float) -> Plan:

@@ -252,7 +252,7 @@ def bench_closed_loop(work: Path) -> dict:
     from core.contract import InputSpec
     from modules.summary import compose_model_config
     from pipelines.closed_loop.footprint import EgoFootprint
-    from pipelines.closed_loop.policies import ConstantVelocityPolicy, LogReplayPolicy, PhysVarMixPolicy
+    from pipelines.closed_loop.policies import CausalWindowPolicy, ConstantVelocityPolicy, LogReplayPolicy
     from pipelines.closed_loop.scenes import load_scenes
     from pipelines.closed_loop.scoring import RolloutScorer
     from pipelines.closed_loop.simulator import Simulator
@@ -285,8 +285,8 @@ def bench_closed_loop(work: Path) -> dict:
     batched = time.perf_counter() - tic
     count = len(frames) * len(arrays)
     return {"threads": torch.get_num_threads(), "scenes": len(scenes), "model": "physvarmix size=sample_cpu, untrained",
-            "physvarmix": timed(PhysVarMixPolicy(model, 0.2)), "constant_velocity": timed(ConstantVelocityPolicy(0.2)),
-            "log_replay": timed(LogReplayPolicy(0.1)),
+            "physvarmix": timed(CausalWindowPolicy(model, 0.2)),
+            "constant_velocity": timed(ConstantVelocityPolicy(0.2)), "log_replay": timed(LogReplayPolicy(0.1)),
             "step_inputs_ms_per_scene_step": {"per_scene": round(1e3 * per_scene / count, 3),
                                               "batched": round(1e3 * batched / count, 3),
                                               "speedup": round(per_scene / batched, 2)}}

@@ -19,7 +19,7 @@ from core.contract import InputSpec
 from core.geometry import to_world
 from modules.batch import SCENE_KEYS
 from pipelines.closed_loop.footprint import EgoFootprint
-from pipelines.closed_loop.policies import ConstantVelocityPolicy, PhysVarMixPolicy
+from pipelines.closed_loop.policies import CausalWindowPolicy, ConstantVelocityPolicy
 from pipelines.closed_loop.policy import Plan
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.scoring import RolloutScorer
@@ -86,10 +86,10 @@ def test_step_inputs_are_the_training_features_of_the_newest_frame(shards):
         np.testing.assert_allclose(step["ego_state0"][0], window["ego_state0"], atol=1e-6)
 
 
-def deterministic_policy(checkpoint: Path) -> PhysVarMixPolicy:
+def deterministic_policy(checkpoint: Path) -> CausalWindowPolicy:
     model = load_checkpoint(checkpoint).model
     model.sampler = replace(model.sampler, enabled=False)  # mode means: no sampling noise to share out
-    return PhysVarMixPolicy(model, 0.2)
+    return CausalWindowPolicy(model, 0.2)
 
 
 def test_batched_and_one_scene_at_a_time_simulation_agree(shards, checkpoint):
@@ -110,7 +110,7 @@ def test_a_policy_declared_deterministic_repeats_its_rollout(shards, checkpoint,
     scenes = [replace(s, end=20) for s in load_scenes(shards / "lyft" / "train", 20, 13, 10, None, 2)]
     model = load_checkpoint(checkpoint).model
     model.sampler = replace(model.sampler, mean_first=mean_first)
-    policy = PhysVarMixPolicy(model, 0.2)
+    policy = CausalWindowPolicy(model, 0.2)
     assert policy.deterministic == mean_first
     simulator = Simulator(InputSpec())
     first, second = (simulator.run(scenes, policy, seed=seed).sim_pose for seed in (0, 1))
@@ -124,12 +124,12 @@ def test_the_model_drives_through_its_mpc_accelerations(shards, checkpoint):
     scenes = [replace(s, end=25) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)]
     simulator = Simulator(InputSpec())
     model = load_checkpoint(checkpoint).model
-    first = simulator.run(scenes, PhysVarMixPolicy(model, 0.2), seed=0)
+    first = simulator.run(scenes, CausalWindowPolicy(model, 0.2), seed=0)
     generator = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for p in model.head.parameters():
             p.add_(0.5 * torch.randn(p.shape, generator=generator))
-    second = simulator.run(scenes, PhysVarMixPolicy(model, 0.2), seed=0)
+    second = simulator.run(scenes, CausalWindowPolicy(model, 0.2), seed=0)
     assert np.abs(first.sim_pose - second.sim_pose)[first.simulated].max() > 0.05
 
 
@@ -205,7 +205,7 @@ def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(cfg_eval, 
 
 def test_the_same_seed_drives_the_same_and_another_seed_samples_differently(shards, checkpoint):
     scenes = [replace(s, end=12) for s in load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)]
-    policy = PhysVarMixPolicy(load_checkpoint(checkpoint).model, 0.2)
+    policy = CausalWindowPolicy(load_checkpoint(checkpoint).model, 0.2)
     simulator = Simulator(InputSpec())
     first, again, other = (simulator.run(scenes, policy, seed, keep_plans=True) for seed in (0, 0, 1))
     np.testing.assert_array_equal(first.sim_pose, again.sim_pose)

@@ -11,9 +11,9 @@ import pytest
 
 from core.contract import InputSpec, RasterConfig
 from pipelines.closed_loop.policies import (
+    CausalWindowPolicy,
     ConstantVelocityPolicy,
     LogReplayPolicy,
-    PhysVarMixPolicy,
 )
 from pipelines.closed_loop.reactive import ReactiveAgents
 from pipelines.closed_loop.scenes import load_scenes
@@ -140,7 +140,7 @@ def test_a_rollout_equals_the_per_scene_simulators(shards, checkpoint, reactive)
     scenes = eval_scenes(shards)
     simulator = Simulator(InputSpec(), SimulationConfig(reactive_agents=reactive))
     model = load_checkpoint(checkpoint).model
-    for policy in (PhysVarMixPolicy(model, 0.2), ConstantVelocityPolicy(0.2), LogReplayPolicy(0.1)):
+    for policy in (CausalWindowPolicy(model, 0.2), ConstantVelocityPolicy(0.2), LogReplayPolicy(0.1)):
         rollout = simulator.run(scenes, policy, seed=0)
         pose, boxes = reference_run(simulator, scenes, policy, seed=0)
         assert np.array_equal(rollout.sim_pose, pose) and np.array_equal(rollout.agent_boxes, boxes)

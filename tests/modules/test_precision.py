@@ -20,7 +20,7 @@ from modules.lightning_module import PhysVarMixModule
 from modules.mpc import MPCSmoother
 from modules.physvarmix import PhysVarMix
 from modules.summary import compose_model_config
-from pipelines.closed_loop.policies import PhysVarMixPolicy
+from pipelines.closed_loop.policies import CausalWindowPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
 from pipelines.evaluation import evaluate
@@ -108,8 +108,8 @@ def test_closed_loop_rollout_under_autocast(shards, checkpoint, monkeypatch, dty
     model = load_checkpoint(checkpoint).model
     seen = record_autocast(monkeypatch, PhysVarMix, "step")
     simulator = Simulator(InputSpec())
-    full = simulator.run(scenes, PhysVarMixPolicy(model, 0.2), seed=0)
-    half = simulator.run(scenes, PhysVarMixPolicy(model, 0.2, autocast=lambda: torch.autocast("cpu", dtype=dtype)),
+    full = simulator.run(scenes, CausalWindowPolicy(model, 0.2), seed=0)
+    half = simulator.run(scenes, CausalWindowPolicy(model, 0.2, autocast=lambda: torch.autocast("cpu", dtype=dtype)),
                          seed=0)
     assert seen and set(seen[: len(seen) // 2]) == {None} and set(seen[len(seen) // 2:]) == {dtype}
     drift = abs(half.sim_pose[..., :2] - full.sim_pose[..., :2]).max()

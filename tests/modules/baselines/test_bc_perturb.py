@@ -16,7 +16,7 @@ from core.config import compose_config
 from core.errors import InputError
 from modules.baselines.bc_perturb import BCPerturbModule
 from modules.lightning_module import PhysVarMixModule, read_checkpoint
-from pipelines.closed_loop.policies import BCPerturbPolicy
+from pipelines.closed_loop.policies import OneFramePolicy
 from pipelines.evaluation import evaluate
 from pipelines.registry import load_checkpoint
 
@@ -48,7 +48,7 @@ def test_naming_another_model_than_the_checkpoints_is_an_error(bc_checkpoints, c
 def test_the_closed_loop_policy_drives_the_models_trajectory_from_the_ego_pose(bc_checkpoints, shards):
     module, scenes, inputs = checks.simulator_step(bc_checkpoints["lyft"], shards)
     np.testing.assert_allclose(inputs["ego_state0"][:, :3], 0.0, atol=1e-5)  # the frame: the ego's own pose
-    plan = BCPerturbPolicy(module.model, 0.2).plan(inputs, 30)
+    plan = OneFramePolicy(module.model, 0.2).plan(inputs, 30)
     with torch.no_grad():
         local = module.model({k: torch.from_numpy(v) for k, v in inputs.items() if k != "heading"}).trajectories
     checks.check_plan_is_the_trajectory_from_the_ego_pose(plan, local, scenes)

@@ -19,7 +19,7 @@ from core.contract import input_spec
 from core.scene import frames_per_future_step
 from modules.baselines.ccil import CCILModule, CCILOutput
 from modules.batch import random_batch
-from pipelines.closed_loop.policies import CCILPolicy
+from pipelines.closed_loop.policies import CausalWindowPolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
 from pipelines.registry import load_checkpoint
@@ -92,7 +92,7 @@ def test_the_closed_loop_plan_is_the_lqrs_trajectory_and_kinematics(ccil_checkpo
     fc = input_spec(features, dict(module.hparams["inputs"]), frames_per_future_step(features))
     scenes = load_scenes(shards / "lyft" / "train", 20, 13, 0, None, 2)
     simulator = Simulator(fc)
-    policy = CCILPolicy(module.model, 0.2)
+    policy = CausalWindowPolicy(module.model, 0.2)
     policy.reset(scenes, 0)
     for t in range(20, 30):
         policy.observe(simulator.inputs([s.arrays for s in scenes], [t, t]), t)

@@ -15,7 +15,7 @@ from core.config import compose_config
 from core.errors import InputError
 from modules.baselines.raster_perturb import RasterPerturb, RasterPerturbModule
 from modules.resnet import ResNet
-from pipelines.closed_loop.policies import RasterPerturbPolicy
+from pipelines.closed_loop.policies import OneFramePolicy
 from pipelines.setting_checks import check_choices
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -66,7 +66,7 @@ def test_the_closed_loop_policy_drives_the_models_trajectory_on_the_simulators_r
     module, scenes, inputs = checks.simulator_step(raster_checkpoints["lyft"], shards)
     assert inputs["raster"].shape == (2, module.model.raster.num_channels, 32, 32)
     assert inputs["raster"].dtype == np.uint8
-    plan = RasterPerturbPolicy(module.model, 0.2).plan(inputs, 30)
+    plan = OneFramePolicy(module.model, 0.2).plan(inputs, 30)
     raster = torch.from_numpy(inputs["raster"])
     with torch.no_grad():
         local = module.model({"raster": raster}).trajectories

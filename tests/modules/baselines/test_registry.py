@@ -1,7 +1,9 @@
 """The one model registry (pipelines/registry.py) against the configs: every baseline experiment's model is
 registered, every registered model but PhysVarMix has a baseline experiment, and each entry holds a LightningModule
 that writes the entry's name into its checkpoints (the one the model config's ``_target_`` builds) and a
-closed-loop ``ModelPolicy``. Broken registries show the check can fail."""
+closed-loop ``ModelPolicy``. Broken registries show the check can fail. The registry is found from the classes:
+a new ``PlanningModule`` with a ``policy`` name is an entry, with the policy its ``planning`` names, and a name
+declared twice or an unknown ``planning`` stops it."""
 
 from __future__ import annotations
 
@@ -12,9 +14,12 @@ import pytest
 from omegaconf import OmegaConf
 
 from core.config import CONF_DIR
-from modules.baselines.bc_perturb import BCPerturb
-from pipelines.closed_loop.policies import LogReplayPolicy, ModelPolicy
-from pipelines.registry import MODELS, Model
+from modules.baselines.bc_perturb import BCPerturb, BCPerturbModule
+from modules.baselines.lanegcn import LaneGCNModule
+from modules.lightning_module import PhysVarMixModule
+from modules.planning_module import CAUSAL_WINDOW
+from pipelines.closed_loop.policies import CausalWindowPolicy, LogReplayPolicy, ModelPolicy, OneFramePolicy
+from pipelines.registry import MODELS, Model, registry
 
 
 def experiment_models() -> dict[str, str]:
@@ -64,3 +69,37 @@ def test_the_registry_matches_the_configs():
 ])
 def test_a_broken_registry_is_reported(broken, problem):
     assert any(p.startswith(problem) for p in registry_problems(broken, experiment_models()))
+
+
+def test_a_declared_policy_name_is_an_entry_with_the_policy_its_planning_names():
+    class NewBaseline(BCPerturbModule):  # a new file's module: its name and, by its planning, its policy
+        policy = "new_baseline"
+
+    class NewWindowBaseline(BCPerturbModule):
+        policy = "new_window_baseline"
+        planning = CAUSAL_WINDOW
+
+    class Helper(BCPerturbModule):  # no name of its own: not an entry
+        pass
+
+    found = registry([PhysVarMixModule, BCPerturbModule, NewBaseline, NewWindowBaseline, Helper])
+    assert found == {"bc_perturb": Model(BCPerturbModule, OneFramePolicy),
+                     "new_baseline": Model(NewBaseline, OneFramePolicy),
+                     "new_window_baseline": Model(NewWindowBaseline, CausalWindowPolicy),
+                     "physvarmix": Model(PhysVarMixModule, CausalWindowPolicy)}
+    assert MODELS["lanegcn_perturb"] == Model(LaneGCNModule, OneFramePolicy)  # a subclass with a name of its own
+    assert "new_baseline" not in MODELS  # classes defined outside modules/ are not the platform's
+
+
+def test_a_name_declared_twice_or_an_unknown_planning_stops_the_registry():
+    class Twin(BCPerturbModule):
+        policy = "bc_perturb"
+
+    class Odd(BCPerturbModule):
+        policy = "odd"
+        planning = "telepathy"
+
+    with pytest.raises(TypeError, match=r"Twin: policy name 'bc_perturb' is already BCPerturbModule's"):
+        registry([BCPerturbModule, Twin])
+    with pytest.raises(TypeError, match=r"Odd: planning 'telepathy' is none of one_frame, causal_window"):
+        registry([Odd])

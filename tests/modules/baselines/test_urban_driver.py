@@ -25,7 +25,7 @@ from core.scene import frames_per_future_step
 from modules.baselines.unroll import compose, discounts, reexpress, unroll
 from modules.baselines.urban_driver import UrbanDriver, UrbanDriverModule
 from modules.batch import SCENE_KEYS, random_batch
-from pipelines.closed_loop.policies import UrbanDriverPolicy
+from pipelines.closed_loop.policies import OneFramePolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import SimulationConfig, Simulator
 from pipelines.features import build_sample
@@ -136,7 +136,7 @@ def test_the_unroll_drives_as_the_closed_loop_simulator(shards, dataset):
         features = {**compose_config("train", []).features, "agent_radius_m": 1e5, "lane_radius_m": 1e5,
                     "crosswalk_radius_m": 1e5}
         fc = input_spec(features, inputs, frames_per_future_step(features))
-        rollout = Simulator(fc, SimulationConfig(replan_every=2)).run([scene], UrbanDriverPolicy(model, 0.2), 0)
+        rollout = Simulator(fc, SimulationConfig(replan_every=2)).run([scene], OneFramePolicy(model, 0.2), 0)
         sample = build_sample(arrays, start + 2 * (steps - 1), fc, 0.0, np.random.default_rng(0), per_position=True)
         with torch.no_grad():
             rolled = model.unroll({k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items()})
@@ -238,7 +238,7 @@ def test_urban_driver_trains_and_its_checkpoint_names_its_policy(ud_checkpoints,
     metrics = (ud_checkpoints[dataset].parent.parent / "metrics.csv").read_text().splitlines()
     header, last = metrics[0].split(","), metrics[-1].split(",")
     assert float(last[header.index("val/drift_m")]) > 0.0  # the validation unrolled the model off the log
-    assert MODELS["urban_driver"].policy is UrbanDriverPolicy
+    assert MODELS["urban_driver"].policy is OneFramePolicy
 
 
 @pytest.mark.parametrize("dataset", checks.DATASETS)

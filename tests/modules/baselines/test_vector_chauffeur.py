@@ -31,7 +31,7 @@ from modules.baselines.vector_chauffeur import (
     onroad_loss,
     speed_loss,
 )
-from pipelines.closed_loop.policies import VectorChauffeurPolicy
+from pipelines.closed_loop.policies import OneFramePolicy
 from pipelines.closed_loop.scenes import load_scenes
 from pipelines.closed_loop.simulator import Simulator
 from pipelines.features import _ego_kinematics, build_sample, ego_perturbation
@@ -175,7 +175,7 @@ def test_the_closed_loop_feeds_the_simulated_egos_past(vc_checkpoints, shards):
     scenes = load_scenes(shards / "lyft" / "train", 20, 13, 20, 12, 2)
     seen = {}
 
-    class Recording(VectorChauffeurPolicy):
+    class Recording(OneFramePolicy):
         def plan(self, inputs, t):
             seen[t] = inputs["ego"].copy()
             return super().plan(inputs, t)
