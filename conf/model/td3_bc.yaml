@@ -10,6 +10,7 @@ defaults:  # the sections every model shares; this file states only where it dif
 
 _target_: modules.baselines.td3_bc.TD3BCModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their update; this many in a row stop the run
+actor_ego_velocity: true  # the actor sees the ego's velocity (false: zeroed in its view; the critics always see it)
 
 inputs:  # core.contract.InputSpec: what the datamodule feeds
   causal_len: 2  # a transition: frame 0 is s, frame 1 is s' (with per-frame targets: the experiment's datamodule)

@@ -147,8 +147,17 @@ class TwinCritic(nn.Module):
         return self.q1(x)[:, 0], self.q2(x)[:, 0]
 
 
-def policy_action(actor: BCPerturb, state: Mapping[str, Tensor]) -> Tensor:
-    """The actor's action [N, T, 3] in normalised (per-step scaled) units for a normalised state."""
+# The ego input's velocity channels (``ego_mode: full``: x, y, cos yaw, sin yaw, vx, vy, 1).
+EGO_VELOCITY = slice(4, 6)
+
+
+def policy_action(actor: BCPerturb, state: Mapping[str, Tensor], ego_velocity: bool = True) -> Tensor:
+    """The actor's action [N, T, 3] in normalised (per-step scaled) units for a normalised state; without
+    ``ego_velocity`` the actor's view of the ego's velocity is zeroed (a constant input it cannot use)."""
+    if not ego_velocity:
+        ego = state["ego"].clone()
+        ego[..., EGO_VELOCITY] = 0.0
+        state = {**state, "ego": ego}
     h = actor.scene_encoder(**state)
     return actor.head(h).view(len(h), -1, 3)
 
@@ -158,8 +167,11 @@ class TD3BC(nn.Module):
     the policy: the actor's trajectory from the newest frame of a batch, as BC-perturb's output."""
 
     def __init__(self, inputs: Mapping[str, Any], transformer: Mapping[str, Any], encoder: Mapping[str, Any],
-                 head: Mapping[str, Any], critic: Mapping[str, Any]) -> None:
+                 head: Mapping[str, Any], critic: Mapping[str, Any], actor_ego_velocity: bool = True) -> None:
         super().__init__()
+        # Whether the actor sees the ego's velocity (the critics always do: the state is Markov for them);
+        # without it the actor plans from the scene and the ego's pose, as BC-perturb (docs/baselines.md).
+        self.actor_ego_velocity = actor_ego_velocity
         self.inputs = InputSpec(**inputs)
         if self.inputs.causal_len != 2:
             raise InputError(f"TD3+BC trains on transitions of 2 frames: model.inputs.causal_len must be 2, got "
@@ -168,6 +180,10 @@ class TD3BC(nn.Module):
         self.actor = BCPerturb({**inputs, "causal_len": 1}, transformer, encoder, head)  # one frame at a time
         self.critic = TwinCritic(self.actor.transformer, self.inputs, encoder, int(critic["hidden_dim"]))
 
+    def act(self, actor: BCPerturb, state: Mapping[str, Tensor]) -> Tensor:
+        """``policy_action`` of ``actor`` (this model's or its target copy) with this model's view of the ego."""
+        return policy_action(actor, state, self.actor_ego_velocity)
+
     @property
     def scale(self) -> Tensor:
         """[T, 3]: the action's units (BC-perturb's ``step_scale``)."""
@@ -175,7 +191,7 @@ class TD3BC(nn.Module):
 
     def forward(self, batch: PhysVarMixBatch, generator: torch.Generator | None = None) -> TrajectoryOutput:
         state = self.normaliser({key: batch[key][:, -1] for key in SCENE_KEYS})
-        trajectory = policy_action(self.actor, state) * self.scale
+        trajectory = self.act(self.actor, state) * self.scale
         return TrajectoryOutput(trajectory[:, None], trajectory.new_ones(len(trajectory), 1))
 
 
@@ -226,11 +242,11 @@ class TD3BCModule(PlanningModule):
                  head: Mapping[str, Any], critic: Mapping[str, Any], td3: Mapping[str, Any],
                  reward: Mapping[str, Any], footprint: Mapping[str, Any], normalise: Mapping[str, Any],
                  optim: Mapping[str, Any], max_nonfinite_in_a_row: int = 20,
-                 transitions: Mapping[str, Any] | None = None) -> None:
+                 transitions: Mapping[str, Any] | None = None, actor_ego_velocity: bool = True) -> None:
         super().__init__(optim, max_nonfinite_in_a_row)
         self.save_hyperparameters()
         self.automatic_optimization = False
-        self.model = TD3BC(inputs, transformer, encoder, head, critic)
+        self.model = TD3BC(inputs, transformer, encoder, head, critic, actor_ego_velocity)
         # The target networks: not part of the policy (self.model), not trainable, in the checkpoint.
         self.target_actor = copy.deepcopy(self.model.actor).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.model.critic).requires_grad_(False)
@@ -260,7 +276,7 @@ class TD3BCModule(PlanningModule):
         self.target_critic.eval()
         with torch.no_grad():
             next_state = self.model.normaliser(tr.next_state)
-            next_action = smoothed_action(policy_action(self.target_actor, next_state), self.td3.policy_noise,
+            next_action = smoothed_action(self.model.act(self.target_actor, next_state), self.td3.policy_noise,
                                           self.td3.noise_clip)
             q1_next, q2_next = self.target_critic.values(self.target_critic.embed(next_state), next_action)
             y = critic_target(tr.reward, tr.done, q1_next, q2_next, self.td3.discount)
@@ -276,7 +292,7 @@ class TD3BCModule(PlanningModule):
     def actor_terms(self, tr: Transitions, state: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """TD3+BC's actor loss on the current critic (its state embedding without gradient: only the action's
         path reaches the actor)."""
-        pi = policy_action(self.model.actor, state)
+        pi = self.model.act(self.model.actor, state)
         with torch.no_grad():
             h = self.model.critic.embed(state)
         q_pi, _ = self.model.critic.values(h, pi)

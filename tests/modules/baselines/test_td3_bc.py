@@ -539,3 +539,22 @@ def test_fraction_0_gives_the_logged_transitions_bit_for_bit(shards):
     for name, value in terms.items():
         assert torch.equal(tr.terms[name], value)
     assert torch.equal(tr.valid, batch["frame_mask"][:, 0] & batch["frame_target_mask"][:, 0].all(dim=1))
+
+
+def test_without_the_ego_velocity_the_actor_plans_the_same_for_any_velocity_and_the_critics_still_see_it():
+    blind, seeing = tiny_module("model.actor_ego_velocity=false"), tiny_module()
+    seeing.load_state_dict(blind.state_dict())
+    for module in (blind, seeing):
+        module.eval()
+    batch = full_batch(blind, 4, seed=3)
+    faster = {**batch, "ego": batch["ego"].clone()}
+    faster["ego"][..., 4:6] = 3.0 * batch["ego"][..., 4:6] + 1.0  # vx, vy of ego_mode full
+    with torch.no_grad():
+        assert torch.equal(blind(batch).trajectories, blind(faster).trajectories)
+        assert not torch.allclose(seeing(batch).trajectories, seeing(faster).trajectories)
+        state = {key: batch[key][:, 0] for key in SCENE_KEYS}
+        moved = {key: faster[key][:, 0] for key in SCENE_KEYS}
+        action = torch.zeros(4, blind.model.inputs.future_steps, 3)
+        q_slow = blind.model.critic.values(blind.model.critic.embed(state), action)[0]
+        q_fast = blind.model.critic.values(blind.model.critic.embed(moved), action)[0]
+    assert not torch.allclose(q_slow, q_fast)
