@@ -50,10 +50,8 @@ train: $(STAMP) | $(SHARDS) ## train PhysVarMix (sample_cpu size) on the Lyft an
 latest_ckpt = $(shell ls -t outputs/train/$(1)/*/checkpoints/last.ckpt 2>/dev/null | head -1)
 CKPT ?= $(call latest_ckpt,lyft)
 CKPT_NUPLAN ?= $(call latest_ckpt,nuplan)
-# Scenes per dataset for make evaluate and make ablations (the first by id); "null" evaluates them all.
+# Scenes per dataset for make evaluate (the first by id); "null" evaluates them all.
 EVAL_SCENES ?= 10
-# Extra evaluate.py overrides for make ablations (for instance EVAL_ARGS="render.figures=0 render.animations=0").
-EVAL_ARGS ?=
 
 evaluate: $(STAMP) ## closed- and open-loop evaluation of each sample's newest checkpoint, beside the reference policies
 	@test -n "$(CKPT)" || { echo "error: no checkpoint under outputs/train/lyft: run make train first (or CKPT=...)" >&2; exit 1; }
@@ -63,15 +61,8 @@ evaluate: $(STAMP) ## closed- and open-loop evaluation of each sample's newest c
 	$(PY) evaluate.py ckpt=$(CKPT_NUPLAN) dataset=nuplan num_scenes=$(EVAL_SCENES) $(ARGS)
 	$(PY) evaluate.py ckpt=$(CKPT_NUPLAN) dataset=nuplan mode=open_loop $(ARGS)
 
-ABLATIONS := $(shell ls conf/experiment/ablation | sed 's/\.yaml$$//; s/^/ablation\//' | paste -sd, -)
-
-ablations: $(STAMP) | $(SHARDS) ## train the 13 Table 2 rows x 3 seeds (Hydra multirun), evaluate each run closed-loop, print Table 2
-	$(PY) train.py -m experiment=$(ABLATIONS) seed=0,1,2 $(ARGS)
-	@sweep=$$(ls -td outputs/ablation_multirun/*/ | head -1); \
-	for ckpt in $$sweep*/checkpoints/last.ckpt; do run=$$(dirname $$(dirname $$ckpt)); \
-	  test -f $$run/closed_loop/report.json || $(PY) evaluate.py ckpt=$$ckpt num_scenes=$(EVAL_SCENES) \
-	    hydra.run.dir=$$run/closed_loop $(EVAL_ARGS) || exit 1; done; \
-	$(PY) -m pipelines.tables --table 2 $$sweep
+ablations: $(STAMP) | $(SHARDS) ## train + evaluate the 13 Table 2 rows x seeds 0,1,2 (sample_cpu size, seed by seed; a rerun resumes), print Table 2 (ARGS="...")
+	$(PY) -m pipelines.tables.make_table2 $(ARGS)
 
 table1: $(STAMP) | $(SHARDS) ## train + evaluate every Table 1 row on the platform x seeds 0,1,2 (sample_cpu size), print Table 1 (ARGS="...")
 	$(PY) -m pipelines.tables.make_table1 $(ARGS)

@@ -17,34 +17,18 @@ configs; on SLURM, scripts/slurm/train_ddp_4gpu.sbatch takes a row's experiment 
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm import tqdm
 
-from core.errors import InputError
-from modules.lightning_module import read_checkpoint
-from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
 from pipelines.tables import table1
+from pipelines.tables.runs import SIZES, fail, run_logged, trained
 from pipelines.tables.write import write_table
 
-ROOT = Path(__file__).resolve().parents[2]
-SIZES = ("sample_cpu", "paper")
 # evaluate.py's agents for CLS-R: IDM along the lane graph (the report's key is then cls_r)
 REACTIVE = ("simulation.reactive_agents=true", "simulation.reactive_model=lane_graph")
-
-
-def trained(run_dir: Path) -> bool:
-    """Whether the run's last checkpoint reached its configured max_steps."""
-    ckpt, config = run_dir / "checkpoints" / "last.ckpt", run_dir / RUN_CONFIG
-    if not (ckpt.is_file() and config.is_file()):
-        return False
-    try:
-        return read_checkpoint(ckpt)["global_step"] >= run_max_steps(read_run_config(config), config)
-    except InputError:  # a truncated checkpoint: train.py says what to do with it
-        return False
 
 
 def train_command(row: table1.Row, seed: int, run_dir: Path, size: str, extra: Sequence[str]) -> list[str]:
@@ -70,15 +54,6 @@ def evaluate_command(row: table1.Row | table1.Planner, run_dir: Path, num_scenes
             *(REACTIVE if reactive else ()), *extra]
 
 
-def run_logged(command: list[str], log: Path) -> int:
-    """The command from the project root, its output to ``log``; its exit status."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("a") as out:
-        out.write(f"$ {' '.join(command)}\n")
-        out.flush()
-        return subprocess.run(command, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT).returncode
-
-
 def evaluate(row: table1.Row | table1.Planner, run_dir: Path, num_scenes: int | None, extra: Sequence[str],
              name: str, cls_r: bool) -> str | None:
     """The run's evaluations not finished yet (its report.json absent): the normal one and, on nuPlan with
@@ -93,12 +68,6 @@ def evaluate(row: table1.Row | table1.Planner, run_dir: Path, num_scenes: int | 
         if status != 0:
             return f"{name}: evaluate.py exited {status}, see {log}"
     return None
-
-
-def fail(failed: list[str], message: str) -> None:
-    """Add ``message`` to the failures and print it above the progress bar."""
-    failed.append(message)
-    tqdm.write(f"error: {message}", file=sys.stderr)
 
 
 def jobs(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path) -> list[tuple[table1.Row, int, Path]]:

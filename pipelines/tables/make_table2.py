@@ -1,0 +1,93 @@
+"""``make ablations`` (``python -m pipelines.tables.make_table2``): train and evaluate Table 2's rows (the
+``conf/experiment/ablation/`` configs, Lyft as in the paper) for seeds 0, 1, 2 at this machine's size
+(``size=sample_cpu``), then print Table 2 (``pipelines.tables.table2``).
+
+Each run is a train.py process into ``<out>/<row>/seed<k>/`` and an evaluate.py process into its ``closed_loop/``
+(the first ``--num-scenes`` scenes of the evaluation split, renders off), each logged beside its output. The runs
+go seed by seed (every row's seed 0 first), so a sweep stopped part-way has every row for its first seeds and
+paired comparisons on the same scenes are possible early. A rerun resumes as ``make_table1`` does: finished
+evaluations are kept, finished trainings are not repeated, an interrupted one resumes from its checkpoint; a
+failed run does not stop the others, and the command then exits 1 naming them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from tqdm import tqdm
+
+from pipelines.run_config import RUN_CONFIG, read_run_config
+from pipelines.tables import table2
+from pipelines.tables.runs import SIZES, fail, run_logged, trained
+from pipelines.tables.write import write_table
+
+ROWS = tuple(key for key, *_ in table2.ROWS)
+
+
+def train_command(row: str, seed: int, run_dir: Path, size: str, extra: Sequence[str]) -> list[str]:
+    sized = ["size=sample_cpu"] if size == "sample_cpu" else []
+    return [sys.executable, "train.py", f"experiment=ablation/{row}", *sized, f"seed={seed}",
+            f"hydra.run.dir={run_dir}", *extra]
+
+
+def evaluate_command(run_dir: Path, num_scenes: int | None, extra: Sequence[str]) -> list[str]:
+    """evaluate.py on the run's last checkpoint, on the dataset it trained on, into ``closed_loop/``."""
+    dataset = read_run_config(run_dir / RUN_CONFIG).dataset.name
+    scenes = "null" if num_scenes is None else str(num_scenes)
+    return [sys.executable, "evaluate.py", f"ckpt={run_dir / 'checkpoints' / 'last.ckpt'}", f"dataset={dataset}",
+            f"num_scenes={scenes}", f"hydra.run.dir={run_dir / 'closed_loop'}", "render.figures=0",
+            "render.animations=0", *extra]
+
+
+def run_all(rows: Sequence[str], seeds: Sequence[int], out: Path, size: str, num_scenes: int | None,
+            train_args: Sequence[str], eval_args: Sequence[str]) -> list[str]:
+    """Train and evaluate every (seed, row) not finished yet, seed by seed; returns what failed."""
+    failed: list[str] = []
+    todo = [(row, seed, out / row / f"seed{seed}") for seed in seeds for row in rows]
+    with tqdm(todo, desc="table2", unit="run", dynamic_ncols=True) as bar:
+        for row, seed, run_dir in bar:
+            bar.set_postfix_str(f"{row} seed {seed}")
+            name = f"{row} (seed {seed})"
+            report = run_dir / "closed_loop" / "report.json"
+            if report.is_file():
+                continue
+            if not trained(run_dir):
+                status = run_logged(train_command(row, seed, run_dir, size, train_args), run_dir / "train.log")
+                if status != 0 or not trained(run_dir):
+                    fail(failed, f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
+                    continue
+            log = run_dir / "closed_loop.log"
+            status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), log)
+            if status != 0:
+                fail(failed, f"{name}: evaluate.py exited {status}, see {log}")
+    return failed
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pipelines.tables.make_table2", description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("outputs/table2"), help="the runs' root folder")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--rows", nargs="+", default=None, help="only these rows (e.g. std_2 wo_mpc); default: all")
+    parser.add_argument("--size", choices=SIZES, default="sample_cpu", help="sample_cpu (this machine) or paper")
+    parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
+    parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
+    parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
+    args = parser.parse_args(argv)
+    unknown = sorted(set(args.rows or ()) - set(ROWS))
+    if unknown:
+        print(f"error: --rows: no Table 2 row {', '.join(unknown)} (rows: {', '.join(ROWS)})", file=sys.stderr)
+        return 2
+    rows = [row for row in ROWS if args.rows is None or row in args.rows]
+    failed = run_all(rows, args.seeds, args.out, args.size, args.num_scenes or None, args.train_arg, args.eval_arg)
+    write_table(2, args.out, args.out)
+    if failed:
+        print(f"error: {len(failed)} run(s) failed: " + "; ".join(failed), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
