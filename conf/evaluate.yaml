@@ -21,6 +21,8 @@ policy: null                 # null: the checkpoint's model (physvarmix, bc_pert
                              # pipelines/closed_loop/idm_planner.py) | pdm_closed (PDM-Closed, Dauner et al. 2023: 15 IDM
                              # proposals along the centreline and its +-1 m parallels, simulated with simulation.lqr /
                              # bicycle and scored CLS-like, no ckpt; pipelines/closed_loop/pdm_closed.py)
+model_overrides: {}          # the checkpoint's saved settings changed for this evaluation, section by section, e.g.
+                             # +model_overrides.mpc.max_curvature=0.2 (the weights stay; the report records them)
 num_scenes: null             # the first N scenes by id (null: all)
 seeds: [0]                   # the policy's sampling seeds; the report gives mean ± std over them
 batch_scenes: 16             # scenes simulated together

@@ -53,6 +53,10 @@ class MPCConfig:
     # The yaw-rate state is penalised against the reference's own yaw rate (its yaw's finite differences), not
     # against 0: on constant curvature a zero target makes the smoother under-turn (docs/paper-notes.md).
     yaw_rate_reference: bool = True
+    # A car turns only while it moves: with a value (1/m, e.g. 0.2 for a 5 m turning radius) each yaw-rate
+    # control is bounded by it times the speed over its step, |psi_dot_t| <= max_curvature |v_x,t|, so a stopped
+    # ego does not turn in place. None: the paper's model, whose yaw rate is free of the speed (docs/paper-notes.md).
+    max_curvature: float | None = None
 
     def residual_scale(self) -> tuple[float, ...]:
         """Square roots of the weights of the 12 residuals stacked by `residuals`."""
@@ -161,6 +165,19 @@ class MPCSmoother:
     def _bounds(self, like: Tensor) -> tuple[Tensor, Tensor]:
         return like.new_tensor(self.config.u_min), like.new_tensor(self.config.u_max)
 
+    def _step_bounds(self, controls: Tensor, x0: Tensor) -> tuple[Tensor, Tensor]:
+        """The controls' bounds [B, T, 3] at ``controls``: the box, the yaw rate's narrowed to
+        max_curvature |v| with v the speed each yaw-rate control acts over (step t + 1's, the rollout's); the box
+        alone ([3], broadcast) without ``max_curvature``."""
+        lower, upper = self._bounds(controls)
+        if self.config.max_curvature is None:
+            return lower, upper
+        turn = self.config.max_curvature * rollout(controls, x0, self.config.dt)[..., 3].abs()
+        lower, upper = lower.expand_as(controls).clone(), upper.expand_as(controls).clone()
+        lower[..., 2] = torch.maximum(lower[..., 2], -turn)
+        upper[..., 2] = torch.minimum(upper[..., 2], turn)
+        return lower, upper
+
     # --- batched projected Gauss-Newton -------------------------------------------------------------------
     # Residual rows per step: x, y (the only ones nonlinear in the controls), then 10 rows that are linear in
     # the controls, so their Jacobian and its Gauss-Newton product are constants computed once per solve.
@@ -213,9 +230,9 @@ class MPCSmoother:
     ) -> Tensor:
         """Projected Newton direction (Bertsekas): the Gauss-Newton system restricted to the controls not held
         at a bound, zero on the held ones. Differentiable in reference and x0 through the residuals."""
-        lower, upper = self._bounds(controls)
+        lower, upper = self._step_bounds(controls.detach(), x0.detach())
         u = controls.flatten(1)
-        lo, hi = lower.repeat(controls.shape[1]), upper.repeat(controls.shape[1])
+        lo, hi = lower.expand_as(controls).flatten(1), upper.expand_as(controls).flatten(1)
         r = residuals(controls, reference, x0, self.config)
         grad = (position_jac.mT @ r[..., :2].flatten(1)[..., None])[..., 0] + r[..., 2:].flatten(
             1
@@ -246,9 +263,13 @@ class MPCSmoother:
             for _ in range(self.config.iterations):
                 jac = self._position_jacobian(controls, state0)
                 step = self._newton_step(controls, ref, state0, jac, linear_jac)
-                trials = torch.maximum(torch.minimum(controls + alphas * step, upper), lower)
+                low, high = self._step_bounds(controls, state0)  # the box, or its speed-dependent yaw rate
+                trials = torch.maximum(torch.minimum(controls + alphas * step, high), low)
                 best = cost(trials, trial_ref, trial_state0, self.config).argmin(dim=0)
                 controls = trials[best, torch.arange(controls.shape[0], device=controls.device)]
+            if self.config.max_curvature is not None:  # the bound at the final speeds, which the last step moved
+                low, high = self._step_bounds(controls, state0)
+                controls = torch.maximum(torch.minimum(controls, high), low)
         if not (reference.requires_grad or x0.requires_grad):
             return controls
         # Implicit gradient: the Newton step vanishes at the optimum, so adding (step - step.detach()) keeps
@@ -261,6 +282,9 @@ class MPCSmoother:
 
     # --- SLSQP reference -----------------------------------------------------------------------------------
     def _solve_slsqp(self, reference: Tensor, x0: Tensor) -> Tensor:
+        if self.config.max_curvature is not None:
+            raise ValueError("mpc.max_curvature bounds the yaw rate by the speed in the batched solver only "
+                             "(mpc.solver=batched)")
         references = reference.detach().cpu().double().numpy()
         states0 = x0.detach().cpu().double().numpy()
         steps = references.shape[1]

@@ -75,19 +75,28 @@ def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
     if cfg.policy is not None and cfg.policy not in POLICIES:
         raise InputError(f"policy must be one of {', '.join(POLICIES)} (or null: the checkpoint's), "
                          f"got {cfg.policy!r}")
+    overrides = model_overrides(cfg)
     if cfg.policy in (*REFERENCES, *PLANNERS):
+        if overrides:
+            raise InputError(f"model_overrides change a checkpoint's model; policy={cfg.policy} has none")
         return LoadedPolicy(cfg.policy, None, dataclasses.asdict(InputSpec()), 0)
     if cfg.ckpt is None:
         which = f"policy={cfg.policy}" if cfg.policy else f"a model ({', '.join(MODELS)}: the checkpoint's)"
         raise InputError(f"{which} needs ckpt=PATH (a checkpoint written by train.py), or choose "
                          f"policy={'|'.join((*REFERENCES, *PLANNERS))}")
-    module = load_checkpoint(cfg.ckpt, device)
+    module = load_checkpoint(cfg.ckpt, device, overrides)
     if cfg.policy is not None and cfg.policy != module.policy:
         raise InputError(f"{cfg.ckpt} holds a {module.policy} model, not policy={cfg.policy} (leave policy out to "
                          "evaluate the checkpoint's model)")
     model = module.model.to(device)
     num_params = sum(p.numel() for p in model.parameters())
     return LoadedPolicy(module.policy, model, dict(module.hparams["inputs"]), num_params)
+
+
+def model_overrides(cfg: DictConfig) -> dict:
+    """``cfg.model_overrides`` as plain values ({} when absent or null)."""
+    overrides = OmegaConf.select(cfg, "model_overrides")
+    return {} if overrides is None else OmegaConf.to_container(overrides, resolve=True)
 
 
 def dataset_warnings(meta: dict) -> list[str]:
@@ -113,6 +122,8 @@ def evaluate(cfg: DictConfig) -> Path:
             "policy": loaded.name, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": loaded.num_params,
             "world_size": fabric.world_size, "precision": str(fabric.strategy.precision.precision),
             **training_run(cfg.ckpt)}
+    if overrides := model_overrides(cfg):  # recorded where set: the report says which settings it ran with
+        meta["model_overrides"] = overrides
     meta["warnings"] = dataset_warnings(meta)
     if fabric.global_rank == 0:
         for warning in meta["warnings"]:

@@ -79,12 +79,29 @@ def checkpoint_model(checkpoint: Mapping[str, Any], path: str | Path) -> Model:
     return MODELS[name]
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> PlanningModule:
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
+                    overrides: Mapping[str, Any] | None = None) -> PlanningModule:
     """A train.py checkpoint the user points to, checked by ``read_checkpoint`` (a missing, foreign or unsafe file
-    is a one-line error naming it) and loaded by Lightning with ``weights_only`` too, as the module that wrote it."""
-    module = checkpoint_model(read_checkpoint(path), path).module
+    is a one-line error naming it) and loaded by Lightning with ``weights_only`` too, as the module that wrote it.
+    ``overrides``: sections of its saved hyper-parameters changed for this load (e.g. ``{"mpc": {"max_curvature":
+    0.2}}``, merged into the saved ``mpc``): inference settings; the weights stay the checkpoint's."""
+    checkpoint = read_checkpoint(path)
+    module = checkpoint_model(checkpoint, path).module
+    changed = merged_hparams(checkpoint.get("hyper_parameters", {}), overrides or {}, path)
     try:
-        return module.load_from_checkpoint(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # e.g. the weights of another architecture
-        raise InputError(f"{path}: not a {module.__name__.removesuffix('Module')} checkpoint "
-                         f"({type(err).__name__}: {err})") from None
+        return module.load_from_checkpoint(path, map_location=map_location, weights_only=True, **changed)
+    except Exception as err:  # e.g. the weights of another architecture, or an override the model does not take
+        what = f"with model_overrides {dict(overrides)}" if overrides else \
+            f"not a {module.__name__.removesuffix('Module')} checkpoint"
+        raise InputError(f"{path}: {what} ({type(err).__name__}: {err})") from None
+
+
+def merged_hparams(saved: Mapping[str, Any], overrides: Mapping[str, Any], path: str | Path) -> dict[str, Any]:
+    """Each overridden top-level hyper-parameter: a section merged key by key into the saved one, a value
+    replacing it. A name the checkpoint's module does not have is a one-line error naming the file."""
+    unknown = sorted(set(overrides) - set(saved))
+    if unknown:
+        raise InputError(f"{path}: model_overrides {', '.join(unknown)}: not a setting of this checkpoint's model "
+                         f"({', '.join(sorted(saved))})")
+    return {key: {**saved[key], **value} if isinstance(saved[key], Mapping) and isinstance(value, Mapping) else value
+            for key, value in overrides.items()}

@@ -68,6 +68,7 @@ mpc:  # modules.mpc.MPCSmoother keywords, plus enabled and solver
   control_w: 0.01
   yaw_control_w: 0.001
   yaw_rate_reference: true  # psi_dot against the reference's yaw rate (0 in the paper's reading: recipe=paper)
+  max_curvature: null  # 1/m: |psi_dot| <= this x |v_x| (0.2: a 5 m turning radius; no turning in place); null: the paper's free yaw rate
   jerk_w: 0.01
   u_min: [-6.0, -4.0, -1.0]  # a_x, a_y (m/s^2), psi_dot (rad/s): not in the paper
   u_max: [4.0, 4.0, 1.0]

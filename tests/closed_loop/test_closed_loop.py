@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from core.contract import InputSpec
+from core.errors import InputError
 from core.geometry import to_world
 from modules.batch import SCENE_KEYS
 from pipelines.closed_loop.footprint import EgoFootprint
@@ -244,6 +245,8 @@ def test_ddp_over_two_processes_gives_the_single_process_report(shards, tmp_path
     (["policy=log_replay", "num_scenes=0"], "num_scenes must be a positive integer or null"),
     (["policy=log_replay", "seeds=[]"], "seeds must be a non-empty list of integers"),
     (["policy=log_replay", "batch_scenes=0"], "batch_scenes must be a positive integer"),
+    (["policy=constant_velocity", "+model_overrides.mpc.max_curvature=0.2"],
+     "model_overrides change a checkpoint's model; policy=constant_velocity has none"),
 ])
 def test_bad_input_gets_a_one_line_error(overrides, message, tmp_path):
     proc = subprocess.run([sys.executable, "evaluate.py", *overrides, f"hydra.run.dir={tmp_path}"], cwd=ROOT,
@@ -259,6 +262,20 @@ def test_a_corrupt_checkpoint_is_named(tmp_path):
     proc = subprocess.run([sys.executable, "evaluate.py", f"ckpt={bad}", f"hydra.run.dir={tmp_path / 'run'}"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and proc.stderr.startswith(f"error: {bad}: not a PhysVarMix checkpoint")
+
+
+def test_model_overrides_change_the_checkpoint_s_settings_and_the_report_records_them(cfg_eval, checkpoint,
+                                                                                     tmp_path):
+    """The same weights with the MPC's curvature bound for this evaluation; a setting the model lacks is one line."""
+    overrides = ("+model_overrides.mpc.max_curvature=0.2", "+model_overrides.mpc.iterations=3")
+    evaluate(cfg_eval(tmp_path, "lyft", f"ckpt={checkpoint}", "num_scenes=1", "simulation.horizon_s=1.0", *overrides))
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["model_overrides"] == {"mpc": {"max_curvature": 0.2, "iterations": 3}}
+    plain = tmp_path / "plain"
+    evaluate(cfg_eval(plain, "lyft", f"ckpt={checkpoint}", "num_scenes=1", "simulation.horizon_s=1.0"))
+    assert "model_overrides" not in json.loads((plain / "report.json").read_text())
+    with pytest.raises(InputError, match=r"model_overrides mpcc: not a setting of this checkpoint's model \(causal"):
+        evaluate(cfg_eval(tmp_path / "bad", "lyft", f"ckpt={checkpoint}", "+model_overrides.mpcc.x=1"))
 
 
 def test_a_checkpoint_of_another_dataset_is_evaluated_with_a_warning(cfg_eval, checkpoint, tmp_path, capsys):

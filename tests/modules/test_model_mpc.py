@@ -228,3 +228,33 @@ def test_reference_yaw_on_another_branch_is_tracked_the_short_way() -> None:
     wrapped[..., 2] = torch.atan2(torch.sin(reference[..., 2]), torch.cos(reference[..., 2]))
     assert (wrapped[..., 2] < 0).any()
     assert torch.allclose(smoother.smooth(wrapped, x0), smoother.smooth(reference, x0), atol=1e-6)
+
+
+def test_with_a_curvature_bound_a_stopped_ego_does_not_turn_in_place() -> None:
+    # A stopped ego whose reference turns on the spot by 0.6 rad over 3 s (the Lyft stops' "turning in place"):
+    # the paper's model follows the yaw with the yaw rate alone; with max_curvature every yaw-rate state obeys
+    # |psi_dot_t| <= kappa |v_x,t| (psi_t+1 = psi_t + dt psi_dot_t while the ego moves dt v_x,t: the paper's
+    # step), so the yaw can turn only as far as the ego moves.
+    t = torch.arange(1, 16, dtype=torch.float64) * CONFIG.dt
+    reference = torch.stack([0 * t, 0 * t, 0.2 * t], -1)[None]
+    x0 = torch.zeros(1, 9, dtype=torch.float64)
+    free = MPCSmoother().smooth(reference, x0)
+    bounded = MPCSmoother(max_curvature=0.2).smooth(reference, x0)
+    assert float(free[0, -1, 2]) > 0.4
+    assert (bounded[0, :, 5].abs() <= 0.2 * bounded[0, :, 3].abs() + 1e-9).all()
+    travelled = float((bounded[0, 1:, :2] - bounded[0, :-1, :2]).norm(dim=-1).sum() + bounded[0, 0, :2].norm())
+    assert abs(float(bounded[0, -1, 2])) <= 0.2 * travelled + 1e-6
+    assert abs(float(bounded[0, -1, 2])) < 0.1
+
+
+def test_a_curvature_bound_that_does_not_bind_changes_nothing() -> None:
+    # The ring's arc at 1 m/s needs 0.02 rad/m, far below 0.2: the same states with and without the bound.
+    v, radius, dt = 1.0, 50.0, CONFIG.dt
+    angle = v / radius * dt * torch.arange(1, 6, dtype=torch.float64)
+    reference = torch.stack([radius * torch.sin(angle), radius * (1 - torch.cos(angle)), angle], -1)[None]
+    x0 = torch.zeros(1, 9, dtype=torch.float64)
+    x0[0, 3], x0[0, 5] = v, v / radius
+    assert torch.allclose(MPCSmoother(max_curvature=0.2).smooth(reference, x0), MPCSmoother().smooth(reference, x0),
+                          atol=1e-12)
+    with pytest.raises(ValueError, match="max_curvature bounds the yaw rate by the speed in the batched solver"):
+        MPCSmoother(max_curvature=0.2).smooth(reference, x0, "slsqp")
