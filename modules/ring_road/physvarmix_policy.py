@@ -27,6 +27,7 @@ from modules.physvarmix import PhysVarMixOutput
 from modules.ring_road.features import agent_feature_dim, agent_features
 from modules.ring_road.policy import PolicyMLP, RingPolicy
 from modules.ring_road.ring import DT, circle_polyline
+from modules.ring_road.unroll import PoseStep
 
 
 def current_state(history: Tensor) -> Tensor:
@@ -67,10 +68,11 @@ class PhysVarMixRingPolicy(RingPolicy):
         self.criterion = PhysVarMixLoss(**loss)
 
     def forward(
-        self, history: Tensor, radius: Tensor, generator: torch.Generator | None = None
+        self, history: Tensor, radius: Tensor, generator: torch.Generator | None = None, x0: Tensor | None = None
     ) -> PhysVarMixOutput:
-        """Predictions in the current agent frame: S smoothed trajectories of `future_steps` poses each."""
-        x0 = current_state(history)
+        """Predictions in the current agent frame: S smoothed trajectories of `future_steps` poses each; from the
+        MPC state ``x0`` [B, 9] in that frame (None: ``current_state``, rebuilt from the history)."""
+        x0 = current_state(history) if x0 is None else x0
         lanes = None
         if self.head.anchor == "lane":  # the ring is the one lane: its centreline in the agent frame
             centre = circle_polyline(history[:, -1], radius)[:, None]
@@ -96,6 +98,24 @@ class PhysVarMixRingPolicy(RingPolicy):
     def act(self, history: Tensor, radius: Tensor, generator: torch.Generator | None = None) -> Tensor:
         next_pose = self(history, radius, generator).trajectories[:, :1, 0]  # most probable one, first step
         return from_frame(next_pose, history[:, -1])[:, 0]
+
+    def carried_state_step(self, generator: torch.Generator | None = None) -> PoseStep:
+        """A closed-loop step (``unroll.PoseStep``) that carries the MPC's end state from step to step: after the
+        first, each x0 is the executed smoothed state (its speed, yaw rate, accelerations and yaw acceleration; in
+        its own frame, so its pose is 0) instead of ``current_state``'s rebuild from the last two history poses
+        with accelerations 0. It holds that state: one per rollout. Training never carries a state (each sample
+        starts from its expert history)."""
+        if not self.mpc_enabled:
+            raise InputError("carrying the MPC's end state needs the MPC (mpc.enabled: true)")
+        carried: list[Tensor] = []
+
+        def step(history: Tensor, radius: Tensor) -> Tensor:
+            states = self(history, radius, generator, carried[-1] if carried else None).states
+            executed = states[:, 0, 0]  # the most probable trajectory's first step, in the agent frame
+            carried.append(torch.cat([torch.zeros_like(executed[:, :3]), executed[:, 3:]], dim=-1))
+            return from_frame(executed[:, None, :3], history[:, -1])[:, 0]
+
+        return step
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         history, future = batch["history"], batch["future"]

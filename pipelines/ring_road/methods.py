@@ -29,8 +29,9 @@ def train(name: str, method: DictConfig, cfg: DictConfig, run_dir: Path) -> Ring
     return module.eval()
 
 
-def evaluate(module: RingPolicy, cfg: DictConfig) -> torch.Tensor:
-    """Closed-loop poses [R, steps + 1, 3] from the shared seeded starts; sampling seeded per method alike."""
+def evaluate(module: RingPolicy, cfg: DictConfig, carry_state: bool = False) -> torch.Tensor:
+    """Closed-loop poses [R, steps + 1, 3] from the shared seeded starts; sampling seeded per method alike.
+    ``carry_state``: PhysVarMix's MPC end state carried from step to step (``carried_state_step``)."""
     e = cfg.evaluation
     starts = start_histories(e.radius, e.repetitions, cfg.data.history_steps, e.seed)
     generator = torch.Generator().manual_seed(e.seed)
@@ -38,4 +39,5 @@ def evaluate(module: RingPolicy, cfg: DictConfig) -> torch.Tensor:
     def policy(history: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
         return module.act(history, radius, generator)
 
-    return closed_loop(policy, starts, e.radius, e.steps)
+    step = module.carried_state_step(generator) if carry_state else policy
+    return closed_loop(step, starts, e.radius, e.steps)

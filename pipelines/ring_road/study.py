@@ -57,14 +57,15 @@ def parse_seeds(text: str) -> list[int]:
         raise InputError(f"--seeds must look like 0-9 or 0,3,5, got {text!r}") from None
 
 
-def drive(module, cfg) -> dict[str, dict[str, float]]:
+def drive(module, cfg, carry_state: bool = False) -> dict[str, dict[str, float]]:
     """Mean over the 100 rollouts of each error metric."""
-    errors = radius_errors(evaluate(module, cfg), cfg.evaluation.radius, cfg.evaluation.threshold)
+    errors = radius_errors(evaluate(module, cfg, carry_state), cfg.evaluation.radius, cfg.evaluation.threshold)
     return {name: stats["mean"] for name, stats in summarize(errors).items()}
 
 
 def run_one(variant: str, overrides: list[str], seed: int) -> dict:
-    """Train one (variant, seed) and drive it; PhysVarMix with its MPC on and off, BC-perturb once."""
+    """Train one (variant, seed) and drive it; PhysVarMix with its MPC on, on with its end state carried from step
+    to step (``mpc_carried``) and off, BC-perturb once."""
     method = REFERENCE if variant == REFERENCE else "physvarmix"
     cfg = compose_config("ring_road/main", [f"ring_road/method=[{method}]", f"seed={seed}", *overrides])
     torch.set_num_threads(cfg.threads)
@@ -76,9 +77,9 @@ def run_one(variant: str, overrides: list[str], seed: int) -> dict:
         result["driven"] = {"direct": drive(module, cfg)}
         return result
     result["driven"] = {}
-    for mode, enabled in (("mpc", True), ("no_mpc", False)):
+    for mode, enabled, carried in (("mpc", True, False), ("mpc_carried", True, True), ("no_mpc", False, False)):
         module.mpc_enabled = enabled
-        result["driven"][mode] = drive(module, cfg)
+        result["driven"][mode] = drive(module, cfg, carried)
     return result
 
 

@@ -1,6 +1,6 @@
-"""python -m pipelines.ring_road.study at a tiny size: one file per (variant, seed), both driven modes for
-PhysVarMix, a rerun that trains nothing, differences paired by seed as the Student-t formula gives them, and bad
-input in one line."""
+"""python -m pipelines.ring_road.study at a tiny size: one file per (variant, seed), the three driven modes (MPC, MPC
+with its end state carried, no MPC) for PhysVarMix, a rerun that trains nothing, differences paired by seed as the
+Student-t formula gives them, and bad input in one line."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ def test_the_study_runs_resumes_and_pairs_by_seed(tmp_path, capsys):
     files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.glob("*/seed_*.json"))
     assert files == [f"{v}/seed_{s}.json" for v in ("bc_perturb", "physvarmix") for s in range(3)]
     first = json.loads((tmp_path / "physvarmix" / "seed_0.json").read_text())
-    assert set(first["driven"]) == {"mpc", "no_mpc"} and first["overrides"] == TINY
+    assert set(first["driven"]) == {"mpc", "mpc_carried", "no_mpc"} and first["overrides"] == TINY
     times = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed_*.json")}
     assert study.main(args) == 0  # resumes: nothing trained again
     assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed_*.json")} == times
