@@ -5,6 +5,7 @@
 m: methods.physvarmix.module
 variants:
   physvarmix: []                               # as configured: trained through the MPC
+  carried: []                                  # as configured, trained again: its mpc_carried mode is the point
   no_mpc: ["${m}.mpc.enabled=false"]            # trained on the references (Table 2's w/o MPC)
   aux_0.1: ["${m}.loss.aux_weight=0.1"]
   aux_0.03: ["${m}.loss.aux_weight=0.03"]
