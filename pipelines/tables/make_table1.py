@@ -120,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-cls-r", dest="cls_r", action="store_false",
                         help="no second evaluation of the nuPlan runs with CLS-R's agents (quicker; CLS-R: --)")
     args = parser.parse_args(argv)
+    args.out = args.out.resolve()  # the reports record their training run by this path: valid from any folder
     known = {row.policy for row in table1.ROWS} | {p.policy for p in table1.PLANNERS}
     unknown = sorted(set(args.rows or ()) - known)
     if unknown:

@@ -76,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
     parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
     args = parser.parse_args(argv)
+    args.out = args.out.resolve()  # the reports record their training run by this path: valid from any folder
     unknown = sorted(set(args.rows or ()) - set(ROWS))
     if unknown:
         print(f"error: --rows: no Table 2 row {', '.join(unknown)} (rows: {', '.join(ROWS)})", file=sys.stderr)
