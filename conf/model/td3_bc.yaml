@@ -39,6 +39,7 @@ td3:  # modules.baselines.td3_bc.TD3Config: TD3's and TD3+BC's defaults
   noise_clip: 0.5
   policy_freq: 2
   alpha: 2.5
+  bc_loss: mse  # the actor's BC term: TD3+BC's squared error (l1: BC-perturb's loss in the same units)
 
 reward:  # modules.baselines.td3_reward.RewardConfig: ours (docs/baselines.md), over the action's first 0.2 s step
   collision_penalty: 10.0  # the ego footprint overlaps a logged agent's box (terminal)

@@ -61,6 +61,7 @@ class TD3Config:
     noise_clip: float = 0.5
     policy_freq: int = 2  # the actor and the targets are updated every policy_freq critic updates
     alpha: float = 2.5  # TD3+BC's lambda = alpha / mean |Q|
+    bc_loss: str = "mse"  # the BC term: TD3+BC's squared error, or "l1" (BC-perturb's loss in the same units)
 
 
 def valid_entries(frame: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -212,11 +213,13 @@ def critic_target(reward: Tensor, done: Tensor, q1_next: Tensor, q2_next: Tensor
     return reward + discount * (1.0 - done) * torch.minimum(q1_next, q2_next)
 
 
-def actor_objective(q_pi: Tensor, pi: Tensor, action: Tensor, valid: Tensor, alpha: float) -> dict[str, Tensor]:
+def actor_objective(q_pi: Tensor, pi: Tensor, action: Tensor, valid: Tensor, alpha: float,
+                    bc_loss: str = "mse") -> dict[str, Tensor]:
     """TD3+BC's actor loss -lambda mean Q1(s, pi(s)) + mean (pi(s) - a)^2 over the valid rows, lambda = alpha /
     mean |Q1(s, pi(s))| without gradient; q_pi [N], pi and action [N, T, 3] (normalised units)."""
     lam = alpha / masked_mean(q_pi.abs(), valid).detach().clamp_min(1e-6)
-    bc = masked_mean((pi - action).square().flatten(1).mean(dim=1), valid)
+    error = pi - action
+    bc = masked_mean((error.square() if bc_loss == "mse" else error.abs()).flatten(1).mean(dim=1), valid)
     return {"actor_loss": -lam * masked_mean(q_pi, valid) + bc, "bc": bc, "lambda": lam,
             "q_pi": masked_mean(q_pi.detach(), valid)}
 
@@ -256,6 +259,8 @@ class TD3BCModule(PlanningModule):
             raise InputError(f"model.td3: {err}") from None
         if self.td3.policy_freq < 1:
             raise InputError(f"model.td3.policy_freq must be >= 1, got {self.td3.policy_freq}")
+        if self.td3.bc_loss not in ("mse", "l1"):
+            raise InputError(f"model.td3.bc_loss must be mse or l1, got {self.td3.bc_loss!r}")
         self.reward = RewardConfig.from_config(reward, footprint)
         # The training transitions' perturbed share (td3_reward.TransitionConfig; None: the logged ones only,
         # as a checkpoint from before the setting); validation scores the logged transitions.
@@ -296,7 +301,8 @@ class TD3BCModule(PlanningModule):
         with torch.no_grad():
             h = self.model.critic.embed(state)
         q_pi, _ = self.model.critic.values(h, pi)
-        return actor_objective(q_pi, pi, tr.action / self.model.scale, tr.demonstrated, self.td3.alpha)
+        return actor_objective(q_pi, pi, tr.action / self.model.scale, tr.demonstrated, self.td3.alpha,
+                               self.td3.bc_loss)
 
     def _step(self, batch: PhysVarMixBatch, stage: str) -> tuple[Tensor, TrajectoryOutput]:
         """Validation: both losses without updates; ``loss`` is the actor's (the policy's objective)."""

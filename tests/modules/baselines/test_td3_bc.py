@@ -95,6 +95,20 @@ def test_the_actor_loss_is_td3_bc_s_formula_and_lambda_carries_no_gradient():
     np.testing.assert_allclose(pi_t.grad.numpy()[~valid], 0.0)
 
 
+def test_the_l1_bc_term_is_the_mean_absolute_error_and_a_bad_choice_is_one_line():
+    rng = np.random.default_rng(1)
+    valid = np.array([True, False, True])
+    pi, action = rng.normal(size=(3, 4, 3)), rng.normal(size=(3, 4, 3))
+    terms = actor_objective(torch.zeros(3), torch.tensor(pi), torch.tensor(action), torch.tensor(valid), alpha=0.0,
+                            bc_loss="l1")
+    assert float(terms["bc"]) == pytest.approx(np.abs(pi - action)[valid].mean(), rel=1e-12)
+    settings = OmegaConf.to_container(compose_config("train", [*TINY_BASELINES["td3_bc"],
+                                                                "model.td3.bc_loss=huber"]).model, resolve=True)
+    settings.pop("_target_")
+    with pytest.raises(InputError, match="model.td3.bc_loss must be mse or l1, got 'huber'"):
+        TD3BCModule(**settings)  # the module itself, not Hydra's wrapping of its error
+
+
 def test_the_critic_target_is_clipped_double_q_with_the_discount_and_done():
     r, done = np.array([1.0, -10.0, 2.0]), np.array([0.0, 1.0, 0.0])
     q1, q2 = np.array([5.0, 7.0, -1.0]), np.array([6.0, 3.0, -4.0])
