@@ -226,11 +226,12 @@ class MPCSmoother:
         return torch.stack([d_x, d_y], dim=2).reshape(num, steps * 2, steps * CONTROL_DIM)
 
     def _newton_step(
-        self, controls: Tensor, reference: Tensor, x0: Tensor, position_jac: Tensor, linear_jac: Tensor
+        self, controls: Tensor, reference: Tensor, x0: Tensor, position_jac: Tensor, linear_jac: Tensor,
+        lower: Tensor, upper: Tensor,
     ) -> Tensor:
         """Projected Newton direction (Bertsekas): the Gauss-Newton system restricted to the controls not held
-        at a bound, zero on the held ones. Differentiable in reference and x0 through the residuals."""
-        lower, upper = self._step_bounds(controls.detach(), x0.detach())
+        at a bound (``lower`` / ``upper``: ``_step_bounds`` at ``controls``), zero on the held ones.
+        Differentiable in reference and x0 through the residuals."""
         u = controls.flatten(1)
         lo, hi = lower.expand_as(controls).flatten(1), upper.expand_as(controls).flatten(1)
         r = residuals(controls, reference, x0, self.config)
@@ -262,13 +263,15 @@ class MPCSmoother:
             controls = reference.new_zeros(reference.shape[:-1] + (CONTROL_DIM,)).clamp(lower, upper)
             for _ in range(self.config.iterations):
                 jac = self._position_jacobian(controls, state0)
-                step = self._newton_step(controls, ref, state0, jac, linear_jac)
                 low, high = self._step_bounds(controls, state0)  # the box, or its speed-dependent yaw rate
+                step = self._newton_step(controls, ref, state0, jac, linear_jac, low, high)
                 trials = torch.maximum(torch.minimum(controls + alphas * step, high), low)
                 best = cost(trials, trial_ref, trial_state0, self.config).argmin(dim=0)
                 controls = trials[best, torch.arange(controls.shape[0], device=controls.device)]
-            if self.config.max_curvature is not None:  # the bound at the final speeds, which the last step moved
-                low, high = self._step_bounds(controls, state0)
+            # The bounds at the final speeds, which the last step moved (the yaw rate moves no speed, so clamping
+            # it leaves them exact for the implicit step too); the box alone without max_curvature.
+            low, high = self._step_bounds(controls, state0)
+            if self.config.max_curvature is not None:
                 controls = torch.maximum(torch.minimum(controls, high), low)
         if not (reference.requires_grad or x0.requires_grad):
             return controls
@@ -277,7 +280,7 @@ class MPCSmoother:
         # bound).
         with torch.no_grad():
             jac = self._position_jacobian(controls, state0)
-        step = self._newton_step(controls, reference, x0, jac, linear_jac)
+        step = self._newton_step(controls, reference, x0, jac, linear_jac, low, high)
         return controls + step - step.detach()
 
     # --- SLSQP reference -----------------------------------------------------------------------------------
