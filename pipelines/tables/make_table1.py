@@ -24,8 +24,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from pipelines.tables import table1
-from pipelines.tables.runs import SIZES, fail, run_logged, trained
-from pipelines.tables.write import write_table
+from pipelines.tables.runs import add_run_arguments, fail, finish, parse_run_arguments, run_logged, train_once
 
 # evaluate.py's agents for CLS-R: IDM along the lane graph (the report's key is then cls_r)
 REACTIVE = ("simulation.reactive_agents=true", "simulation.reactive_model=lane_graph")
@@ -83,11 +82,9 @@ def run_all(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path, size: s
         for row, seed, run_dir in bar:
             bar.set_postfix_str(f"{row.policy} {row.dataset} seed {seed}")
             name = f"{row.label} ({row.dataset}, seed {seed})"
-            if not (run_dir / "closed_loop" / "report.json").is_file() and not trained(run_dir):
-                status = run_logged(train_command(row, seed, run_dir, size, train_args), run_dir / "train.log")
-                if status != 0 or not trained(run_dir):
-                    fail(failed, f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
-                    continue
+            if not (run_dir / "closed_loop" / "report.json").is_file() and not train_once(
+                    train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
+                continue
             if message := evaluate(row, run_dir, num_scenes, eval_args, name, cls_r):
                 fail(failed, message)
     return failed
@@ -108,19 +105,13 @@ def evaluate_planners(planners: Sequence[table1.Planner], out: Path, num_scenes:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.tables.make_table1", description=__doc__)
-    parser.add_argument("--out", type=Path, default=Path("outputs/table1"), help="the runs' root folder")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    add_run_arguments(parser, Path("outputs/table1"))
     parser.add_argument("--rows", nargs="+", default=None,
                         help="only these policies (e.g. physvarmix bc_perturb idm); default: every row on the platform")
     parser.add_argument("--datasets", nargs="+", choices=table1.DATASETS, default=list(table1.DATASETS))
-    parser.add_argument("--size", choices=SIZES, default="sample_cpu", help="sample_cpu (this machine) or paper")
-    parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
-    parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
-    parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
     parser.add_argument("--no-cls-r", dest="cls_r", action="store_false",
                         help="no second evaluation of the nuPlan runs with CLS-R's agents (quicker; CLS-R: --)")
-    args = parser.parse_args(argv)
-    args.out = args.out.resolve()  # the reports record their training run by this path: valid from any folder
+    args = parse_run_arguments(parser, argv)
     known = {row.policy for row in table1.ROWS} | {p.policy for p in table1.PLANNERS}
     unknown = sorted(set(args.rows or ()) - known)
     if unknown:
@@ -137,11 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = run_all([row for row in chosen if row.available], args.seeds, args.out, args.size,
                      args.num_scenes or None, args.train_arg, args.eval_arg, args.cls_r)
     failed += evaluate_planners(planners, args.out, args.num_scenes or None, args.eval_arg, args.cls_r)
-    write_table(1, args.out, args.out)
-    if failed:
-        print(f"error: {len(failed)} run(s) failed: " + "; ".join(failed), file=sys.stderr)
-        return 1
-    return 0
+    return finish(1, args.out, failed)
 
 
 if __name__ == "__main__":

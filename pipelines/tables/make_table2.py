@@ -21,8 +21,7 @@ from tqdm import tqdm
 
 from pipelines.run_config import RUN_CONFIG, read_run_config
 from pipelines.tables import table2
-from pipelines.tables.runs import SIZES, fail, run_logged, trained
-from pipelines.tables.write import write_table
+from pipelines.tables.runs import add_run_arguments, fail, finish, parse_run_arguments, run_logged, train_once
 
 ROWS = tuple(key for key, *_ in table2.ROWS)
 
@@ -54,11 +53,8 @@ def run_all(rows: Sequence[str], seeds: Sequence[int], out: Path, size: str, num
             report = run_dir / "closed_loop" / "report.json"
             if report.is_file():
                 continue
-            if not trained(run_dir):
-                status = run_logged(train_command(row, seed, run_dir, size, train_args), run_dir / "train.log")
-                if status != 0 or not trained(run_dir):
-                    fail(failed, f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
-                    continue
+            if not train_once(train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
+                continue
             log = run_dir / "closed_loop.log"
             status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), log)
             if status != 0:
@@ -68,26 +64,16 @@ def run_all(rows: Sequence[str], seeds: Sequence[int], out: Path, size: str, num
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.tables.make_table2", description=__doc__)
-    parser.add_argument("--out", type=Path, default=Path("outputs/table2"), help="the runs' root folder")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    add_run_arguments(parser, Path("outputs/table2"))
     parser.add_argument("--rows", nargs="+", default=None, help="only these rows (e.g. std_2 wo_mpc); default: all")
-    parser.add_argument("--size", choices=SIZES, default="sample_cpu", help="sample_cpu (this machine) or paper")
-    parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
-    parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
-    parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
-    args = parser.parse_args(argv)
-    args.out = args.out.resolve()  # the reports record their training run by this path: valid from any folder
+    args = parse_run_arguments(parser, argv)
     unknown = sorted(set(args.rows or ()) - set(ROWS))
     if unknown:
         print(f"error: --rows: no Table 2 row {', '.join(unknown)} (rows: {', '.join(ROWS)})", file=sys.stderr)
         return 2
     rows = [row for row in ROWS if args.rows is None or row in args.rows]
     failed = run_all(rows, args.seeds, args.out, args.size, args.num_scenes or None, args.train_arg, args.eval_arg)
-    write_table(2, args.out, args.out)
-    if failed:
-        print(f"error: {len(failed)} run(s) failed: " + "; ".join(failed), file=sys.stderr)
-        return 1
-    return 0
+    return finish(2, args.out, failed)
 
 
 if __name__ == "__main__":

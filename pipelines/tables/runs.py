@@ -1,11 +1,14 @@
-"""What the table drivers (``make_table1``, ``make_table2``) share: a run's training is finished (``trained``), a
-command runs from the project root with its output in a log (``run_logged``), a failure is printed above the
-progress bar and kept (``fail``)."""
+"""What the table drivers (``make_table1``, ``make_table2``) share: their common options (``add_run_arguments``,
+``parse_run_arguments``), a run's training finished (``trained``) or done once (``train_once``), a command run from
+the project root with its output in a log (``run_logged``), a failure printed above the progress bar and kept
+(``fail``), and the table written with the exit status (``finish``)."""
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm import tqdm
@@ -13,9 +16,29 @@ from tqdm import tqdm
 from core.errors import InputError
 from modules.lightning_module import read_checkpoint
 from pipelines.run_config import RUN_CONFIG, read_run_config, run_max_steps
+from pipelines.tables.write import write_table
 
 ROOT = Path(__file__).resolve().parents[2]
 SIZES = ("sample_cpu", "paper")
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, default_out: Path) -> None:
+    """The options every table driver takes: where the runs go, which seeds and size, how many scenes, and the
+    extra train.py / evaluate.py overrides."""
+    parser.add_argument("--out", type=Path, default=default_out, help="the runs' root folder")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--size", choices=SIZES, default="sample_cpu", help="sample_cpu (this machine) or paper")
+    parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
+    parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
+    parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
+
+
+def parse_run_arguments(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """The parsed options with ``--out`` made absolute: the reports record their training run by this path, so
+    it stays valid from any folder."""
+    args = parser.parse_args(argv)
+    args.out = args.out.resolve()
+    return args
 
 
 def trained(run_dir: Path) -> bool:
@@ -27,6 +50,18 @@ def trained(run_dir: Path) -> bool:
         return read_checkpoint(ckpt)["global_step"] >= run_max_steps(read_run_config(config), config)
     except InputError:  # a truncated checkpoint: train.py says what to do with it
         return False
+
+
+def train_once(command: list[str], run_dir: Path, name: str, failed: list[str]) -> bool:
+    """Whether the run in ``run_dir`` is trained, running ``command`` (logged to its ``train.log``) if it is not
+    yet; a training that fails or stops short is added to ``failed``."""
+    if trained(run_dir):
+        return True
+    status = run_logged(command, run_dir / "train.log")
+    if status != 0 or not trained(run_dir):
+        fail(failed, f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
+        return False
+    return True
 
 
 def run_logged(command: list[str], log: Path) -> int:
@@ -42,3 +77,12 @@ def fail(failed: list[str], message: str) -> None:
     """Add ``message`` to the failures and print it above the progress bar."""
     failed.append(message)
     tqdm.write(f"error: {message}", file=sys.stderr)
+
+
+def finish(number: int, out: Path, failed: list[str]) -> int:
+    """Table ``number`` of the runs under ``out``, printed and written there; 1 naming the failed runs, else 0."""
+    write_table(number, out, out)
+    if failed:
+        print(f"error: {len(failed)} run(s) failed: " + "; ".join(failed), file=sys.stderr)
+        return 1
+    return 0

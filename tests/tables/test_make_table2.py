@@ -8,7 +8,7 @@ import json
 
 from train_helpers import SMALL_DATA, TINY_MODEL
 
-from pipelines.tables import make_table2
+from pipelines.tables import make_table2, runs
 from pipelines.tables.make_table2 import main
 
 
@@ -36,7 +36,7 @@ def test_make_table2_trains_evaluates_resumes_and_names_a_failed_run(shards, tmp
 
 def test_runs_go_seed_by_seed_and_an_unknown_row_is_one_line(tmp_path, monkeypatch, capsys):
     order = []
-    monkeypatch.setattr(make_table2, "trained", lambda run_dir: True)  # every training finished: evaluations only
+    monkeypatch.setattr(runs, "trained", lambda run_dir: True)  # every training finished: evaluations only
     monkeypatch.setattr(make_table2, "evaluate_command", lambda run_dir, *_: [str(run_dir)])
     monkeypatch.setattr(make_table2, "run_logged", lambda command, log: order.append(command[0]) or 0)
     assert make_table2.run_all(["std_0", "wo_mpc"], [0, 1], tmp_path, "sample_cpu", 10, [], []) == []
