@@ -42,9 +42,25 @@ benchmark-data: $(STAMP) | $(SHARDS) ## the benchmark splits beside the sample (
 # What make train trains on each sample (docs/learning.md); TRAIN="" trains the default (paper-size) config.
 TRAIN ?= experiment=sample_cpu
 
-train: $(STAMP) | $(SHARDS) ## train PhysVarMix (sample_cpu size) on the Lyft and on the nuPlan sample, one run each (ARGS="...")
+# The two runs train side by side, a core each (conf/train.yaml's threads: 1; each run's result is the same either
+# way): nuPlan's in the background, its output in TRAIN_LOG, Lyft's in front with its progress bar; the target
+# fails if either run fails. TRAIN_PARALLEL=0 trains one after the other (a one-core machine gains nothing).
+TRAIN_PARALLEL ?= 1
+TRAIN_LOG := outputs/train/nuplan_make_train.log
+
+train: $(STAMP) | $(SHARDS) ## train PhysVarMix (sample_cpu size) on the Lyft and on the nuPlan sample, one run each, side by side (ARGS="...")
+ifeq ($(TRAIN_PARALLEL),0)
 	$(PY) train.py $(TRAIN) dataset=lyft $(ARGS)
 	$(PY) train.py $(TRAIN) dataset=nuplan $(ARGS)
+else
+	@mkdir -p $(dir $(TRAIN_LOG))
+	@echo "nuPlan trains beside Lyft, its output in $(TRAIN_LOG); Lyft's below"
+	@$(PY) train.py $(TRAIN) dataset=nuplan $(ARGS) > $(TRAIN_LOG) 2>&1 & nuplan=$$!; \
+	$(PY) train.py $(TRAIN) dataset=lyft $(ARGS); lyft=$$?; \
+	wait $$nuplan; nuplan=$$?; \
+	echo "nuPlan (exit status $$nuplan), the end of $(TRAIN_LOG):"; tr '\r' '\n' < $(TRAIN_LOG) | tail -n 2; \
+	test $$lyft -eq 0 && test $$nuplan -eq 0
+endif
 
 # The newest checkpoint of a dataset's training runs; CKPT=... / CKPT_NUPLAN=... override.
 latest_ckpt = $(shell ls -t outputs/train/$(1)/*/checkpoints/last.ckpt 2>/dev/null | head -1)
