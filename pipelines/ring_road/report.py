@@ -116,9 +116,10 @@ WHY = (
     "so a model trained there alone (BC, or PhysVarMix with methods.physvarmix.data.perturb=null) never sees how "
     "to get back to the circle; off it, it continues the curvature of its own history and nothing pulls the "
     "radius back. The perturbed histories (BC-perturb's, which PhysVarMix now trains on as the paper trains it) "
-    "show those states with targets that lead back. PhysVarMix then stays on the road but oscillates around the "
-    "circle: its executed pose is the MPC's smoothing of the predicted one, and the MPC's control and "
-    "acceleration penalties make it turn back later than BC-perturb's direct prediction does."
+    "show those states with targets that lead back. PhysVarMix then stays near the road but oscillates around "
+    "the circle: its executed pose is the MPC's tracking of the predicted one, and over 10 training seeds "
+    "driving through the MPC costs 0.4-0.55 m of mean error whether its penalty weights are as configured or 0 "
+    "(docs/ring-road.md, \"The MPC question, by experiment\")."
 )
 SYMMETRY = (
     "The deterministic methods drive (up to rounding) the same path from every start, rotated: the ring and "
