@@ -10,7 +10,8 @@ defaults:  # the sections every model shares; this file states only where it dif
 
 _target_: modules.baselines.td3_bc.TD3BCModule
 max_nonfinite_in_a_row: 20  # non-finite losses skip their update; this many in a row stop the run
-actor_ego_velocity: true  # the actor sees the ego's velocity (false: zeroed in its view; the critics always see it)
+actor_ego_velocity: false  # zeroed in the actor's view, as BC-perturb's ego input has none (true: it sees it; the
+  # critics always do). Seeing it gave the better open loop and the worse closed loop (docs/baselines.md, TD3+BC)
 
 inputs:  # core.contract.InputSpec: what the datamodule feeds
   causal_len: 2  # a transition: frame 0 is s, frame 1 is s' (with per-frame targets: the experiment's datamodule)
@@ -38,8 +39,8 @@ td3:  # modules.baselines.td3_bc.TD3Config: TD3's and TD3+BC's defaults
   policy_noise: 0.2  # in the action's normalised units
   noise_clip: 0.5
   policy_freq: 2
-  alpha: 2.5
-  bc_loss: mse  # the actor's BC term: TD3+BC's squared error (l1: BC-perturb's loss in the same units)
+  alpha: 0.0556  # TD3+BC's 2.5 over the plan's 45 numbers; 2.5 made the plans run ahead (docs/baselines.md)
+  bc_loss: l1  # the actor's BC term: BC-perturb's loss in the same units (mse: TD3+BC's squared error)
 
 reward:  # modules.baselines.td3_reward.RewardConfig: ours (docs/baselines.md), over the action's first 0.2 s step
   collision_penalty: 10.0  # the ego footprint overlaps a logged agent's box (terminal)
@@ -61,9 +62,10 @@ transitions:  # modules.baselines.td3_reward.TransitionConfig: training rows fro
 normalise:  # StateNormaliser: mean / std per feature channel estimated at fit start
   batches: 20  # training batches of the estimate
 
-optim:  # both Adams (critics, actor) and PlanningModule's per-step learning-rate factor: TD3's constant 3e-4
+optim:  # both Adams (critics, actor) and PlanningModule's per-step learning-rate factor: TD3's 3e-4, decayed as
+  # BC-perturb's (TD3's constant rate, schedule: constant and weight_decay: 0, drove off the road: docs/baselines.md)
   lr: 3.0e-4
-  weight_decay: 0.0
-  schedule: constant
+  weight_decay: 0.001
+  schedule: cosine
   warmup_steps: 0
-  min_lr_ratio: 0.0
+  min_lr_ratio: 0.05

@@ -556,7 +556,7 @@ def test_fraction_0_gives_the_logged_transitions_bit_for_bit(shards):
 
 
 def test_without_the_ego_velocity_the_actor_plans_the_same_for_any_velocity_and_the_critics_still_see_it():
-    blind, seeing = tiny_module("model.actor_ego_velocity=false"), tiny_module()
+    blind, seeing = tiny_module(), tiny_module("model.actor_ego_velocity=true")
     seeing.load_state_dict(blind.state_dict())
     for module in (blind, seeing):
         module.eval()
