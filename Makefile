@@ -44,7 +44,8 @@ TRAIN ?= experiment=sample_cpu
 
 # The two runs train side by side, a core each (conf/train.yaml's threads: 1; each run's result is the same either
 # way): nuPlan's in the background, its output in TRAIN_LOG, Lyft's in front with its progress bar; the target
-# fails if either run fails. TRAIN_PARALLEL=0 trains one after the other (a one-core machine gains nothing).
+# fails if either run fails, and an interrupt stops both (a background job of a script ignores Ctrl-C, hence the
+# trap). TRAIN_PARALLEL=0 trains one after the other (a one-core machine gains nothing).
 TRAIN_PARALLEL ?= 1
 TRAIN_LOG := outputs/train/nuplan_make_train.log
 
@@ -56,10 +57,11 @@ else
 	@mkdir -p $(dir $(TRAIN_LOG))
 	@echo "nuPlan trains beside Lyft, its output in $(TRAIN_LOG); Lyft's below"
 	@$(PY) train.py $(TRAIN) dataset=nuplan $(ARGS) > $(TRAIN_LOG) 2>&1 & nuplan=$$!; \
+	trap 'kill $$nuplan 2>/dev/null' INT TERM EXIT; \
 	$(PY) train.py $(TRAIN) dataset=lyft $(ARGS); lyft=$$?; \
-	wait $$nuplan; nuplan=$$?; \
-	echo "nuPlan (exit status $$nuplan), the end of $(TRAIN_LOG):"; tr '\r' '\n' < $(TRAIN_LOG) | tail -n 2; \
-	test $$lyft -eq 0 && test $$nuplan -eq 0
+	wait $$nuplan; status=$$?; trap - INT TERM EXIT; \
+	echo "nuPlan (exit status $$status), the end of $(TRAIN_LOG):"; tr '\r' '\n' < $(TRAIN_LOG) | tail -n 2; \
+	test $$lyft -eq 0 && test $$status -eq 0
 endif
 
 # The newest checkpoint of a dataset's training runs; CKPT=... / CKPT_NUPLAN=... override.
