@@ -33,7 +33,7 @@ head:  # the actor: BC-perturb's ego token -> MLP (Linear, LayerNorm, ReLU, Line
 critic:  # twin Q MLPs on [the critic encoder's ego token, the action]: TD3's 256-256
   hidden_dim: 256
 
-td3:  # modules.baselines.td3_bc.TD3Config: TD3's and TD3+BC's defaults
+td3:  # modules.baselines.td3_bc.TD3Config: TD3's and TD3+BC's values, but for alpha and bc_loss
   discount: 0.99
   tau: 0.005
   policy_noise: 0.2  # in the action's normalised units
