@@ -215,8 +215,9 @@ def critic_target(reward: Tensor, done: Tensor, q1_next: Tensor, q2_next: Tensor
 
 def actor_objective(q_pi: Tensor, pi: Tensor, action: Tensor, valid: Tensor, alpha: float,
                     bc_loss: str = "mse") -> dict[str, Tensor]:
-    """TD3+BC's actor loss -lambda mean Q1(s, pi(s)) + mean (pi(s) - a)^2 over the valid rows, lambda = alpha /
-    mean |Q1(s, pi(s))| without gradient; q_pi [N], pi and action [N, T, 3] (normalised units)."""
+    """TD3+BC's actor loss -lambda mean Q1(s, pi(s)) + mean (pi(s) - a)^2 over the valid rows (``bc_loss="l1"``:
+    mean |pi(s) - a|), lambda = alpha / mean |Q1(s, pi(s))| without gradient; q_pi [N], pi and action [N, T, 3]
+    (normalised units)."""
     lam = alpha / masked_mean(q_pi.abs(), valid).detach().clamp_min(1e-6)
     error = pi - action
     bc = masked_mean((error.square() if bc_loss == "mse" else error.abs()).flatten(1).mean(dim=1), valid)
