@@ -43,7 +43,8 @@ from pipelines.tables.cells import (
     scene_cells,
     scene_rows,
 )
-from pipelines.tables.verdicts import verdict, verdict_text
+from pipelines.tables.verdicts import verdict
+from pipelines.tables.verdicts import verdict_lines as paired_lines
 
 
 @dataclass(frozen=True)
@@ -253,21 +254,10 @@ def add_verdicts(rows: list[dict]) -> None:
 
 def verdict_lines(rows: list[dict]) -> list[str]:
     """Markdown: each model row's verdicts, one line per row and reference (paired over scenes, p < 0.05)."""
-    judged = [(r, name, v) for r in rows if r["kind"] in ("model", "planner") and r["runs"]
+    judged = [((r["label"], r["dataset"]), name, v) for r in rows if r["kind"] in ("model", "planner") and r["runs"]
               for name, v in r["verdicts"].items()]
-    if not judged:
-        return []
-    judged_metrics = [*METRICS, ("cls", "nuPlan score")]
-    lines = ["", "Paired verdicts (each scene averaged over the row's seeds, then a sign test for the rates, Wilcoxon "
-             "for discomfort, L2 and nuPlan's score, p < 0.05; better: lower, but a higher score; `--`: no per-scene "
-             "rows, other scenes, or no score):", "",
-             "| Model | Dataset | against | N | " + " | ".join(name for _, name in judged_metrics) + " |",
-             "|" + "---|" * (len(judged_metrics) + 4)]
-    for r, name, v in judged:
-        n = next((x[2] for x in v.values() if x is not None), "--")
-        lines.append(f"| {r['label']} | {r['dataset']} | {name} | {n} | "
-                     + " | ".join(verdict_text(v[m]) for m, _ in judged_metrics) + " |")
-    return lines
+    return paired_lines(judged, ("Model", "Dataset"), [*METRICS, ("cls", "nuPlan score")],
+                        "discomfort, L2 and nuPlan's score", "lower, but a higher score")
 
 
 def _millions(count: int | None) -> str:

@@ -4,7 +4,8 @@ Every closed-loop ``report.json`` under the folder (written by evaluate.py, with
 evaluated checkpoint's training config) is one run of its Table 2 row; reports of checkpoints outside the
 ablations have no row and are ignored. Rows come out in the paper's order with mean +/- std over the runs (seeds)
 of each row and the interval over the scenes of its runs pooled; rows without finished runs are listed as missing
-rather than silently dropped.
+rather than silently dropped. Under the table, each row's paired verdicts against the full model ("Ours", the
+std=2 row) on the same scenes (``pipelines.tables.verdicts``): the ablation's effect, tested.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipelines.tables.cells import METRICS, caption, cell, latex_text, metric_cells, reports, scene_cells, scene_rows
+from pipelines.tables.verdicts import verdict, verdict_lines
 
 # Table 2 of the paper, in its order: (row key, label, Data.Std column, Ego column).
 ROWS = (
@@ -29,18 +31,26 @@ ROWS = (
     ("wo_regularization", "w/o Regularization", "2", False),
     ("wo_auxiliary", "w/o Auxiliary Losses", "2", False),
 )
+OURS = "std_2"  # the full model: every ablation is judged against this row
 
 
 def summarise(runs_dir: Path) -> list[dict]:
-    """Table 2's rows in the paper's order: label, Data.Std, Ego, runs, cells (metric -> (mean, std) or None),
-    scenes (metric -> counts and interval over the pooled scenes, or None)."""
+    """Table 2's rows in the paper's order: row, label, Data.Std, Ego, runs, cells (metric -> (mean, std) or
+    None), scenes (metric -> counts and interval over the pooled scenes, or None), and for every row but Ours with
+    runs, verdicts (metric -> (verdict, p, scenes) against Ours, or None)."""
     grouped: dict[str, list[dict]] = {}
     for report in reports(runs_dir):
         if report.get("ablation_row") is not None:
             grouped.setdefault(report["ablation_row"], []).append(report)
-    return [{"row": key, "label": label, "std": std, "ego": ego, "runs": len(grouped.get(key, [])),
-             "cells": metric_cells(grouped.get(key, [])),
-             "scenes": scene_cells([scene_rows(r) for r in grouped.get(key, [])])} for key, label, std, ego in ROWS]
+    scene_rows_of = {key: [scene_rows(r) for r in runs] for key, runs in grouped.items()}
+    rows = []
+    for key, label, std, ego in ROWS:
+        row = {"row": key, "label": label, "std": std, "ego": ego, "runs": len(grouped.get(key, [])),
+               "cells": metric_cells(grouped.get(key, [])), "scenes": scene_cells(scene_rows_of.get(key, []))}
+        if key != OURS and key in grouped and OURS in grouped:
+            row["verdicts"] = verdict(scene_rows_of[key], scene_rows_of[OURS])
+        rows.append(row)
+    return rows
 
 
 def markdown(rows: list[dict]) -> str:
@@ -49,7 +59,10 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         cells = " | ".join(cell(r["cells"][m], latex=False, scenes=r["scenes"][m]) for m, _ in METRICS)
         lines.append(f"| {r['label']} | {r['std']} | {'✓' if r['ego'] else '--'} | {cells} | {r['runs']} |")
-    return "\n".join(lines + caption(rows, latex=False)) + "\n"
+    ours = next(r["label"] for r in rows if r["row"] == OURS)
+    judged = [((r["label"],), ours, r["verdicts"]) for r in rows if "verdicts" in r]
+    return "\n".join(lines + caption(rows, latex=False)
+                     + verdict_lines(judged, ("Model",), METRICS, "discomfort and L2")) + "\n"
 
 
 def latex(rows: list[dict]) -> str:

@@ -1,5 +1,5 @@
-"""Table 1's paired verdicts: is a row better than, worse than, or not separated from a reference row (constant
-velocity, PhysVarMix) on each metric, at p < 0.05 on the same scenes?
+"""The tables' paired verdicts: is a row better than, worse than, or not separated from a reference row (Table 1:
+constant velocity, PhysVarMix; Table 2: the full model, "Ours") on each metric, at p < 0.05 on the same scenes?
 
 A row has one run per training seed, each scored on the same scenes as the reference. Pooling the seeds' rows
 would count every scene three times and overstate the evidence, so each scene's value is first averaged over the
@@ -70,3 +70,20 @@ def verdict_text(value: tuple[str, float, int] | None) -> str:
         return "--"
     word, p, _ = value
     return f"{word} (p {p:.3f})" if p >= 0.001 else f"{word} (p < 0.001)"
+
+
+def verdict_lines(judged: Sequence[tuple[Sequence[str], str, dict]], key_titles: Sequence[str],
+                  metrics: Sequence[tuple[str, str]], means: str, better: str = "lower") -> list[str]:
+    """Markdown: one line per (row's key cells, reference's name, its verdicts), with the scene count, under a
+    sentence saying how they were tested (``means``: the metrics Wilcoxon tests; ``better``: which way is better)."""
+    if not judged:
+        return []
+    lines = ["", "Paired verdicts (each scene averaged over the row's seeds, then a sign test for the rates, Wilcoxon "
+             f"for {means}, p < 0.05; better: {better}; `--`: no per-scene rows, other scenes, or no such metric):", "",
+             "| " + " | ".join(key_titles) + " | against | N | " + " | ".join(name for _, name in metrics) + " |",
+             "|" + "---|" * (len(key_titles) + len(metrics) + 2)]
+    for keys, name, v in judged:
+        n = next((x[2] for x in v.values() if x is not None), "--")
+        lines.append("| " + " | ".join(keys) + f" | {name} | {n} | "
+                     + " | ".join(verdict_text(v[m]) for m, _ in metrics) + " |")
+    return lines
