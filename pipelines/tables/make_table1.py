@@ -24,7 +24,15 @@ from pathlib import Path
 from tqdm import tqdm
 
 from pipelines.tables import table1
-from pipelines.tables.runs import add_run_arguments, fail, finish, parse_run_arguments, run_logged, train_once
+from pipelines.tables.runs import (
+    add_run_arguments,
+    fail,
+    finish,
+    for_each_run,
+    parse_run_arguments,
+    run_logged,
+    train_once,
+)
 
 # evaluate.py's agents for CLS-R: IDM along the lane graph (the report's key is then cls_r)
 REACTIVE = ("simulation.reactive_agents=true", "simulation.reactive_model=lane_graph")
@@ -69,25 +77,27 @@ def evaluate(row: table1.Row | table1.Planner, run_dir: Path, num_scenes: int | 
     return None
 
 
-def jobs(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path) -> list[tuple[table1.Row, int, Path]]:
+def jobs_of(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path) -> list[tuple[table1.Row, int, Path]]:
     return [(row, seed, out / row.dataset / row.policy / f"seed{seed}") for row in rows for seed in seeds]
 
 
 def run_all(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path, size: str, num_scenes: int | None,
-            train_args: Sequence[str], eval_args: Sequence[str], cls_r: bool = True) -> list[str]:
-    """Train and evaluate every (row, seed) not finished yet (``evaluate``); returns what failed."""
-    failed: list[str] = []
-    todo = jobs(rows, seeds, out)
-    with tqdm(todo, desc="table1", unit="run", dynamic_ncols=True) as bar:
-        for row, seed, run_dir in bar:
-            bar.set_postfix_str(f"{row.policy} {row.dataset} seed {seed}")
-            name = f"{row.label} ({row.dataset}, seed {seed})"
-            if not (run_dir / "closed_loop" / "report.json").is_file() and not train_once(
-                    train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
-                continue
-            if message := evaluate(row, run_dir, num_scenes, eval_args, name, cls_r):
-                fail(failed, message)
-    return failed
+            train_args: Sequence[str], eval_args: Sequence[str], cls_r: bool = True, jobs: int = 1) -> list[str]:
+    """Train and evaluate every (row, seed) not finished yet (``evaluate``), ``jobs`` at a time; returns what
+    failed."""
+    def run(todo: tuple[table1.Row, int, Path]) -> list[str]:
+        row, seed, run_dir = todo
+        failed: list[str] = []
+        name = f"{row.label} ({row.dataset}, seed {seed})"
+        if not (run_dir / "closed_loop" / "report.json").is_file() and not train_once(
+                train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
+            return failed
+        if message := evaluate(row, run_dir, num_scenes, eval_args, name, cls_r):
+            fail(failed, message)
+        return failed
+
+    return for_each_run(jobs_of(rows, seeds, out), run, lambda t: f"{t[0].policy} {t[0].dataset} seed {t[1]}",
+                        "table1", jobs)
 
 
 def evaluate_planners(planners: Sequence[table1.Planner], out: Path, num_scenes: int | None,
@@ -126,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     planners = [p for p in table1.PLANNERS if p.available and p.dataset in args.datasets and (args.rows is None or
                                                                                            p.policy in args.rows)]
     failed = run_all([row for row in chosen if row.available], args.seeds, args.out, args.size,
-                     args.num_scenes or None, args.train_arg, args.eval_arg, args.cls_r)
+                     args.num_scenes or None, args.train_arg, args.eval_arg, args.cls_r, args.jobs)
     failed += evaluate_planners(planners, args.out, args.num_scenes or None, args.eval_arg, args.cls_r)
     return finish(1, args.out, failed)
 

@@ -17,11 +17,17 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from tqdm import tqdm
-
 from pipelines.run_config import RUN_CONFIG, read_run_config
 from pipelines.tables import table2
-from pipelines.tables.runs import add_run_arguments, fail, finish, parse_run_arguments, run_logged, train_once
+from pipelines.tables.runs import (
+    add_run_arguments,
+    fail,
+    finish,
+    for_each_run,
+    parse_run_arguments,
+    run_logged,
+    train_once,
+)
 
 ROWS = tuple(key for key, *_ in table2.ROWS)
 
@@ -42,24 +48,24 @@ def evaluate_command(run_dir: Path, num_scenes: int | None, extra: Sequence[str]
 
 
 def run_all(rows: Sequence[str], seeds: Sequence[int], out: Path, size: str, num_scenes: int | None,
-            train_args: Sequence[str], eval_args: Sequence[str]) -> list[str]:
-    """Train and evaluate every (seed, row) not finished yet, seed by seed; returns what failed."""
-    failed: list[str] = []
+            train_args: Sequence[str], eval_args: Sequence[str], jobs: int = 1) -> list[str]:
+    """Train and evaluate every (seed, row) not finished yet, seed by seed (``jobs`` at a time); returns what
+    failed."""
+    def run(todo: tuple[str, int, Path]) -> list[str]:
+        row, seed, run_dir = todo
+        failed: list[str] = []
+        name = f"{row} (seed {seed})"
+        if (run_dir / "closed_loop" / "report.json").is_file() or not train_once(
+                train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
+            return failed
+        log = run_dir / "closed_loop.log"
+        status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), log)
+        if status != 0:
+            fail(failed, f"{name}: evaluate.py exited {status}, see {log}")
+        return failed
+
     todo = [(row, seed, out / row / f"seed{seed}") for seed in seeds for row in rows]
-    with tqdm(todo, desc="table2", unit="run", dynamic_ncols=True) as bar:
-        for row, seed, run_dir in bar:
-            bar.set_postfix_str(f"{row} seed {seed}")
-            name = f"{row} (seed {seed})"
-            report = run_dir / "closed_loop" / "report.json"
-            if report.is_file():
-                continue
-            if not train_once(train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
-                continue
-            log = run_dir / "closed_loop.log"
-            status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), log)
-            if status != 0:
-                fail(failed, f"{name}: evaluate.py exited {status}, see {log}")
-    return failed
+    return for_each_run(todo, run, lambda t: f"{t[0]} seed {t[1]}", "table2", jobs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --rows: no Table 2 row {', '.join(unknown)} (rows: {', '.join(ROWS)})", file=sys.stderr)
         return 2
     rows = [row for row in ROWS if args.rows is None or row in args.rows]
-    failed = run_all(rows, args.seeds, args.out, args.size, args.num_scenes or None, args.train_arg, args.eval_arg)
+    failed = run_all(rows, args.seeds, args.out, args.size, args.num_scenes or None, args.train_arg, args.eval_arg,
+                     args.jobs)
     return finish(2, args.out, failed)
 
 

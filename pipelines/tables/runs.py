@@ -1,15 +1,19 @@
 """What the table drivers (``make_table1``, ``make_table2``) share: their common options (``add_run_arguments``,
-``parse_run_arguments``), a run's training finished (``trained``) or done once (``train_once``), a command run from
-the project root with its output in a log (``run_logged``), a failure printed above the progress bar and kept
+``parse_run_arguments``), the runs done one after another or ``--jobs`` at a time under one progress bar
+(``for_each_run``), a run's training finished (``trained``) or done once (``train_once``), a command run from the
+project root with its output in a log (``run_logged``), a failure printed above the progress bar and kept
 (``fail``), and the table written with the exit status (``finish``)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TypeVar
 
 from tqdm import tqdm
 
@@ -20,6 +24,7 @@ from pipelines.tables.write import write_table
 
 ROOT = Path(__file__).resolve().parents[2]
 SIZES = ("sample_cpu", "paper")
+Run = TypeVar("Run")
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, default_out: Path) -> None:
@@ -31,14 +36,39 @@ def add_run_arguments(parser: argparse.ArgumentParser, default_out: Path) -> Non
     parser.add_argument("--num-scenes", type=int, default=10, help="closed-loop scenes per evaluation (0: all)")
     parser.add_argument("--train-arg", action="append", default=[], help="an extra train.py override (repeatable)")
     parser.add_argument("--eval-arg", action="append", default=[], help="an extra evaluate.py override (repeatable)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="runs at a time, each in its own processes with its share of the cores (default 1)")
 
 
 def parse_run_arguments(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
     """The parsed options with ``--out`` made absolute: the reports record their training run by this path, so
     it stays valid from any folder."""
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs must be at least 1, got {args.jobs}")
     args.out = args.out.resolve()
     return args
+
+
+def for_each_run(todo: Sequence[Run], work: Callable[[Run], list[str]], label: Callable[[Run], str], desc: str,
+                 jobs: int = 1) -> list[str]:
+    """``work(run)`` (the run's failures) for every run under one progress bar; the failures in ``todo``'s order.
+    With ``jobs`` > 1 that many runs go at once (threads that wait on the runs' processes), started in ``todo``'s
+    order, and each process gets ``jobs``' share of the cores (``OMP_NUM_THREADS``, unless set already): the runs
+    are independent and seeded, so their results are those of one at a time."""
+    if jobs == 1:
+        failures = []
+        with tqdm(todo, desc=desc, unit="run", dynamic_ncols=True) as bar:
+            for run in bar:
+                bar.set_postfix_str(label(run))
+                failures.append(work(run))
+        return [message for messages in failures for message in messages]
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // jobs)))
+    with ThreadPoolExecutor(jobs) as pool, tqdm(total=len(todo), desc=desc, unit="run", dynamic_ncols=True) as bar:
+        futures = [pool.submit(work, run) for run in todo]
+        for future in futures:
+            future.add_done_callback(lambda _: bar.update())
+        return [message for future in futures for message in future.result()]
 
 
 def trained(run_dir: Path) -> bool:
