@@ -2,7 +2,7 @@
 policy MLP as encoder, then the model's own parts from modules/: the variational mixture head over the next
 `future_steps` poses, NMS sampling, the sector constraint and the MPC smoother, trained with PhysVarMixLoss.
 
-The MPC runs at its own dt (0.2 s) on the 1 Hz references interpolated linearly: at dt = 1 s the paper's
+The MPC runs at its own dt (the table's 0.1 s) on the 1 Hz references interpolated linearly: at dt = 1 s the paper's
 dynamics fix the first smoothed pose from the current state alone (position and yaw lag the controls), so the
 network could not steer the pose the closed loop executes. In closed loop the first pose of the most probable
 smoothed trajectory is executed.

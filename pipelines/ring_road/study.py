@@ -5,7 +5,8 @@ trained model twice: with its MPC on and off (the 2 x 2 of trained / evaluated w
 ``physvarmix`` and ``no_mpc`` variants). BC-perturb is trained per seed as the reference. Every (variant, seed)
 is one JSON file under ``--out``, written when complete, so a rerun resumes; ``--summary`` (also run at the end)
 pairs the variants by seed and writes ``summary.md`` and ``summary.json``: per row the mean over seeds of the
-mean |r - 50| with its Student-t 95 % interval, and paired differences against PhysVarMix as configured and
+mean |r - 50| with its Student-t 95 % interval, and paired differences against the study's base (PhysVarMix
+with the MPC step of 0.2 s, the ring road's until 2026-12-22; ``dt_0.1`` is the configuration as it is now) and
 against BC-perturb, with their intervals and t-test p-values.
 
     python -m pipelines.ring_road.study --seeds 0-9 --variants physvarmix,no_mpc
@@ -35,7 +36,7 @@ from pipelines.statistics import t_interval
 
 OUT = Path("outputs/ring_road_study")
 REFERENCE = "bc_perturb"
-BASELINE = ("physvarmix", "mpc")  # the row every other is paired against: as configured, driven with its MPC
+BASELINE = ("physvarmix", "mpc")  # the row every other is paired against: the study's base (dt 0.2), with its MPC
 
 
 def variants() -> dict[str, list[str]]:

@@ -10,6 +10,7 @@ import math
 import pytest
 from scipy import stats
 
+from core.config import compose_config
 from core.errors import InputError
 from pipelines.ring_road import study
 
@@ -22,7 +23,8 @@ def test_the_study_runs_resumes_and_pairs_by_seed(tmp_path, capsys):
     files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.glob("*/seed_*.json"))
     assert files == [f"{v}/seed_{s}.json" for v in ("bc_perturb", "physvarmix") for s in range(3)]
     first = json.loads((tmp_path / "physvarmix" / "seed_0.json").read_text())
-    assert set(first["driven"]) == {"mpc", "mpc_carried", "no_mpc"} and first["overrides"] == TINY
+    assert set(first["driven"]) == {"mpc", "mpc_carried", "no_mpc"}
+    assert first["overrides"] == ["methods.physvarmix.module.mpc.dt=0.2", *TINY]  # the study's base, then the run's
     times = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed_*.json")}
     assert study.main(args) == 0  # resumes: nothing trained again
     assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("*/seed_*.json")} == times
@@ -52,3 +54,12 @@ def test_bad_input_is_one_line(tmp_path):
     with pytest.raises(InputError, match="no study results under"):
         study.summary(tmp_path)
     assert set(study.variants()) >= {"physvarmix", "no_mpc", "top_mean_loss", "aux_mean_detached", "dt_0.1"}
+
+
+def test_every_variant_but_dt_0_1_runs_on_the_studys_base_and_dt_0_1_is_the_configuration():
+    """The stored rows were measured with the MPC step at 0.2 s; the ring road's default is now the table's 0.1 s."""
+    base = "methods.physvarmix.module.mpc.dt=0.2"
+    table = study.variants()
+    assert table.pop("dt_0.1") == [] and all(overrides[0] == base for overrides in table.values())
+    cfg = compose_config("ring_road/main", ["ring_road/method=[physvarmix]"])
+    assert cfg.methods.physvarmix.module.mpc.dt == 0.1

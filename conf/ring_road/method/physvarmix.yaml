@@ -7,7 +7,7 @@ methods:
   physvarmix:
     label: PhysVarMix
     data:
-      future_steps: 1  # the head's horizon: the next pose, as in the appendix (MPC: 5 steps of 0.2 s)
+      future_steps: 1  # the head's horizon: the next pose, as in the appendix (MPC: 10 steps of 0.1 s)
       # The paper's perturbation augmentation (Table 2's chosen Data.Std row trains PhysVarMix on perturbed
       # ego states): on the ring the histories drift off the circle and the targets lead back, as BC-perturb's.
       # The plain-BC-data row of docs/ring-road.md: methods.physvarmix.data.perturb=null.
@@ -38,7 +38,8 @@ methods:
         theta_max: 0.7853981633974483  # pi / 4
       mpc:
         enabled: true  # false: the executed step is the top reference itself (docs/ring-road.md, "w/o MPC")
-        dt: 0.2  # 5 MPC steps per 1 Hz ring-road step (references interpolated)
+        dt: 0.1  # the table's MPC time step: 10 MPC steps per 1 Hz ring-road step (references interpolated); 0.2
+                 # until 2026-12-22, 0.29 m worse over 10 seeds (docs/ring-road.md)
         pos_w: 1.0
         yaw_w: 1.0
         acc_w: 0.1
