@@ -10,6 +10,7 @@ evaluated a second time with the devkit's CLS-R agents into ``closed_loop_r/`` f
 done, rate, ETA) and one line per failure. A rerun resumes:
 finished evaluations are kept, finished trainings are not repeated and an interrupted one resumes from its
 checkpoint (train.py's auto-resume). A failed run does not stop the others; the command then exits 1 naming them.
+``--jobs N`` runs N training runs at a time (the planners' evaluations follow, one at a time).
 A cluster user runs the same rows at the paper's size with ``trainer=ddp_4gpu`` (``--size paper``: the rows' paper
 configs; on SLURM, scripts/slurm/train_ddp_4gpu.sbatch takes a row's experiment as its first argument).
 """

@@ -7,7 +7,7 @@ Each run is a train.py process into ``<out>/<row>/seed<k>/`` and an evaluate.py 
 go seed by seed (every row's seed 0 first), so a sweep stopped part-way has every row for its first seeds and
 paired comparisons on the same scenes are possible early. A rerun resumes as ``make_table1`` does: finished
 evaluations are kept, finished trainings are not repeated, an interrupted one resumes from its checkpoint; a
-failed run does not stop the others, and the command then exits 1 naming them.
+failed run does not stop the others, and the command then exits 1 naming them. ``--jobs N`` runs N at a time.
 """
 
 from __future__ import annotations
