@@ -118,8 +118,8 @@ WHY = (
     "radius back. The perturbed histories (BC-perturb's, which PhysVarMix now trains on as the paper trains it) "
     "show those states with targets that lead back. PhysVarMix then stays near the road but oscillates around "
     "the circle: its executed pose is the MPC's tracking of the predicted one, and over 10 training seeds "
-    "driving through the MPC costs 0.4-0.55 m of mean error whether its penalty weights are as configured or 0 "
-    "(docs/ring-road.md, \"The MPC question, by experiment\")."
+    "driving through the MPC costs 0.34-0.55 m of mean error, with its step at 0.1 s (the table's, the default) "
+    "or 0.2 s and its penalty weights as configured or 0 (docs/ring-road.md, \"The MPC question, by experiment\")."
 )
 SYMMETRY = (
     "The deterministic methods drive (up to rounding) the same path from every start, rotated: the ring and "

@@ -80,7 +80,7 @@ methods:
         theta_max: 0.7853981633974483
       mpc:
         enabled: true
-        dt: 0.2
+        dt: 0.1
         pos_w: 1.0
         yaw_w: 1.0
         acc_w: 0.1
