@@ -32,7 +32,7 @@ from pipelines.tables.runs import (
     for_each_run,
     parse_run_arguments,
     run_logged,
-    train_once,
+    train_and_evaluate,
 )
 
 # evaluate.py's agents for CLS-R: IDM along the lane graph (the report's key is then cls_r)
@@ -88,14 +88,9 @@ def run_all(rows: Sequence[table1.Row], seeds: Sequence[int], out: Path, size: s
     failed."""
     def run(todo: tuple[table1.Row, int, Path]) -> list[str]:
         row, seed, run_dir = todo
-        failed: list[str] = []
         name = f"{row.label} ({row.dataset}, seed {seed})"
-        if not (run_dir / "closed_loop" / "report.json").is_file() and not train_once(
-                train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
-            return failed
-        if message := evaluate(row, run_dir, num_scenes, eval_args, name, cls_r):
-            fail(failed, message)
-        return failed
+        return train_and_evaluate(run_dir, name, train_command(row, seed, run_dir, size, train_args),
+                                  lambda: evaluate(row, run_dir, num_scenes, eval_args, name, cls_r))
 
     return for_each_run(jobs_of(rows, seeds, out), run, lambda t: f"{t[0].policy} {t[0].dataset} seed {t[1]}",
                         "table1", jobs)

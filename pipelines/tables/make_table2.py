@@ -21,12 +21,11 @@ from pipelines.run_config import RUN_CONFIG, read_run_config
 from pipelines.tables import table2
 from pipelines.tables.runs import (
     add_run_arguments,
-    fail,
     finish,
     for_each_run,
     parse_run_arguments,
     run_logged,
-    train_once,
+    train_and_evaluate,
 )
 
 ROWS = tuple(key for key, *_ in table2.ROWS)
@@ -53,16 +52,16 @@ def run_all(rows: Sequence[str], seeds: Sequence[int], out: Path, size: str, num
     failed."""
     def run(todo: tuple[str, int, Path]) -> list[str]:
         row, seed, run_dir = todo
-        failed: list[str] = []
         name = f"{row} (seed {seed})"
-        if (run_dir / "closed_loop" / "report.json").is_file() or not train_once(
-                train_command(row, seed, run_dir, size, train_args), run_dir, name, failed):
-            return failed
-        log = run_dir / "closed_loop.log"
-        status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), log)
-        if status != 0:
-            fail(failed, f"{name}: evaluate.py exited {status}, see {log}")
-        return failed
+
+        def evaluate() -> str | None:
+            if (run_dir / "closed_loop" / "report.json").is_file():
+                return None
+            log = run_dir / "closed_loop.log"
+            status = run_logged(evaluate_command(run_dir, num_scenes, eval_args), log)
+            return None if status == 0 else f"{name}: evaluate.py exited {status}, see {log}"
+
+        return train_and_evaluate(run_dir, name, train_command(row, seed, run_dir, size, train_args), evaluate)
 
     todo = [(row, seed, out / row / f"seed{seed}") for seed in seeds for row in rows]
     return for_each_run(todo, run, lambda t: f"{t[0]} seed {t[1]}", "table2", jobs)

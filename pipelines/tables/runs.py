@@ -1,8 +1,8 @@
 """What the table drivers (``make_table1``, ``make_table2``) share: their common options (``add_run_arguments``,
 ``parse_run_arguments``), the runs done one after another or ``--jobs`` at a time under one progress bar
-(``for_each_run``), a run's training finished (``trained``) or done once (``train_once``), a command run from the
-project root with its output in a log (``run_logged``), a failure printed above the progress bar and kept
-(``fail``), and the table written with the exit status (``finish``)."""
+(``for_each_run``), a run's training finished (``trained``) or done once (``train_once``) before its evaluation
+(``train_and_evaluate``), a command run from the project root with its output in a log (``run_logged``), a failure
+printed above the progress bar and kept (``fail``), and the table written with the exit status (``finish``)."""
 
 from __future__ import annotations
 
@@ -92,6 +92,19 @@ def train_once(command: list[str], run_dir: Path, name: str, failed: list[str]) 
         fail(failed, f"{name}: train.py exited {status}, see {run_dir / 'train.log'}")
         return False
     return True
+
+
+def train_and_evaluate(run_dir: Path, name: str, train_command: list[str],
+                       evaluate: Callable[[], str | None]) -> list[str]:
+    """One table run's failures: its training (``train_once``) unless its evaluation is already written, then
+    ``evaluate()`` (what failed, or None; it skips the evaluations already written)."""
+    failed: list[str] = []
+    if not (run_dir / "closed_loop" / "report.json").is_file() and not train_once(train_command, run_dir, name,
+                                                                                  failed):
+        return failed
+    if message := evaluate():
+        fail(failed, message)
+    return failed
 
 
 def run_logged(command: list[str], log: Path) -> int:
