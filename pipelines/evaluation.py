@@ -18,6 +18,7 @@ from core.atomic import write_text_atomic
 from core.contract import InputSpec, input_spec
 from core.errors import InputError
 from core.scene import frames_per_future_step
+from modules.lightning_module import read_checkpoint
 from pipelines.closed_loop.evaluation import evaluate_closed_loop
 from pipelines.closed_loop.runner import PLANNERS, POLICIES, REFERENCES
 from pipelines.datasets.nuplan.drivable import DrivableArea
@@ -61,12 +62,14 @@ def make_fabric(trainer: DictConfig) -> Fabric:
 @dataclass
 class LoadedPolicy:
     """The policy to evaluate: its name (a checkpoint's model or a reference), the model (None for a reference),
-    its input spec as a dict, its number of parameters."""
+    its input spec as a dict, its number of parameters, the optimiser steps its checkpoint was trained (None for a
+    reference): the report keeps them, so a table made from copied reports still says how long a model trained."""
 
     name: str
     model: torch.nn.Module | None
     inputs: dict
     num_params: int
+    train_steps: int | None = None
 
 
 def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
@@ -90,7 +93,8 @@ def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
                          "evaluate the checkpoint's model)")
     model = module.model.to(device)
     num_params = sum(p.numel() for p in model.parameters())
-    return LoadedPolicy(module.policy, model, dict(module.hparams["inputs"]), num_params)
+    return LoadedPolicy(module.policy, model, dict(module.hparams["inputs"]), num_params,
+                        int(read_checkpoint(cfg.ckpt)["global_step"]))
 
 
 def model_overrides(cfg: DictConfig) -> dict:
@@ -120,6 +124,7 @@ def evaluate(cfg: DictConfig) -> Path:
     logs = None if cfg.logs is None else [str(name) for name in cfg.logs]
     meta = {"mode": cfg.mode, "dataset": cfg.dataset.name, "split": cfg.split, "logs": logs,
             "policy": loaded.name, "ckpt": cfg.ckpt, "seeds": list(cfg.seeds), "num_params": loaded.num_params,
+            "train_steps": loaded.train_steps,
             "world_size": fabric.world_size, "precision": str(fabric.strategy.precision.precision),
             **training_run(cfg.ckpt)}
     if overrides := model_overrides(cfg):  # recorded where set: the report says which settings it ran with

@@ -175,7 +175,10 @@ def paper_size_params(experiment: str) -> int:
 
 
 def training_steps(report: dict) -> int | None:
-    """The max_steps of the report's training run (its ``config_resolved.yaml``), None if the run is gone."""
+    """The steps the evaluated checkpoint was trained (the report's ``train_steps``); for a report from before
+    it recorded them, the max_steps of its training run (its ``config_resolved.yaml``), None if the run is gone."""
+    if report.get("train_steps") is not None:
+        return report["train_steps"]
     config = Path(report["train_run"]) / RUN_CONFIG
     return run_max_steps(read_run_config(config), config) if config.is_file() else None
 

@@ -176,6 +176,7 @@ def test_evaluate_a_checkpoint_writes_the_report_rollouts_and_figures(cfg_eval, 
     # nms.mean_first (the default): the executed plan is the top mode's mean, so seed 1 would repeat seed 0
     assert report["deterministic"] and report["simulated_seeds"] == [0] and len(report["per_seed"]) == 1
     assert report["train_run"] == str(checkpoint.parent.parent) and report["train_seed"] == 0
+    assert report["train_steps"] == 2  # the fixture's trainer.max_steps, from the checkpoint itself
     md = (tmp_path / "report.md").read_text()
     assert "| Method | #Params | Collision % | Off-road % | Discomfort % | L2 m |" in md
     assert (tmp_path / "figures" / "overview.png").stat().st_size > 0

@@ -37,6 +37,17 @@ def report(root, policy: str, dataset: str, seed: int, collision: float, l2: flo
         "num_params": 98_733, "references": references, **metrics}))
 
 
+def test_steps_come_from_the_report_so_copied_reports_keep_them(tmp_path):
+    report(tmp_path, "bc_perturb", "lyft", 0, 10.0, 1.0)
+    path = tmp_path / "lyft" / "bc_perturb" / "seed0" / "closed_loop" / "report.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "train_steps": 500}))
+    assert table1.training_steps(json.loads(path.read_text())) == 500  # not the run config's 1000
+    (path.parent.parent / "config_resolved.yaml").unlink()  # the run folder gone, as for a report copied elsewhere
+    assert table1.training_steps(json.loads(path.read_text())) == 500
+    older = {k: v for k, v in json.loads(path.read_text()).items() if k != "train_steps"}
+    assert table1.training_steps(older) is None  # a report from before train_steps, its run gone: unknown
+
+
 def test_rows_in_the_papers_order_with_mean_std_and_references(tmp_path):
     for seed, (c, l2) in enumerate([(10.0, 1.0), (20.0, 2.0), (30.0, 6.0)]):
         report(tmp_path, "bc_perturb", "lyft", seed, c, l2)
