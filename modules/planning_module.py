@@ -41,6 +41,7 @@ class PlanningModule(L.LightningModule):
         self.max_nonfinite_in_a_row = max_nonfinite_in_a_row
         self.nonfinite_total = 0
         self.nonfinite_in_a_row = 0
+        self.loaded_step: int | None = None  # set by on_load_checkpoint
         self.open_loop = OpenLoopMetrics()
 
     def _step(self, batch: Mapping[str, torch.Tensor], stage: str) -> tuple[torch.Tensor, Any]:
@@ -101,6 +102,12 @@ class PlanningModule(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint[POLICY_KEY] = self.policy
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Keep the loaded checkpoint's optimiser step (``loaded_step``; None for a module not loaded from one),
+        read from the load itself, so evaluation's report says how long the model trained without a second
+        read of the file."""
+        self.loaded_step = int(checkpoint["global_step"])
 
 
 SCHEDULES = ("constant", "cosine")

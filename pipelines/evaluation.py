@@ -18,7 +18,6 @@ from core.atomic import write_text_atomic
 from core.contract import InputSpec, input_spec
 from core.errors import InputError
 from core.scene import frames_per_future_step
-from modules.lightning_module import read_checkpoint
 from pipelines.closed_loop.evaluation import evaluate_closed_loop
 from pipelines.closed_loop.runner import PLANNERS, POLICIES, REFERENCES
 from pipelines.datasets.nuplan.drivable import DrivableArea
@@ -93,8 +92,7 @@ def load_model(cfg: DictConfig, device: torch.device) -> LoadedPolicy:
                          "evaluate the checkpoint's model)")
     model = module.model.to(device)
     num_params = sum(p.numel() for p in model.parameters())
-    return LoadedPolicy(module.policy, model, dict(module.hparams["inputs"]), num_params,
-                        int(read_checkpoint(cfg.ckpt)["global_step"]))
+    return LoadedPolicy(module.policy, model, dict(module.hparams["inputs"]), num_params, module.loaded_step)
 
 
 def model_overrides(cfg: DictConfig) -> dict:
