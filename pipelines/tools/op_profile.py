@@ -17,20 +17,15 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from core.atomic import write_text_atomic
-from pipelines.tools.step_ab import build_side, timed_step
+from pipelines.tools.step_ab import build_side, timed_step, training_batches
 
 OUT = Path("outputs/bench/op_profile.txt")
 
 
 def op_tables(overrides: list[str], steps: int, rows: int = 30) -> str:
     """The profiler's two tables (by operator; by operator and input shape) over ``steps`` training steps."""
-    from pipelines.training import build
-
     cfg, module = build_side(overrides)
-    datamodule = build(cfg.datamodule, _convert_="all")
-    datamodule.setup("fit")
-    loader = iter(datamodule.train_dataloader())
-    batches = [next(loader) for _ in range(steps + 1)]
+    batches = training_batches(cfg, steps + 1)
     optimiser = torch.optim.AdamW(module.parameters(), lr=1e-3)
     module.train()
     with warnings.catch_warnings():

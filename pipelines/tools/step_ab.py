@@ -49,16 +49,22 @@ def timed_step(module: L.LightningModule, optimiser: torch.optim.Optimizer, batc
     return time.process_time() - start
 
 
-def compare(common: list[str], a: list[str], b: list[str], steps: int) -> dict:
+def training_batches(cfg, count: int) -> list[dict]:
+    """The first ``count`` training batches of the config's datamodule."""
     from pipelines.training import build
+
+    datamodule = build(cfg.datamodule, _convert_="all")
+    datamodule.setup("fit")
+    loader = iter(datamodule.train_dataloader())
+    return [next(loader) for _ in range(count)]
+
+
+def compare(common: list[str], a: list[str], b: list[str], steps: int) -> dict:
 
     cfg, module_a = build_side([*common, *a])
     _, module_b = build_side([*common, *b])
     module_b.load_state_dict(module_a.state_dict())
-    datamodule = build(cfg.datamodule, _convert_="all")
-    datamodule.setup("fit")
-    loader = iter(datamodule.train_dataloader())
-    batches = [next(loader) for _ in range(steps + 1)]
+    batches = training_batches(cfg, steps + 1)
     sides = {"a": module_a, "b": module_b}
     optimisers = {k: torch.optim.AdamW(m.parameters(), lr=1e-3) for k, m in sides.items()}
     times: dict[str, list[float]] = {"a": [], "b": []}
